@@ -309,17 +309,8 @@ def decompose(
 
 
 def assign(decomposition: Decomposition, x: np.ndarray) -> np.ndarray:
-    """Nearest centroid of each row of x under the decomposition's routing distance."""
+    """Nearest centroid of each row of x under the decomposition's routing distance (the runtime's)."""
+    from vforest.sdk.routing import distances_to
+
     x = _check_input(x)
-    c = np.asarray(decomposition.centroids, np.float32)
-    out = np.empty(x.shape[0], np.int64)
-    # bounded memory: at most ~8M floats of (block, k, dim) differences at a time
-    step = max(1, min(256, 8_000_000 // max(1, c.shape[0] * c.shape[1])))
-    for s in range(0, x.shape[0], step):
-        blk = x[s : s + step]
-        if decomposition.distance == "l1":
-            d = np.abs(blk[:, None, :] - c[None]).sum(axis=2)
-        else:
-            d = (blk**2).sum(1)[:, None] - 2 * blk @ c.T + (c**2).sum(1)[None]
-        out[s : s + step] = d.argmin(axis=1)
-    return out
+    return distances_to(x, decomposition.centroids, decomposition.distance).argmin(axis=1).astype(np.int64)

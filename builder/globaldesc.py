@@ -96,11 +96,12 @@ def learn_global_config(
 
 def apply_global_config(raw: np.ndarray, config: GlobalDescriptorConfig) -> np.ndarray:
     """(n, output_dim) raw model outputs -> (n, config.dim) final descriptors (float32), as the SDK computes them."""
-    x = np.asarray(raw, np.float32)
-    if config.whitening_matrix is not None:
-        x = (x - np.asarray(config.whitening_mean, np.float32)) @ np.asarray(config.whitening_matrix, np.float32).T
-    if config.l2_normalize:
-        nrm = np.linalg.norm(x, axis=1, keepdims=True)
-        nrm[nrm == 0] = 1.0
-        x = x / nrm
-    return np.ascontiguousarray(x, np.float32)
+    from vforest.sdk.cnn import finalize_descriptors
+
+    mat = config.whitening_matrix
+    return finalize_descriptors(
+        raw,
+        mean=None if mat is None else np.asarray(config.whitening_mean, np.float32),
+        matrix_t=None if mat is None else np.ascontiguousarray(np.asarray(mat, np.float32).T),
+        l2_normalize=bool(config.l2_normalize),
+    )

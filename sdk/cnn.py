@@ -103,6 +103,23 @@ def read_model_descriptor(source: ModelSource) -> ModelDescriptor:
     return _descriptor_from_session(_session(data, 1), data)
 
 
+def finalize_descriptors(raw: np.ndarray, *, mean: np.ndarray | None, matrix_t: np.ndarray | None,
+                         l2_normalize: bool) -> np.ndarray:
+    """Raw model outputs (n, output_dim) -> final (n, dim) float32: ``(x - mean) @ matrix_t``, then L2.
+
+    The one implementation, used by the runtime and the builder; a zero vector stays zero.
+    """
+    x = np.asarray(raw, dtype=np.float32)
+    if x.ndim == 1:
+        x = x[None]
+    if matrix_t is not None:
+        x = (x - mean) @ matrix_t
+    if l2_normalize:
+        norms = np.linalg.norm(x, axis=1, keepdims=True)
+        x = x / np.maximum(norms, 1e-12)
+    return np.ascontiguousarray(x, dtype=np.float32)
+
+
 class GlobalDescriber:
     """Image -> global descriptor with a real onnxruntime session (thread-safe for concurrent calls)."""
 
@@ -209,16 +226,8 @@ class GlobalDescriber:
 
     def finalize(self, raw: np.ndarray) -> np.ndarray:
         """Apply the config (whitening, L2) to raw ONNX outputs: (n, output_dim) -> (n, dim) float32."""
-        x = np.asarray(raw, dtype=np.float32)
-        if x.ndim == 1:
-            x = x[None]
-        cfg = self.config
-        if self._matrix is not None:
-            x = (x - self._mean) @ self._matrix
-        if cfg is not None and cfg.l2_normalize:
-            norms = np.linalg.norm(x, axis=1, keepdims=True)
-            x = x / np.maximum(norms, 1e-12)
-        return np.ascontiguousarray(x, dtype=np.float32)
+        return finalize_descriptors(raw, mean=self._mean, matrix_t=self._matrix,
+                                    l2_normalize=self.config is not None and bool(self.config.l2_normalize))
 
     def describe(self, image: ImageInput) -> np.ndarray:
         """Final (dim,) float32 descriptor of one image (BGR array or path)."""
