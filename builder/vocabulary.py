@@ -2,8 +2,8 @@
 
 * :func:`train_vocabulary_tree` -- Nister-Stewenius hierarchical k-means (own vectorised
   numpy Lloyd iterations with k-means++ seeding; deterministic for a seed).
-* :func:`build_cluster_index` -- quantise a cluster's images, idf, inverted file (CSR),
-  norms and score calibration (:func:`vforest.sdk.scoring.calibrate_cluster`).
+* :func:`build_cluster_index` -- quantise a cluster's images, idf, inverted file (CSR) and
+  norms.
 """
 
 from __future__ import annotations
@@ -13,7 +13,6 @@ from collections import deque
 import numpy as np
 
 from vforest.format.model import ClusterIndex, InvertedFile, VocabularyTree
-from vforest.sdk.scoring import calibrate_cluster
 from vforest.sdk.vocabulary import VocabularyError, quantize
 
 __all__ = ["train_vocabulary_tree", "build_cluster_index", "kmeans"]
@@ -194,9 +193,6 @@ def build_cluster_index(
     tree: VocabularyTree,
     image_descriptors: list[np.ndarray],
     image_start: int,
-    *,
-    calibrate: bool = True,
-    null_descriptors: list[np.ndarray] | None = None,
 ) -> ClusterIndex:
     """tf-idf index of one cluster's images.
 
@@ -204,10 +200,8 @@ def build_cluster_index(
     idf[w] = log(N / N_w) with N_w the number of images containing word w (0 when N_w = 0).
     The inverted file holds, per word, the images with a positive weight tf*idf (postings
     of zero-weight words are omitted: they cannot contribute to any score), sorted by
-    image.  Norms are of the full tf-idf vectors.  Calibration: see
-    :func:`vforest.sdk.scoring.calibrate_cluster` (skipped when ``calibrate=False``);
-    ``null_descriptors`` (descriptor arrays of sample images from *other* clusters) are
-    passed on as its ``null_queries``.
+    image.  Norms are of the full tf-idf vectors.  ``score_mean``/``score_std`` keep their
+    neutral values 0 and 1: no query reads them (SPEC.md).
     """
     n_img = len(image_descriptors)
     n_words = tree.n_words
@@ -218,8 +212,4 @@ def build_cluster_index(
         raise VocabularyError("every image's descriptors must be a 2-D array (n_i, dim)")
     nonempty = [np.asarray(d, np.float32) for d in image_descriptors if np.asarray(d).shape[0] > 0]
     allx = np.concatenate(nonempty) if nonempty else np.zeros((0, tree.centres.shape[1]), np.float32)
-    cluster = index_from_words(tree, quantize(tree, allx), counts, image_start)
-    if calibrate:
-        mean, std = calibrate_cluster(cluster, null_queries=null_descriptors)
-        cluster.score_mean, cluster.score_std = float(mean), float(std)
-    return cluster
+    return index_from_words(tree, quantize(tree, allx), counts, image_start)

@@ -119,9 +119,7 @@ class ClusterIndex:
     image_count: int
     image_norms_l1: np.ndarray  # (image_count,) float32, L1 norm of each image's tf-idf vector
     image_norms_l2: np.ndarray  # (image_count,) float32
-    # Score calibration so scores from different clusters are comparable:
-    # calibrated = (raw - score_mean) / score_std, estimated at build time from
-    # scores of non-matching (image, image) pairs inside the cluster.
+    # Unused by readers (SPEC.md); writers store the neutral 0 and 1.
     score_mean: float = 0.0
     score_std: float = 1.0
 
