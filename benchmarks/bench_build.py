@@ -78,7 +78,7 @@ def time_vocabulary(local, starts, branching, depth, cap, seed):
         t0 = time.perf_counter()
         tree = train_vocabulary_tree(x, branching, depth, seed=seed + c, max_train_descriptors=cap or x.shape[0])
         t1 = time.perf_counter()
-        build_cluster_index(tree, descs, int(starts[c]), calibrate=False)
+        build_cluster_index(tree, descs, int(starts[c]))
         t2 = time.perf_counter()
         f = out["forest"]
         f["train_s"] += t1 - t0
@@ -89,7 +89,7 @@ def time_vocabulary(local, starts, branching, depth, cap, seed):
     t0 = time.perf_counter()
     tree = train_vocabulary_tree(x, branching, depth, seed=seed, max_train_descriptors=cap or x.shape[0])
     t1 = time.perf_counter()
-    build_cluster_index(tree, local, 0, calibrate=False)
+    build_cluster_index(tree, local, 0)
     t2 = time.perf_counter()
     out["flat"] = {"train_s": t1 - t0, "index_s": t2 - t1, "words": [tree.n_words], "descriptors": [int(x.shape[0])]}
     for v in out.values():

@@ -37,7 +37,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = Path(os.environ.get("VFOREST_DATA", ROOT.parent / "shared" / "datasets")) / "ie_tower"
-STAGES = ("decode_resize", "cnn", "sift", "routing", "descent", "scoring", "merge", "total")
+STAGES = ("decode_resize", "cnn", "local_features", "routing", "descent", "scoring", "merge", "total")
 TARGETS = {"e2e_p95_ms": 120.0, "search_speedup_vs_flat": 3.0, "rss_after_500_mb": 200.0}
 
 
@@ -107,12 +107,12 @@ def run_queries(bundle: Path, queries, image_root: Path, *, threads: int, visit:
     rss_open = rss_mb()
     visit = min(visit, index.n_clusters)
     for src, _ in queries[:warmup]:
-        index.query(str(image_root / src), top_k=5, clusters=visit)
+        index.query(str(image_root / src), top_k=5, visit=visit)
     per_stage = {s: [] for s in STAGES}
     search, correct, global_only, n = [], 0, 0, 0
     t_start = time.time()
     for i, (src, place) in enumerate(queries):
-        r = index.query(str(image_root / src), top_k=5, clusters=visit)
+        r = index.query(str(image_root / src), top_k=5, visit=visit)
         for s in STAGES:
             per_stage[s].append(r.timings[s])
         search.append(r.timings.search)

@@ -145,13 +145,13 @@ def main(argv=None) -> int:
         times = {"none": [], "trace": [], "trace_no_thumbs": []}
         with Index.open(bundle) as index:
             for q in queries[:3]:  # warm-up: model session, cluster cache, rerun batcher
-                index.query(str(q), clusters=2)
+                index.query(str(q), visit=2)
             with QueryTracer(tmp / "t.rrd", image_root=image_root) as tr, QueryTracer(tmp / "n.rrd") as tn:
                 timed_t, timed_n = Timed(tr), Timed(tn)
                 for q in queries:
                     for name, tracer in (("none", None), ("trace", timed_t), ("trace_no_thumbs", timed_n)):
                         t = time.perf_counter()
-                        index.query(str(q), clusters=2, tracer=tracer)
+                        index.query(str(q), visit=2, tracer=tracer)
                         times[name].append((time.perf_counter() - t) * 1000.0)
         n = len(queries)
         size_t, size_n = (tmp / "t.rrd").stat().st_size, (tmp / "n.rrd").stat().st_size

@@ -85,7 +85,6 @@ class BuildConfig:
     whiten_dim: Optional[int] = None  # compact only: kept dimensions (None: max(32, n_images // 8), see globaldesc)
     whiten_shrink: float = 0.1
     max_train_descriptors: int = 200_000  # per tree, a seeded subset beyond this
-    calibration_null_images: int = 64  # per cluster: images from other clusters used as non-matching queries
     k_min: int = 2  # auto-k range
     k_max: int = 50
     k_step: int = 1
@@ -309,11 +308,14 @@ def build_bundle(
     progress: bool = True,
     tracer: Any = None,
     features_out: Optional[dict] = None,
+    feature_cache: Union[str, os.PathLike, None] = None,
 ) -> BuildReport:
     """Build a bundle at ``out_path``; returns the :class:`BuildReport` (also on skips; raises BuildError to stop).
 
     ``features_out`` (for benchmarks): a dict that receives ``local`` (per-image local descriptors in
     bundle order), ``global`` (final descriptors, bundle order, float32) and ``starts`` (cluster image ranges).
+    ``feature_cache``: a folder where extraction results are kept and reused by later builds
+    (:class:`~vforest.builder.extract.FeatureCache`).
     """
     from .vocabulary import build_cluster_index, train_vocabulary_tree
 
@@ -365,6 +367,7 @@ def build_bundle(
                 workers=config.workers,
                 progress_bar=bar,
                 stop_on=(lambda r: r.issue is not None and r.issue.kind in SKIP_KINDS) if config.strict else None,
+                cache_dir=feature_cache,
             )
         finally:
             bar.close()
@@ -454,15 +457,7 @@ def build_bundle(
                         seed=tree_seed,
                         max_train_descriptors=config.max_train_descriptors,
                     )
-                # calibration nulls: local descriptors of a seeded sample of images from the *other* clusters
-                others = np.concatenate([order[: starts[c]], order[starts[c + 1] :]])
-                others = others[[local[i].shape[0] > 0 for i in others]] if others.size else others
-                null = None
-                if others.size:
-                    rng = np.random.default_rng([int(config.seed), c, 1])
-                    pick = np.sort(rng.choice(others.size, size=min(config.calibration_null_images, others.size), replace=False))
-                    null = [local[i] for i in others[pick]]
-                clusters.append(build_cluster_index(tree, descs, int(starts[c]), null_descriptors=null))
+                clusters.append(build_cluster_index(tree, descs, int(starts[c])))
                 words.append(int(tree.n_words))
                 bar.update(1)
         finally:
@@ -586,6 +581,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-embed-model", action="store_true", help="do not embed the ONNX model in the bundle")
     p.add_argument("--zstd-level", type=int, default=None, metavar="N", help="bundle compression level 1..22 (default 19)")
     p.add_argument("--report", metavar="REPORT.json", help="write the full build report (with timings) here")
+    p.add_argument("--feature-cache", metavar="DIR", default=None,
+                   help="keep extracted features here and reuse them in later builds (same images, model, settings)")
     p.add_argument("--trace", metavar="BUILD.rrd", help="write a Rerun recording of the build (needs vforest[viewer])")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no summary")
     return p
@@ -652,6 +649,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             config=config,
             progress=not args.quiet,
             tracer=tracer,
+            feature_cache=args.feature_cache,
         )
     finally:
         if tracer is not None:

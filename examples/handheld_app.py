@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         raw_ok = smooth_ok = n = 0
         print(f"{'frame':<46} {'raw':<24} {'smoothed':<24} {'p':>5} {'ms':>6} {'clusters':>8}")
         for name, truth, frame in walk_frames():
-            res = index.query(frame, top_k=5, clusters=args.visit, budget_ms=args.budget_ms, strategy="budget")
+            res = index.query(frame, top_k=5, visit=args.visit, budget_ms=args.budget_ms)
             est = smoother.update_from_result(res)
             n += 1
             raw_ok += res.place == truth

@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     with Index.open(bundle_path, threads=2) as index:
         print(f"[3/3] querying {len(queries)} held-back frames against {bundle_path.name}")
         for row in queries:
-            res = index.query(DATA / "queries" / row["image"], top_k=5, clusters=args.visit)
+            res = index.query(DATA / "queries" / row["image"], top_k=5, visit=args.visit)
             ok = res.place == row["place"]
             correct += ok
             hits = ", ".join(f"{h.place}:{h.score:.3f}" for h in res.hits[:3])

@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
             rec = index.image(i)
             place_cluster.setdefault(rec.place, set()).add(rec.cluster)
         for row in rows:
-            res = index.query(DATA / "queries" / row["image"], top_k=5, clusters=args.visit,
+            res = index.query(DATA / "queries" / row["image"], top_k=5, visit=args.visit,
                               tracer=tracer.with_truth(row["place"], label=row["image"]))
             if res.place != row["place"]:
                 visited = set(res.clusters_visited)

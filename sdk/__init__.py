@@ -2,7 +2,7 @@
 
     from vforest.sdk import Index
     with Index.open("site.vfb", threads=2) as index:
-        result = index.query("frame.jpg", top_k=5, clusters=2)
+        result = index.query("frame.jpg", top_k=5, visit=2)
         print(result.place, result.confidence, result.hits[0].image_id, result.timings["total"])
 
 Needs only numpy, onnxruntime, opencv-python-headless, flatbuffers and zstandard.
@@ -15,7 +15,6 @@ from vforest.format.errors import BundleError
 from vforest.sdk.features import ImageError
 from vforest.sdk.index import (
     METRICS,
-    STRATEGIES,
     Index,
     IndexClosedError,
     IndexError_,
@@ -24,6 +23,7 @@ from vforest.sdk.index import (
     QueryError,
     QueryTracer,
 )
+from vforest.sdk.query import QueryFeatures
 from vforest.sdk.result import Hit, QueryResult, StageTimings
 
 try:  # HMM smoothing of per-frame answers (sdk/smoothing.py)
@@ -33,13 +33,13 @@ except ImportError:  # pragma: no cover
 
 __all__ = [
     "Index",
+    "QueryFeatures",
     "QueryResult",
     "Hit",
     "StageTimings",
     "QueryTracer",
     "PlaceFilter",
     "SmoothedPlace",
-    "STRATEGIES",
     "METRICS",
     # errors (all subclass ValueError)
     "IndexError_",

@@ -1,51 +1,53 @@
 """The on-device runtime: open a bundle, answer "where am I?" for an image.
 
-Pipeline of one query (stage names as in :class:`~vforest.sdk.result.StageTimings`)::
+One query is ``search(describe(image))``, in stages (types in :mod:`vforest.sdk.query`)::
 
-    decode_resize  load_image (path/array -> 8-bit BGR) + downscale to the SIFT side
-    cnn            GlobalDescriber: ONNX model -> whitened, normalised global descriptor
-    sift           SIFT (RootSIFT) on the downscaled image, exactly as the builder did
-    routing        rank the decomposition's centroids by the global descriptor
-                   (the decomposition's distance, l2 or l1)
-    descent        per visited cluster: (lazy decode of the cluster) + quantize the
-                   descriptors down that cluster's vocabulary tree + tf-idf BoW vector
-    scoring        per visited cluster: score_cluster through the inverted file
-    merge          vforest.sdk.scoring merge of the per-cluster candidates (calibrated
-                   so that visiting more clusters never lowers accuracy), vote
+    describe  image -> QueryFeatures      decode, CNN global descriptor, local features
+    route     QueryFeatures -> Route      centroids ranked by the routing distance
+    visit     Route -> ClusterSearch      per visited cluster: descend its vocabulary tree
+                                          (decoding the cluster on a cache miss), score its
+                                          inverted file; the Budget decides how many fit
+    merge     ClusterSearch -> Candidates the hybrid merge (sdk/scoring.py); the global
+                                          descriptor alone when BoW cannot rank
+    answer    Candidates -> QueryResult   top hits and the place vote
 
-Strategies: ``"nearest"`` (the 1 nearest cluster), ``"l-nearest"`` (the ``clusters``
-nearest) and ``"budget"`` (clusters in order of centroid similarity until ``clusters``
-are visited or the next one's predicted cost would overrun ``budget_ms``; the cost of a
-cluster is predicted as ``a + b * postings`` with ``a, b`` learned online by an
-exponentially weighted least-squares fit of the measured times).
+Stage timings (:class:`~vforest.sdk.result.StageTimings`) come from one Stopwatch.
 
-Thread safety: one :class:`Index` may be used from many threads at once.  The ONNX
-session is thread-safe, each thread gets its own SIFT detector, the bundle's cluster
-cache belongs to the format reader (it is locked there), and the only state the query
-path mutates — the budget cost model — is guarded by a lock.  Results do not depend on
-that state (it only decides how many clusters budget mode visits), so concurrent use
-gives the same answers as serial use for the ``nearest`` and ``l-nearest`` strategies.
+Thread safety: one :class:`Index` may be used from many threads at once.  The ONNX session is
+thread-safe, each thread gets its own local-feature extractor, the cluster cache is locked, and
+the only state a query mutates, the budget's cost model, is locked and decides only how many
+clusters a budgeted query visits; so concurrent queries without ``budget_ms`` give the same
+answers as serial ones.
 """
 
 from __future__ import annotations
 
-import hashlib
-import math
+import dataclasses
 import os
 import threading
 import time
-from collections import defaultdict
-from typing import Any, Iterable, Optional, Protocol, Sequence, runtime_checkable
+from collections import OrderedDict, defaultdict
+from typing import Any, Iterable, Optional, Protocol, runtime_checkable
 
 import numpy as np
 
-from vforest.sdk.features import ImageError, ImageInput, SiftExtractor, load_image, resize_max_side
-from vforest.sdk.result import Hit, QueryResult, StageTimings
-
-from vforest.sdk.vocabulary import bow_vector, prepare_tree, quantize, score_cluster
-
+from vforest.sdk.budget import Budget, CostModel
 from vforest.sdk.cnn import GlobalDescriber, ModelMismatchError
-from vforest.sdk.scoring import merge_candidates
+from vforest.sdk.features import ImageError, ImageInput, SiftExtractor, load_image, resize_max_side
+from vforest.sdk.query import (
+    Candidates,
+    ClusterHits,
+    ClusterSearch,
+    OptionsError,
+    QueryFeatures,
+    Route,
+    SearchOptions,
+    Stopwatch,
+)
+from vforest.sdk.result import Hit, QueryResult, StageTimings
+from vforest.sdk.routing import distances_to, nearest_first
+from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, hybrid_merge
+from vforest.sdk.vocabulary import bow_vector, prepare_tree, quantize, score_cluster
 
 __all__ = [
     "Index",
@@ -55,13 +57,10 @@ __all__ = [
     "ModelMismatchError",
     "QueryError",
     "IndexClosedError",
-    "STRATEGIES",
     "METRICS",
 ]
 
-STRATEGIES = ("nearest", "l-nearest", "budget")
 METRICS = ("l1", "l2")
-DEFAULT_L = 3  # clusters searched by "l-nearest" when `clusters` is not given
 
 
 class IndexError_(ValueError):
@@ -74,7 +73,7 @@ class MissingModelError(IndexError_):
 
 
 class QueryError(IndexError_):
-    """Invalid query arguments (strategy, top_k, clusters, budget, metric)."""
+    """Invalid query arguments (top_k, visit, budget_ms, metric, exclude, ...)."""
 
 
 class IndexClosedError(IndexError_):
@@ -91,7 +90,7 @@ class QueryTracer(Protocol):
 
     * ``image_bgr`` — the decoded 8-bit BGR query image at its original size;
     * ``result`` — the :class:`QueryResult` returned to the caller;
-    * ``keypoints`` — ``(n, 4)`` float32 SIFT keypoints (x, y, size, angle) in the
+    * ``keypoints`` — ``(n, 4)`` float32 local-feature keypoints (x, y, size, angle) in the
       original image's pixels (``n`` may be 0);
     * ``centroid_similarity`` — ``(k,)`` float32, the negated routing distance from the
       query's global descriptor to each centroid (higher = closer), in cluster order;
@@ -109,73 +108,6 @@ class QueryTracer(Protocol):
         centroid_similarity: np.ndarray,
         index: "Index",
     ) -> None: ...
-
-
-def _field(info: Any, name: str, pos: int):
-    """Read a cluster_info field whether it is an object, a mapping or a tuple."""
-    if isinstance(info, dict):
-        return info[name]
-    if hasattr(info, name):
-        return getattr(info, name)
-    return info[pos]
-
-
-class _CostModel:
-    """Predicts the milliseconds a cluster costs: ``a + b * postings``.
-
-    Fitted online by exponentially weighted least squares (EMA of the sufficient
-    statistics), starting from a prior.  Also learns how far the postings a query
-    actually touches are from the size-based estimate.  Guarded by a lock.
-    """
-
-    def __init__(self, a_ms: float = 1.0, b_ms: float = 2e-4, alpha: float = 0.15):
-        self._lock = threading.Lock()
-        self.alpha = alpha
-        # Prior as two pseudo-observations: 0 postings -> a, 10k postings -> a + b*10k.
-        xs = np.array([0.0, 10_000.0])
-        ys = a_ms + b_ms * xs
-        self._sx, self._sy = xs.mean(), ys.mean()
-        self._sxx, self._sxy = (xs * xs).mean(), (xs * ys).mean()
-        self._ratio = 1.0  # actual postings / estimated postings
-        self._rho = 0.1  # postings per (image * word): density prior for unseen clusters
-        self._density: dict[int, float] = {}  # cluster -> nnz / n_words (known after a visit)
-
-    def coefficients(self) -> tuple[float, float]:
-        with self._lock:
-            var = self._sxx - self._sx * self._sx
-            if var <= 1e-9:
-                return max(self._sy, 0.0), 0.0
-            b = max((self._sxy - self._sx * self._sy) / var, 0.0)
-            a = max(self._sy - b * self._sx, 0.0)
-            return a, b
-
-    def estimate_postings(self, cluster: int, n_desc: int, image_count: int, n_words: int) -> float:
-        with self._lock:
-            dens = self._density.get(cluster)
-            if dens is None:
-                dens = image_count * self._rho
-            return float(n_desc) * dens * self._ratio
-
-    def predict_ms(self, postings: float) -> float:
-        a, b = self.coefficients()
-        return a + b * postings
-
-    def observe(self, cluster: int, *, estimated: float, actual: int, ms: float, nnz: int, n_words: int,
-                image_count: int) -> None:
-        al = self.alpha
-        x, y = float(actual), float(ms)
-        with self._lock:
-            self._sx += al * (x - self._sx)
-            self._sy += al * (y - self._sy)
-            self._sxx += al * (x * x - self._sxx)
-            self._sxy += al * (x * y - self._sxy)
-            if n_words > 0:
-                dens = nnz / n_words
-                self._density[cluster] = dens
-                if image_count > 0:
-                    self._rho += al * (dens / image_count - self._rho)
-            if estimated > 0:
-                self._ratio += al * (min(max(actual / estimated, 0.05), 20.0) - self._ratio)
 
 
 def _cluster_nbytes(cl) -> int:
@@ -199,8 +131,6 @@ class _ClusterCache:
     """
 
     def __init__(self, bundle, cap_bytes: int):
-        from collections import OrderedDict
-
         self._bundle = bundle
         self.cap = max(0, int(cap_bytes))
         self.size = 0
@@ -213,8 +143,9 @@ class _ClusterCache:
         for c in range(int(bundle.n_clusters)):
             info = bundle.cluster_info(c)
             # decoded sections, with the float16 centres replaced by float32 blocks (2 more bytes each)
-            wide += int(_field(info, "decoded_bytes", 9)) + int(_field(info, "n_nodes", 3)) * dim * 2
+            wide += int(info.decoded_bytes) + int(info.n_nodes) * dim * 2
         self.compact = wide > self.cap
+
     def get(self, c: int):
         with self._lock:
             hit = self._d.get(c)
@@ -223,8 +154,6 @@ class _ClusterCache:
                 self.hits += 1
                 return hit[0]
             self.misses += 1
-        import dataclasses
-
         cl = self._bundle.cluster(c)
         cl = dataclasses.replace(cl, tree=prepare_tree(cl.tree, compact=self.compact))
         n = _cluster_nbytes(cl)
@@ -267,14 +196,11 @@ class Index:
         self._n_images = int(bundle.n_images)
         self._descriptor_distance = str(bundle.global_config.distance).lower()
         self._image_descriptors = bundle.image_descriptors
-        # Per-cluster facts we need without decoding: image range, vocabulary size.
-        self._ranges: list[tuple[int, int]] = []
-        self._n_words: list[int] = []
-        for c in range(self._n_clusters):
-            info = bundle.cluster_info(c)
-            self._ranges.append((int(_field(info, "image_start", 0)), int(_field(info, "image_count", 1))))
-            self._n_words.append(int(_field(info, "n_words", 2)))
-        self._cost = _CostModel()
+        # Per-cluster facts known without decoding anything.
+        infos = [bundle.cluster_info(c) for c in range(self._n_clusters)]
+        self._ranges = [(int(i.image_start), int(i.image_count)) for i in infos]
+        self._sizes = [(int(i.nnz), int(i.n_words)) for i in infos]  # postings, words: for the budget
+        self._cost = CostModel()
         self._clusters = _ClusterCache(bundle, cache_bytes)
 
     # ------------------------------------------------------------------ opening
@@ -292,28 +218,31 @@ class Index:
         The ONNX model is the one embedded in the bundle, or ``model_path`` when given
         (for bundles built without ``--embed-model``).  Its sha256 must equal the
         bundle's ``model.onnx_sha256`` (else :class:`ModelMismatchError`).  ``threads``
-        is the onnxruntime intra-op thread count; ``cache_bytes`` caps the decoded
-        cluster cache of the reader.
+        is the onnxruntime intra-op thread count; ``cache_bytes`` caps the bytes of decoded
+        clusters the index keeps between queries (least recently used first out; a cluster
+        larger than the cap is decoded for each query that visits it and not kept).
         """
         if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
             raise QueryError(f"threads must be a positive integer, got {threads!r}")
         from vforest.format import open_bundle
 
         path = os.fspath(path)
-        # The index keeps the decoded clusters it uses (see _ClusterCache, capped at cache_bytes, which
-        # also holds the reader's arrays); the reader only needs a small cache of its own.
-        bundle = open_bundle(path, cache_bytes=max(cache_bytes // 8, 1))
+        if isinstance(cache_bytes, bool) or not isinstance(cache_bytes, int) or cache_bytes < 0:
+            raise QueryError(f"cache_bytes must be a non-negative integer, got {cache_bytes!r}")
+        # The index's cluster cache is the only one: the reader keeps no decoded arrays of its own.
+        bundle = open_bundle(path, cache_bytes=0)
         try:
             onnx_bytes, source = cls._model_bytes(bundle, model_path, path)
-            expected = str(bundle.model.onnx_sha256).lower()
-            actual = hashlib.sha256(onnx_bytes).hexdigest()
-            if actual != expected:
+            try:  # the describer checks the model's sha256 against the bundle's (once)
+                describer = GlobalDescriber(onnx_bytes, bundle.model, bundle.global_config, threads=threads)
+            except ModelMismatchError as exc:
+                if "sha256" not in str(exc):
+                    raise
                 raise ModelMismatchError(
-                    f"the ONNX model {source} (sha256 {actual[:16]}...) is not the model this bundle was built "
-                    f"with (sha256 {expected[:16]}...); its global descriptors would not be comparable. "
-                    f"Pass the bundle's own model (--model / model_path) or rebuild the bundle."
-                )
-            describer = GlobalDescriber(onnx_bytes, bundle.model, bundle.global_config, threads=threads)
+                    f"the ONNX model {source} is not the model this bundle was built with ({exc}); its global "
+                    f"descriptors would not be comparable. Pass the bundle's own model (--model / model_path) "
+                    f"or rebuild the bundle."
+                ) from None
             return cls(bundle, describer, path=path, cache_bytes=cache_bytes)
         except BaseException:
             bundle.close()
@@ -394,255 +323,178 @@ class Index:
         a, b = self._cost.coefficients()
         return {"a_ms": a, "b_ms_per_posting": b}
 
-    # ------------------------------------------------------------------ helpers
-    def _sift(self) -> SiftExtractor:
-        ex = getattr(self._local, "sift", None)
-        if ex is None:
-            ex = SiftExtractor(self._local_config)
-            self._local.sift = ex
-        return ex
+    # ------------------------------------------------------------------ query
+    def query(self, image: ImageInput, *, top_k: int = 5, visit: Optional[int] = None,
+              budget_ms: Optional[float] = None, metric: str = "l1", exclude: Optional[Iterable[int]] = None,
+              global_weight: Optional[float] = None, tracer: Optional[QueryTracer] = None) -> QueryResult:
+        """Answer one query: ``search(describe(image), ...)``.
 
-    def _check_open(self) -> None:
-        if self._closed:
-            raise IndexClosedError("this Index is closed")
+        ``image``: a path or a numpy array (grey, BGR, BGRA; uint8, uint16 or float in [0, 1]; any
+        size).  ``visit``: clusters searched, nearest first (default 3; with ``budget_ms``, as many
+        as fit the budget, at most ``visit``).  ``budget_ms``: the answer is returned by this
+        deadline, counted from the call, with the best ranking found so far.  ``metric``: BoW
+        score, ``"l1"`` (DBoW2-style normalised L1) or ``"l2"``.  ``exclude``: database image
+        indices never to return; the place vote is taken over the remaining hits.
+        ``global_weight``: weight of the global descriptor in the merge (default 0.75; 0 = BoW
+        alone).  ``tracer``: a :class:`QueryTracer` to record the query.
 
-    @staticmethod
-    def _distances(x: np.ndarray, mat: np.ndarray, kind: str) -> np.ndarray:
-        if kind == "l1":
-            return np.abs(mat - x[None, :]).sum(axis=1)
-        diff = mat - x[None, :]
-        return np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        Raises :class:`~vforest.sdk.features.ImageError` (a ValueError) for empty, zero-size or
+        undecodable input and :class:`QueryError` for bad arguments.
+        """
+        options = self._options(top_k=top_k, visit=visit, budget_ms=budget_ms, metric=metric, exclude=exclude,
+                                global_weight=global_weight)
+        return self._search(self.describe(image), options, tracer)
 
-    def _resolve(self, strategy, clusters, budget_ms) -> tuple[str, int]:
-        if budget_ms is not None:
-            if isinstance(budget_ms, bool) or not isinstance(budget_ms, (int, float)) or not math.isfinite(budget_ms) \
-                    or budget_ms <= 0:
-                raise QueryError(f"budget_ms must be a positive number of milliseconds, got {budget_ms!r}")
-        if clusters is not None:
-            if isinstance(clusters, bool) or not isinstance(clusters, (int, np.integer)) or clusters < 1:
-                raise QueryError(f"clusters must be a positive integer, got {clusters!r}")
-            clusters = int(clusters)
-        if strategy is None:
-            # Default: search the DEFAULT_L nearest clusters; with the hybrid merge visiting more
-            # clusters does not lower accuracy (benchmarks/results/method_merge.md), and l=1
-            # loses the queries whose place was routed to a neighbouring cluster.
-            strategy = "budget" if budget_ms is not None else ("nearest" if clusters == 1 else "l-nearest")
-        if strategy not in STRATEGIES:
-            raise QueryError(f"unknown strategy {strategy!r}; use one of {', '.join(STRATEGIES)}")
-        k = self._n_clusters
-        if strategy == "nearest":
-            if clusters not in (None, 1):
-                raise QueryError(f"strategy 'nearest' searches 1 cluster; got clusters={clusters} "
-                                 f"(use strategy='l-nearest')")
-            if budget_ms is not None:
-                raise QueryError("budget_ms needs strategy='budget'")
-            return strategy, 1
-        if strategy == "l-nearest":
-            if budget_ms is not None:
-                raise QueryError("budget_ms needs strategy='budget'")
-            return strategy, min(k, clusters if clusters is not None else DEFAULT_L)
-        if budget_ms is None:
-            raise QueryError("strategy 'budget' needs budget_ms")
-        return strategy, min(k, clusters if clusters is not None else k)
+    def describe(self, image: ImageInput) -> QueryFeatures:
+        """Stage 1: decode the image, its CNN global descriptor and its local features."""
+        self._check_open()
+        watch = Stopwatch()
+        with watch.stage("decode_resize"):
+            bgr = load_image(image)
+            small, scale = resize_max_side(bgr, int(self._local_config.max_side))
+        with watch.stage("cnn"):  # the describer resizes to its input size itself
+            g = np.asarray(self._describer.describe(bgr), dtype=np.float32).reshape(-1)
+        with watch.stage("local_features"):  # on the downscaled image, exactly as the builder did
+            local = self._extractor().extract(small)
+        return QueryFeatures(image_bgr=bgr, global_descriptor=g, keypoints=local.keypoints,
+                             descriptors=local.descriptors, scale=float(scale), timings=dict(watch.ms),
+                             started=watch.started)
 
-    def _global_rank(self, g: np.ndarray, cluster_ids: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-        """Rank the database images of ``cluster_ids`` by global-descriptor distance."""
-        idx_parts, score_parts = [], []
-        for c in cluster_ids:
-            s, n = self._ranges[c]
-            if n == 0:
-                continue
-            block = np.asarray(self._image_descriptors[s:s + n], dtype=np.float32)
-            d = self._distances(g, block, self._descriptor_distance)
-            idx_parts.append(np.arange(s, s + n, dtype=np.int64))
-            score_parts.append(-d.astype(np.float64))
-        if not idx_parts:
+    def search(self, features: QueryFeatures, *, top_k: int = 5, visit: Optional[int] = None,
+               budget_ms: Optional[float] = None, metric: str = "l1", exclude: Optional[Iterable[int]] = None,
+               global_weight: Optional[float] = None, tracer: Optional[QueryTracer] = None) -> QueryResult:
+        """Stages 2-5 for features from :meth:`describe` (same keywords as :meth:`query`).
+
+        ``budget_ms`` counts from when :meth:`describe` began, so describing and searching are one
+        budget.  The same features may be searched many times (e.g. with another ``visit``).
+        """
+        if not isinstance(features, QueryFeatures):
+            raise QueryError(f"search() takes the QueryFeatures of Index.describe(), got {type(features).__name__}")
+        options = self._options(top_k=top_k, visit=visit, budget_ms=budget_ms, metric=metric, exclude=exclude,
+                                global_weight=global_weight)
+        return self._search(features, options, tracer)
+
+    def _options(self, **kw) -> SearchOptions:
+        try:
+            return SearchOptions.checked(n_images=self._n_images, **kw)
+        except OptionsError as exc:
+            raise QueryError(str(exc)) from None
+
+    def _search(self, features: QueryFeatures, options: SearchOptions, tracer) -> QueryResult:
+        self._check_open()
+        if features.global_descriptor.shape != (self._centroids.shape[1],):
+            raise QueryError(f"the features' global descriptor has shape {features.global_descriptor.shape}; "
+                             f"this bundle's is ({self._centroids.shape[1]},): describe with the same Index")
+        watch = Stopwatch()
+        budget = Budget(options.budget_ms, features.started, self._cost)
+        with watch.stage("routing"):
+            route = self._route(features)
+        search = self._visit(features, route, options, budget, watch)
+        with watch.stage("merge"):
+            candidates = self._merge(features, search, options)
+        result = self._answer(features, search, candidates, options, watch)
+        if tracer is not None and features.image_bgr is not None:
+            tracer.log_query(features.image_bgr, result, keypoints=features.keypoints_in_original(),
+                             centroid_similarity=(-route.distances).astype(np.float32), index=self)
+        return result
+
+    def _route(self, features: QueryFeatures) -> Route:
+        """Stage 2: every cluster, nearest centroid first."""
+        d = distances_to(features.global_descriptor[None], self._centroids, self._route_distance)[0]
+        return Route(order=nearest_first(d), distances=d)
+
+    def _visit(self, features: QueryFeatures, route: Route, options: SearchOptions, budget: Budget,
+               watch: Stopwatch) -> ClusterSearch:
+        """Stage 3: descend and score the nearest clusters, as many as ``visit`` and the budget allow."""
+        limit = options.visit_limit(self._n_clusters)
+        nearest = tuple(int(c) for c in route.order[:limit])
+        if features.n_keypoints == 0:
+            return ClusterSearch((), nearest if not budget.limited else nearest[:1], global_only_reason=(
+                "no keypoints in the query image; ranked by the global descriptor only"))
+        if budget.expired():
+            return ClusterSearch((), nearest[:1], budget_exhausted=True, global_only_reason=(
+                f"the {options.budget_ms:g} ms budget was spent before the search (CNN + local features); "
+                f"ranked the nearest cluster by the global descriptor only"))
+        visited: list[ClusterHits] = []
+        for rank, c in enumerate(nearest):
+            count = self._ranges[c][1]
+            fits, estimated = budget.admits_cluster(rank, c, features.n_keypoints, count)
+            if not fits:
+                break
+            t0 = time.perf_counter()
+            hits = self._search_cluster(c, features.descriptors, options.metric, watch)
+            nnz, n_words = self._sizes[c]
+            budget.observe_cluster(c, estimated=estimated, actual=hits.postings, ms=(time.perf_counter() - t0) * 1000.0,
+                                   nnz=nnz, n_words=n_words, image_count=count)
+            visited.append(hits)
+        return ClusterSearch(tuple(visited), tuple(h.cluster for h in visited),
+                             budget_exhausted=budget.limited and len(visited) < len(nearest))
+
+    def _search_cluster(self, c: int, descriptors: np.ndarray, metric: str, watch: Stopwatch) -> ClusterHits:
+        """One cluster: the query's words in its tree, then its inverted file's scores."""
+        with watch.stage("descent"):  # includes decoding the cluster on a cache miss
+            cl = self._clusters.get(c)
+            words = quantize(cl.tree, descriptors)
+            word_ids, weights = bow_vector(words, cl.idf)
+        with watch.stage("scoring"):
+            local, raw = score_cluster(cl, word_ids, weights, metric=metric)
+            off = cl.inverted.offsets
+            wid = np.asarray(word_ids, dtype=np.int64)
+            postings = int((off[wid + 1] - off[wid]).sum()) if len(wid) else 0
+        start, count = self._ranges[c]
+        return ClusterHits(cluster=c, image_indices=start + np.asarray(local, np.int64),
+                           scores=np.asarray(raw, np.float64), image_count=count,
+                           query_words=np.asarray(words, np.int32), postings=postings)
+
+    def _merge(self, features: QueryFeatures, search: ClusterSearch, options: SearchOptions) -> Candidates:
+        """Stage 4: one ranking over the visited clusters (global descriptor only when BoW cannot rank)."""
+        reason = search.global_only_reason
+        if reason is None:
+            w = DEFAULT_GLOBAL_WEIGHT if options.global_weight is None else options.global_weight
+            idx, scores = hybrid_merge(search.visited, features.global_descriptor, self._image_descriptors, w)
+            if not len(idx):
+                reason = ("no database image in the searched clusters shares a visual word with the query; "
+                          "ranked by the global descriptor only")
+        if reason is not None:
+            idx, scores = self._global_rank(features.global_descriptor, search.clusters_visited)
+        if options.exclude is not None and len(idx):
+            keep = ~np.isin(idx, options.exclude)
+            idx, scores = idx[keep], scores[keep]
+        return Candidates(idx, scores, reason)
+
+    def _global_rank(self, g: np.ndarray, clusters: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """The images of ``clusters`` ranked by global-descriptor distance (nearest first)."""
+        ranges = [self._ranges[c] for c in clusters if self._ranges[c][1] > 0]
+        if not ranges:
             return np.zeros(0, np.int64), np.zeros(0, np.float64)
-        idx = np.concatenate(idx_parts)
-        sc = np.concatenate(score_parts)
+        idx = np.concatenate([np.arange(s, s + n, dtype=np.int64) for s, n in ranges])
+        block = np.asarray(self._image_descriptors[idx], dtype=np.float32)
+        sc = -distances_to(g[None], block, self._descriptor_distance)[0].astype(np.float64)
         order = np.lexsort((idx, -sc))
         return idx[order], sc[order]
 
-    # ------------------------------------------------------------------ query
-    def query(
-        self,
-        image: ImageInput,
-        top_k: int = 5,
-        clusters: Optional[int] = None,
-        budget_ms: Optional[float] = None,
-        strategy: Optional[str] = None,
-        tracer: Optional[QueryTracer] = None,
-        *,
-        metric: str = "l1",
-        exclude: Optional[Iterable[int]] = None,
-    ) -> QueryResult:
-        """Answer one query.
-
-        ``image``: a path or a numpy array (grey, BGR, BGRA; uint8, uint16 or float in
-        [0, 1]; any size).  ``strategy``: ``"nearest"``, ``"l-nearest"`` (``clusters``,
-        default 3) or ``"budget"`` (``budget_ms``, at most ``clusters``, default all);
-        ``None`` picks ``"budget"`` when ``budget_ms`` is given, ``"nearest"`` when
-        ``clusters == 1``, else ``"l-nearest"`` (so the default searches 3 clusters).  ``metric``: BoW score, ``"l1"``
-        (DBoW2-style normalised L1, default) or ``"l2"``.  ``exclude``: database image
-        indices never to return (e.g. the frames of the query's own video in an
-        evaluation); the place vote is taken over the remaining hits.
-
-        Raises :class:`~vforest.sdk.features.ImageError` (a ValueError) for empty,
-        zero-size or undecodable input and :class:`QueryError` for bad arguments.
-        """
-        t_start = time.perf_counter()
-        self._check_open()
-        if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
-            raise QueryError(f"top_k must be a positive integer, got {top_k!r}")
-        top_k = int(top_k)
-        if metric not in METRICS:
-            raise QueryError(f"unknown metric {metric!r}; use 'l1' or 'l2'")
-        strategy, l_max = self._resolve(strategy, clusters, budget_ms)
-        excluded = self._check_exclude(exclude)
-        deadline = t_start + budget_ms / 1000.0 if budget_ms is not None else None
-
-        t = {s: 0.0 for s in ("decode_resize", "cnn", "sift", "routing", "descent", "scoring", "merge")}
-
-        # decode + resize
-        t0 = time.perf_counter()
-        bgr = load_image(image)
-        small, scale = resize_max_side(bgr, int(self._local_config.max_side))
-        t1 = time.perf_counter()
-        t["decode_resize"] = (t1 - t0) * 1000.0
-
-        # CNN global descriptor (the describer resizes to its input size itself)
-        g = np.asarray(self._describer.describe(bgr), dtype=np.float32).reshape(-1)
-        t2 = time.perf_counter()
-        t["cnn"] = (t2 - t1) * 1000.0
-
-        # SIFT on the already-downscaled image (so it is not resized twice)
-        feats = self._sift().extract(small)
-        desc = feats.descriptors
-        n_kp = int(len(desc))
-        t3 = time.perf_counter()
-        t["sift"] = (t3 - t2) * 1000.0
-
-        # routing
-        dist = self._distances(g, self._centroids, self._route_distance)
-        order = np.lexsort((np.arange(len(dist)), dist))  # ties -> lower cluster id
-        t4 = time.perf_counter()
-        t["routing"] = (t4 - t3) * 1000.0
-
-        visited: list[int] = []
-        budget_exhausted = False
-        global_reason: Optional[str] = None
-        per_cluster: list[tuple[int, Any, np.ndarray, np.ndarray]] = []
-        postings_total = 0
-
-        if n_kp == 0:
-            global_reason = "no SIFT keypoints in the query image; ranked by the global descriptor only"
-            visited = [int(c) for c in order[:l_max]] if strategy != "budget" else [int(order[0])]
-        elif deadline is not None and time.perf_counter() >= deadline:
-            budget_exhausted = True
-            global_reason = (f"the {budget_ms:g} ms budget was spent before the search (CNN + SIFT); "
-                             f"ranked the nearest cluster by the global descriptor only")
-            visited = [int(order[0])]
-        else:
-            for rank, c in enumerate(order[:l_max]):
-                c = int(c)
-                start, count = self._ranges[c]
-                est = 0.0
-                if deadline is not None:
-                    est = self._cost.estimate_postings(c, n_kp, count, self._n_words[c])
-                    if rank > 0:
-                        remaining_ms = (deadline - time.perf_counter()) * 1000.0
-                        if self._cost.predict_ms(est) > remaining_ms:
-                            budget_exhausted = True
-                            break
-                tc0 = time.perf_counter()
-                cl = self._clusters.get(c)
-                words = quantize(cl.tree, desc)
-                word_ids, weights = bow_vector(words, cl.idf)
-                tc1 = time.perf_counter()
-                loc, raw = score_cluster(cl, word_ids, weights, metric=metric)
-                tc2 = time.perf_counter()
-                t["descent"] += (tc1 - tc0) * 1000.0
-                t["scoring"] += (tc2 - tc1) * 1000.0
-                off = cl.inverted.offsets
-                wid = np.asarray(word_ids, dtype=np.int64)
-                touched = int((off[wid + 1] - off[wid]).sum()) if len(wid) else 0
-                postings_total += touched
-                visited.append(c)
-                per_cluster.append((c, cl, np.asarray(loc, dtype=np.int64), np.asarray(raw, dtype=np.float64)))
-                if deadline is not None:
-                    self._cost.observe(c, estimated=est, actual=touched, ms=(tc2 - tc0) * 1000.0,
-                                       nnz=int(off[-1]), n_words=len(off) - 1, image_count=count)
-            if strategy == "budget" and len(visited) < l_max:
-                budget_exhausted = True
-
-        # merge
-        t5 = time.perf_counter()
-        if global_reason is None:
-            cand_idx, cand_scores = self._merge(per_cluster, g)
-            if len(cand_idx) == 0:
-                global_reason = "no database image in the searched clusters shares a visual word with the query; " \
-                                "ranked by the global descriptor only"
-        if global_reason is not None:
-            cand_idx, cand_scores = self._global_rank(g, visited)
-        if excluded is not None and len(cand_idx):
-            keep = ~np.isin(cand_idx, excluded)
-            cand_idx, cand_scores = cand_idx[keep], cand_scores[keep]
-        hits, place, confidence, votes = self._hits_and_vote(cand_idx, cand_scores, top_k)
-        t6 = time.perf_counter()
-        t["merge"] = (t6 - t5) * 1000.0
-        t["total"] = (t6 - t_start) * 1000.0
-
-        result = QueryResult(
+    def _answer(self, features: QueryFeatures, search: ClusterSearch, candidates: Candidates,
+                options: SearchOptions, watch: Stopwatch) -> QueryResult:
+        """Stage 5: the top hits and the place they vote for."""
+        with watch.stage("merge"):
+            hits, place, confidence, votes = self._hits_and_vote(candidates.image_indices, candidates.scores,
+                                                                 options.top_k)
+        timings = {**features.timings, **watch.ms, "total": sum(features.timings.values()) + watch.elapsed_ms()}
+        return QueryResult(
             hits=hits,
             place=place,
             confidence=confidence,
-            clusters_visited=tuple(visited),
-            budget_exhausted=budget_exhausted,
-            used_global_only=global_reason is not None,
-            global_only_reason=global_reason,
-            timings=StageTimings(**t),
-            strategy=strategy,
-            metric=metric,
-            n_keypoints=n_kp,
-            budget_ms=float(budget_ms) if budget_ms is not None else None,
-            postings_touched=postings_total,
+            clusters_visited=search.clusters_visited,
+            budget_exhausted=search.budget_exhausted,
+            used_global_only=candidates.global_only_reason is not None,
+            global_only_reason=candidates.global_only_reason,
+            timings=StageTimings(**timings),
+            metric=options.metric,
+            n_keypoints=features.n_keypoints,
+            budget_ms=options.budget_ms,
+            postings_touched=sum(h.postings for h in search.visited),
             votes=votes,
         )
-        if tracer is not None:
-            keypoints = feats.keypoints
-            if scale != 1.0 and len(keypoints):  # extracted on the downscaled image: back to original pixels
-                keypoints = keypoints.copy()
-                keypoints[:, :3] /= scale
-            tracer.log_query(bgr, result, keypoints=keypoints, centroid_similarity=(-dist).astype(np.float32),
-                             index=self)
-        return result
-
-    def _check_exclude(self, exclude) -> Optional[np.ndarray]:
-        if exclude is None:
-            return None
-        try:
-            arr = np.fromiter((int(i) for i in exclude), dtype=np.int64)
-        except (TypeError, ValueError):
-            raise QueryError("exclude must be an iterable of database image indices") from None
-        if arr.size and (arr.min() < 0 or arr.max() >= self._bundle.n_images):
-            raise QueryError(f"exclude holds image indices outside [0, {self._bundle.n_images})")
-        return np.unique(arr)
-
-    def _merge(self, per_cluster, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Per-cluster (cluster, ClusterIndex, local idx, raw scores) -> global idx, merged scores, best first.
-
-        Uses :func:`vforest.sdk.scoring.merge_candidates` in its default mode.
-        """
-        if not per_cluster:
-            return np.zeros(0, np.int64), np.zeros(0, np.float64)
-        entries = [(c, int(cl.image_start) + loc, raw) for c, cl, loc, raw in per_cluster]
-        info = {c: cl for c, cl, _, _ in per_cluster}
-        idx, sc = merge_candidates(entries, clusters_info=info, query_global_desc=g,
-                                   image_descriptors=self._image_descriptors)
-        idx = np.asarray(idx, dtype=np.int64)
-        sc = np.asarray(sc, dtype=np.float64)
-        order = np.lexsort((idx, -sc))  # deterministic: score desc, then image index
-        return idx[order], sc[order]
 
     def _hits_and_vote(self, idx: np.ndarray, scores: np.ndarray, top_k: int):
         n = min(top_k, len(idx))
@@ -690,3 +542,15 @@ class Index:
 
         with ThreadPoolExecutor(max_workers=int(workers)) as pool:
             return list(pool.map(lambda im: self.query(im, **kw), images))
+
+    # ------------------------------------------------------------------ helpers
+    def _extractor(self) -> SiftExtractor:
+        ex = getattr(self._local, "extractor", None)
+        if ex is None:
+            ex = SiftExtractor(self._local_config)
+            self._local.extractor = ex
+        return ex
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise IndexClosedError("this Index is closed")

@@ -17,7 +17,7 @@ import sys
 from typing import Optional
 
 from vforest.sdk.features import ImageError
-from vforest.sdk.index import STRATEGIES, Index, QueryError
+from vforest.sdk.index import Index, QueryError
 from vforest.sdk.result import QueryResult
 
 
@@ -33,12 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("bundle", help="the bundle file (.vfb)")
     ap.add_argument("images", nargs="+", metavar="IMAGE", help="query image files")
     ap.add_argument("--top-k", type=int, default=5, help="number of hits per image (default 5)")
-    ap.add_argument("--clusters", type=int, default=None, metavar="L",
-                    help="clusters to search (l-nearest; with --budget-ms: at most L)")
+    ap.add_argument("--visit", type=int, default=None, metavar="L",
+                    help="clusters each query visits, nearest first (default 3; with --budget-ms: at most L)")
     ap.add_argument("--budget-ms", type=float, default=None, metavar="MS",
                     help="latency budget per query: visit clusters while the next one fits")
-    ap.add_argument("--strategy", choices=STRATEGIES, default=None,
-                    help="default: budget with --budget-ms, l-nearest with --clusters > 1, else nearest")
     ap.add_argument("--metric", choices=("l1", "l2"), default="l1", help="BoW score (default l1, DBoW2-style)")
     ap.add_argument("--model", default=None, metavar="PATH",
                     help="ONNX model, for bundles without an embedded one (must be the bundle's model)")
@@ -66,7 +64,7 @@ def format_result(name: str, res: QueryResult) -> str:
     lines = []
     place = res.place if res.place is not None else "(no answer)"
     lines.append(f"{name}: you are here: {place}  (confidence {res.confidence:.2f})")
-    notes = [f"clusters {list(res.clusters_visited)}", f"{res.n_keypoints} keypoints", res.strategy]
+    notes = [f"clusters visited {list(res.clusters_visited)}", f"{res.n_keypoints} keypoints"]
     if res.budget_exhausted:
         notes.append(f"budget {res.budget_ms:g} ms exhausted")
     lines.append("  " + ", ".join(notes))
@@ -103,8 +101,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                 tracer = _open_tracer(args.trace, args.image_root)
             for img in args.images:
                 try:
-                    res = index.query(img, top_k=args.top_k, clusters=args.clusters, budget_ms=args.budget_ms,
-                                      strategy=args.strategy, tracer=tracer, metric=args.metric)
+                    res = index.query(img, top_k=args.top_k, visit=args.visit, budget_ms=args.budget_ms,
+                                      tracer=tracer, metric=args.metric)
                 except ImageError as exc:
                     failures += 1
                     if args.json:

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Iterator, Optional
 
-STAGES = ("decode_resize", "cnn", "sift", "routing", "descent", "scoring", "merge", "total")
+STAGES = ("decode_resize", "cnn", "local_features", "routing", "descent", "scoring", "merge", "total")
 
 
 @dataclass(frozen=True)
@@ -17,7 +17,7 @@ class Hit:
     image_index: int  # bundle order, 0..n_images-1
     image_id: str
     place: str
-    score: float  # merged score (higher is better); BoW scores are calibrated, global-only scores are similarities
+    score: float  # merged score, higher is better, comparable only within one result
     cluster: int  # the cluster that owns the image
     position: Optional[tuple[float, float, float]] = None
     heading: Optional[float] = None  # degrees
@@ -41,7 +41,7 @@ class StageTimings(Mapping):
 
     decode_resize: float = 0.0
     cnn: float = 0.0
-    sift: float = 0.0
+    local_features: float = 0.0
     routing: float = 0.0
     descent: float = 0.0
     scoring: float = 0.0
@@ -77,8 +77,8 @@ class QueryResult:
       the hits, and the winner's share of the vote in [0, 1] (``None`` / 0.0 when there
       are no hits).
     * ``clusters_visited`` — cluster ids in the order they were searched.
-    * ``budget_exhausted`` — budget mode stopped before visiting the requested clusters
-      (or the deadline had passed before the search started).
+    * ``budget_exhausted`` — the ``budget_ms`` deadline stopped the search before it visited
+      every cluster it would have (or had passed before the search started).
     * ``used_global_only`` / ``global_only_reason`` — the ranking comes from the CNN
       global descriptor alone (no keypoints, no shared visual word, or no time left).
     """
@@ -91,7 +91,6 @@ class QueryResult:
     used_global_only: bool
     global_only_reason: Optional[str]
     timings: StageTimings
-    strategy: str
     metric: str
     n_keypoints: int
     budget_ms: Optional[float] = None
@@ -113,7 +112,6 @@ class QueryResult:
             "votes": dict(self.votes),
             "hits": [h.to_dict() for h in self.hits],
             "clusters_visited": list(self.clusters_visited),
-            "strategy": self.strategy,
             "metric": self.metric,
             "budget_ms": self.budget_ms,
             "budget_exhausted": self.budget_exhausted,

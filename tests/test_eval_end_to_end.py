@@ -32,7 +32,7 @@ def test_eval_cli_ukbench_sane_numbers(ukb_bundle, capsys):
     bundle, root, work = ukb_bundle
     out_json = work / "eval.json"
     rc = E.main(["--dataset", "ukbench_subset", "--bundle", str(bundle), "--data-root", str(root),
-                 "--clusters", "2", "--top-k", "10", "--json", str(out_json), "--quiet"])
+                 "--visit", "2", "--top-k", "10", "--json", str(out_json), "--quiet"])
     assert rc == 0
     text = capsys.readouterr().out
     assert "Recall@1" in text and "UKBench score" in text and "RANDOM-INIT" in text
@@ -54,7 +54,7 @@ def test_eval_cli_ukbench_sane_numbers(ukb_bundle, capsys):
 def test_eval_limit_and_single_cluster_route(ukb_bundle):
     bundle, root, _ = ukb_bundle
     ds = load_dataset("ukbench_subset", root).limit(12)
-    res = E.evaluate_bundle(ds, bundle, top_k=5, clusters=1)
+    res = E.evaluate_bundle(ds, bundle, top_k=5, visit=1)
     assert res["n_queries"] == 12 and res["query"]["mean_clusters_visited"] == 1.0
     assert "recall@10" not in res and "recall@5" in res
 

@@ -44,7 +44,7 @@ def small(tmp_path_factory):
 
 
 def test_cli_text(small, capsys):
-    rc = query_cli.main([small["bundle"], small["images"][5], small["grey"], "--top-k", "3", "--clusters", "2"])
+    rc = query_cli.main([small["bundle"], small["images"][5], small["grey"], "--top-k", "3", "--visit", "2"])
     out = capsys.readouterr().out
     assert rc == 0
     assert f"you are here: {small['places'][5]}" in out
@@ -59,8 +59,8 @@ def test_cli_json_and_dispatch(small, capsys):
     assert rc == 0 and len(doc["results"]) == 2
     r0, r1 = doc["results"]
     assert r0["hits"][0]["image_id"] == small["ids"][0] and r1["place"] == small["places"][9]
-    assert r0["strategy"] == "budget" and len(r0["hits"]) == 2
-    assert set(r0["timings_ms"]) >= {"decode_resize", "cnn", "sift", "routing", "descent", "scoring", "merge", "total"}
+    assert r0["budget_ms"] == 60000 and not r0["budget_exhausted"] and len(r0["hits"]) == 2
+    assert set(r0["timings_ms"]) >= {"decode_resize", "cnn", "local_features", "routing", "descent", "scoring", "merge", "total"}
 
 
 def test_cli_errors(small, tmp_path, capsys):
@@ -75,8 +75,8 @@ def test_cli_errors(small, tmp_path, capsys):
     other.write_bytes(H.tiny_onnx_model(seed=7))
     rc = query_cli.main([small["bundle"], small["images"][1], "--model", str(other)])
     assert rc == 2 and "not the model this bundle was built with" in capsys.readouterr().err
-    rc = query_cli.main([small["bundle"], small["images"][1], "--strategy", "nearest", "--clusters", "3"])
-    assert rc == 2 and "l-nearest" in capsys.readouterr().err
+    rc = query_cli.main([small["bundle"], small["images"][1], "--visit", "0"])
+    assert rc == 2 and "visit must be a positive integer" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         query_cli.main([small["bundle"]])  # no image
 
@@ -122,7 +122,7 @@ _SCRIPT = textwrap.dedent(
     from vforest.sdk import query_cli
     bundle, img, grey = sys.argv[1:4]
     with Index.open(bundle, threads=1) as idx:
-        r = idx.query(img, top_k=3, clusters=2)
+        r = idx.query(img, top_k=3, visit=2)
         g = idx.query(np.full((64, 64), 100, np.uint8))
         b = idx.query(img, budget_ms=60000)
         rs = idx.query_batch([img, grey], workers=2)
@@ -130,7 +130,7 @@ _SCRIPT = textwrap.dedent(
     loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("torch", "sklearn", "scipy", "rerun", "matplotlib", "onnx")
                     or m.startswith(("vforest.builder", "vforest.viewer")))
     print("RESULT " + json.dumps({"top": r.hits[0].image_id, "place": r.place, "global": g.used_global_only,
-                                   "budget": b.strategy, "batch": len(rs), "rc": rc, "loaded": loaded}))
+                                   "budget": b.budget_exhausted, "batch": len(rs), "rc": rc, "loaded": loaded}))
     """
 )
 
@@ -150,7 +150,7 @@ def test_runtime_runs_without_builder_dependencies(small, tmp_path):
     assert line, proc.stdout[-2000:]
     res = json.loads(line[-1][len("RESULT "):])
     assert res["top"] == small["ids"][6] and res["place"] == small["places"][6]
-    assert res["global"] is True and res["budget"] == "budget" and res["batch"] == 2 and res["rc"] == 0
+    assert res["global"] is True and res["budget"] is False and res["batch"] == 2 and res["rc"] == 0
     assert res["loaded"] == []
 
 

@@ -88,7 +88,7 @@ def test_group_members_rank_high(index, data):
     imgs, ids, places = data
     total = 0
     for i in range(len(imgs)):
-        res = index.query(imgs[i], top_k=4, clusters=index.n_clusters)
+        res = index.query(imgs[i], top_k=4, visit=index.n_clusters)
         total += sum(h.place == places[i] for h in res.hits)
     score = total / len(imgs)
     assert score >= 3.0, score
@@ -96,7 +96,7 @@ def test_group_members_rank_high(index, data):
 
 def test_hits_are_well_formed(index, data):
     imgs, ids, places = data
-    res = index.query(imgs[5], top_k=7, clusters=2)
+    res = index.query(imgs[5], top_k=7, visit=2)
     assert 1 <= len(res.hits) <= 7
     assert [h.rank for h in res.hits] == list(range(1, len(res.hits) + 1))
     scores = [h.score for h in res.hits]
@@ -110,9 +110,9 @@ def test_hits_are_well_formed(index, data):
         assert h.position is not None and len(h.position) == 3 and h.heading is not None
     assert abs(sum(res.votes.values()) - 1.0) < 1e-6
     assert res.confidence == pytest.approx(res.votes[res.place])
-    for stage in ("decode_resize", "cnn", "sift", "routing", "descent", "scoring", "merge", "total"):
+    for stage in ("decode_resize", "cnn", "local_features", "routing", "descent", "scoring", "merge", "total"):
         assert res.timings[stage] >= 0.0
-    assert res.timings["total"] >= res.timings["sift"] + res.timings["cnn"]
+    assert res.timings["total"] >= res.timings["local_features"] + res.timings["cnn"]
     d = res.to_dict()
     json.dumps(d)
     assert d["hits"][0]["image_id"] == res.hits[0].image_id
@@ -144,41 +144,58 @@ def test_exclude_removes_images_from_hits_and_vote(index, data):
             index.query(imgs[6], exclude=bad)
 
 
-def test_strategies(index, data):
+def test_visit_and_budget_decide_the_clusters_searched(index, data):
     imgs, ids, places = data
     img = imgs[9]
     order = _routing_order(index, img)
-    r0 = index.query(img)  # default: the 3 nearest clusters (DEFAULT_L), clipped to k
-    assert r0.strategy == "l-nearest" and list(r0.clusters_visited) == order[: min(3, len(order))]
-    r1 = index.query(img, clusters=1)
-    assert r1.strategy == "nearest" and r1.clusters_visited == (order[0],)
-    assert index.query(img, strategy="nearest").clusters_visited == (order[0],)
-    r2 = index.query(img, clusters=2)
-    assert r2.strategy == "l-nearest" and list(r2.clusters_visited) == order[:2]
-    r3 = index.query(img, strategy="l-nearest", clusters=99)  # clipped to k
+    r0 = index.query(img)  # default: the 3 nearest clusters, clipped to k
+    assert list(r0.clusters_visited) == order[: min(3, len(order))]
+    r1 = index.query(img, visit=1)
+    assert r1.clusters_visited == (order[0],)
+    r2 = index.query(img, visit=2)
+    assert list(r2.clusters_visited) == order[:2]
+    r3 = index.query(img, visit=99)  # clipped to k
     assert list(r3.clusters_visited) == order
-    rb = index.query(img, strategy="budget", budget_ms=60_000)
-    assert rb.strategy == "budget" and list(rb.clusters_visited) == order and not rb.budget_exhausted
-    rb2 = index.query(img, budget_ms=60_000, clusters=2)
-    assert rb2.strategy == "budget" and list(rb2.clusters_visited) == order[:2] and not rb2.budget_exhausted
+    rb = index.query(img, budget_ms=60_000)  # a budget alone: every cluster that fits
+    assert list(rb.clusters_visited) == order and not rb.budget_exhausted
+    rb2 = index.query(img, budget_ms=60_000, visit=2)
+    assert list(rb2.clusters_visited) == order[:2] and not rb2.budget_exhausted
     assert r1.hits[0].image_id == r2.hits[0].image_id == r3.hits[0].image_id == ids[9]
+
+
+def test_query_is_search_of_describe(index, data):
+    imgs, ids, places = data
+    features = index.describe(imgs[4])
+    assert features.n_keypoints > 0 and features.global_descriptor.shape == (index.bundle.global_config.dim,)
+    assert set(features.timings) == {"decode_resize", "cnn", "local_features"}
+    for visit in (1, 2, index.n_clusters):
+        a = index.query(imgs[4], visit=visit, top_k=6)
+        b = index.search(features, visit=visit, top_k=6)
+        assert [(h.image_index, h.score) for h in a.hits] == [(h.image_index, h.score) for h in b.hits]
+        assert a.clusters_visited == b.clusters_visited and a.votes == b.votes
+    bow_only = index.search(features, visit=1, global_weight=0.0)  # one cluster: its raw BoW order
+    assert bow_only.hits[0].image_id == ids[4]
+    with pytest.raises(QueryError):
+        index.search(imgs[4])  # an image is not features
+    with pytest.raises(QueryError):
+        index.search(features, global_weight=-1.0)
+    with pytest.raises(TypeError):
+        index.query(imgs[4], 5)  # every argument after the image is keyword-only
 
 
 def test_more_clusters_never_lower_self_recall(index, data):
     imgs, ids, places = data
     sample = range(0, len(imgs), 6)
     for l in (1, 2, 3):
-        ok = sum(index.query(imgs[i], clusters=l).hits[0].image_id == ids[i] for i in sample)
+        ok = sum(index.query(imgs[i], visit=l).hits[0].image_id == ids[i] for i in sample)
         assert ok == len(sample), (l, ok)
 
 
 def test_bad_query_arguments(index, data):
     img = data[0][0]
     for kw in (
-        dict(top_k=0), dict(top_k=-1), dict(top_k=2.5), dict(clusters=0), dict(clusters=-2),
-        dict(budget_ms=0), dict(budget_ms=-5), dict(budget_ms=float("nan")), dict(strategy="fastest"),
-        dict(strategy="budget"), dict(strategy="nearest", clusters=3), dict(strategy="l-nearest", budget_ms=10),
-        dict(metric="cosine"),
+        dict(top_k=0), dict(top_k=-1), dict(top_k=2.5), dict(visit=0), dict(visit=-2), dict(visit=True),
+        dict(budget_ms=0), dict(budget_ms=-5), dict(budget_ms=float("nan")), dict(metric="cosine"),
     ):
         with pytest.raises(QueryError):
             index.query(img, **kw)
@@ -189,7 +206,7 @@ def test_budget_mode_returns_by_its_deadline(index, data):
     imgs, ids, places = data
     # a budget already spent after CNN + SIFT: global ranking inside the first cluster
     r = index.query(imgs[2], budget_ms=0.01)
-    assert r.strategy == "budget" and r.budget_exhausted and r.used_global_only
+    assert r.budget_exhausted and r.used_global_only
     assert "budget" in r.global_only_reason
     assert len(r.clusters_visited) == 1 and r.hits
     assert all(h.cluster == r.clusters_visited[0] for h in r.hits)
@@ -220,7 +237,7 @@ def test_no_keypoints_gives_global_answer(index, data):
     members = [i for i in range(index.n_images) if index.image(i).cluster == c]
     db = np.asarray(index.bundle.image_descriptors, np.float32)[members]
     assert r.hits[0].image_index == members[int(np.argmin(np.linalg.norm(db - g[None], axis=1)))]
-    r2 = index.query(grey, clusters=index.n_clusters)
+    r2 = index.query(grey, visit=index.n_clusters)
     assert r2.used_global_only and len(r2.clusters_visited) == index.n_clusters
 
 
@@ -268,7 +285,7 @@ def test_metric_l2(index, data):
 
 def test_thread_safety_matches_serial(index, data):
     imgs, ids, places = data
-    jobs = [(imgs[i % len(imgs)], {"clusters": 1 + i % 3}) for i in range(0, len(imgs), 4)]
+    jobs = [(imgs[i % len(imgs)], {"visit": 1 + i % 3}) for i in range(0, len(imgs), 4)]
     serial = [index.query(im, **kw) for im, kw in jobs]
     with ThreadPoolExecutor(max_workers=4) as pool:
         parallel = list(pool.map(lambda job: index.query(job[0], **job[1]), jobs))
@@ -286,9 +303,9 @@ def test_small_cache_threads_agree(bundle_path, data):
     """A cluster cache smaller than one cluster: every query decodes; threads still agree."""
     imgs, ids, places = data
     with Index.open(bundle_path, cache_bytes=1) as idx:
-        serial = [idx.query(imgs[i], clusters=3).hits[0].image_index for i in range(0, len(imgs), 12)]
+        serial = [idx.query(imgs[i], visit=3).hits[0].image_index for i in range(0, len(imgs), 12)]
         with ThreadPoolExecutor(max_workers=3) as pool:
-            par = list(pool.map(lambda i: idx.query(imgs[i], clusters=3).hits[0].image_index, range(0, len(imgs), 12)))
+            par = list(pool.map(lambda i: idx.query(imgs[i], visit=3).hits[0].image_index, range(0, len(imgs), 12)))
     assert serial == par
 
 
@@ -302,7 +319,7 @@ def test_cluster_cache_keeps_prepared_trees_and_gives_the_same_answers(bundle_pa
     with Index.open(bundle_path, cache_bytes=1) as cold, Index.open(bundle_path, cache_bytes=256 << 20) as warm:
         for _ in range(2):
             for i in picks:
-                a, b = cold.query(imgs[i], clusters=3), warm.query(imgs[i], clusters=3)
+                a, b = cold.query(imgs[i], visit=3), warm.query(imgs[i], visit=3)
                 assert [(h.image_index, h.score) for h in a.hits] == [(h.image_index, h.score) for h in b.hits]
         st = warm.cache_stats()
         assert 1 <= st["entries"] <= warm.n_clusters and st["hits"] > st["misses"] > 0
@@ -331,7 +348,7 @@ def test_tracer_protocol(index, data):
     imgs, ids, places = data
     tr = CollectingTracer()
     assert isinstance(tr, QueryTracer)
-    res = index.query(imgs[1], clusters=2, tracer=tr)
+    res = index.query(imgs[1], visit=2, tracer=tr)
     assert len(tr.calls) == 1
     shape, r, kps, sims, idx = tr.calls[0]
     assert r is res and idx is index and len(shape) == 3 and shape[2] == 3

@@ -138,7 +138,7 @@ def test_real_queries_trace(world):
         results = []
         for i, f in enumerate(files[:4]):
             truth = places[f.name] if i != 3 else "elsewhere"
-            results.append(index.query(str(f), top_k=3, clusters=2,
+            results.append(index.query(str(f), top_k=3, visit=2,
                                        tracer=Tee(tracer.with_truth(truth, label=f.name))))
         n_clusters = index.n_clusters
     rec = Recording(out)
@@ -199,7 +199,7 @@ def test_vforest_trace_and_view_cli(world, capsys, monkeypatch):
     bad = world["tmp"] / "bad.jpg"
     bad.write_bytes(b"not an image")
     rc = vforest_main(["trace", str(world["bundle"]), *files, str(bad), "-o", str(out),
-                       "--image-root", str(world["images"]), "--top-k", "2", "--clusters", "2"])
+                       "--image-root", str(world["images"]), "--top-k", "2", "--visit", "2"])
     cap = capsys.readouterr()
     assert rc == 1  # one image failed, the others were traced
     assert "bad.jpg: error:" in cap.err and f"wrote {out}: 2 queries" in cap.out and "KiB per query" in cap.out

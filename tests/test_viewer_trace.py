@@ -117,9 +117,9 @@ def _result(i, sources, *, n_hits=3, budget=False, place="deck 3", positions=Fal
     return QueryResult(
         hits=hits, place=place, confidence=0.61 + 0.1 * i, clusters_visited=(1, 0) if i % 2 else (0,),
         budget_exhausted=budget, used_global_only=False, global_only_reason=None,
-        timings=StageTimings(decode_resize=1.0 + i, cnn=20.0 + i, sift=8.5, routing=0.1, descent=0.7,
+        timings=StageTimings(decode_resize=1.0 + i, cnn=20.0 + i, local_features=8.5, routing=0.1, descent=0.7,
                              scoring=0.4, merge=0.2, total=31.0 + 2 * i),
-        strategy="l-nearest", metric="l1", n_keypoints=40,
+        metric="l1", n_keypoints=40,
     )
 
 

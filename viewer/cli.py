@@ -1,7 +1,7 @@
 """``vforest trace`` and ``vforest view``.
 
     vforest trace BUNDLE IMAGE... -o q.rrd [--image-root DIR] [--model PATH] [--top-k 5]
-                  [--clusters L] [--budget-ms MS] [--strategy S] [--open]
+                  [--visit L] [--budget-ms MS] [--open]
     vforest view FILE.rrd [--no-spawn]
 
 ``trace`` queries each image against the bundle and writes a Rerun recording.
@@ -164,8 +164,8 @@ def trace(args: argparse.Namespace, out=None) -> int:
         with QueryTracer(args.output, image_root=args.image_root, top_k=args.top_k) as tracer:
             for image in args.images:
                 try:
-                    res = index.query(image, top_k=args.top_k, clusters=args.clusters, budget_ms=args.budget_ms,
-                                      strategy=args.strategy, tracer=tracer.with_truth(None, label=str(image)))
+                    res = index.query(image, top_k=args.top_k, visit=args.visit, budget_ms=args.budget_ms,
+                                      tracer=tracer.with_truth(None, label=str(image)))
                 except ValueError as exc:  # a bad image: report it and go on with the others
                     failures += 1
                     print(f"{image}: error: {exc}", file=sys.stderr)
@@ -194,9 +194,8 @@ def _trace_parser() -> argparse.ArgumentParser:
                     help="folder the bundle's image source paths resolve under (for hit thumbnails)")
     ap.add_argument("--model", default=None, help="ONNX model, for bundles built without an embedded model")
     ap.add_argument("--top-k", type=int, default=5)
-    ap.add_argument("--clusters", type=int, default=None, help="search the l nearest clusters")
+    ap.add_argument("--visit", type=int, default=None, metavar="L", help="clusters each query visits (default 3)")
     ap.add_argument("--budget-ms", type=float, default=None, help="time budget per query in ms")
-    ap.add_argument("--strategy", default=None, choices=["nearest", "l-nearest", "budget"])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--open", action="store_true", help="open the recording in the Rerun viewer afterwards")
     return ap

@@ -292,9 +292,6 @@ class QueryTracer(RecordingFile):
         votes = first_attr(result, ("votes",))
         if isinstance(votes, Mapping) and votes:
             details += ["", "**votes** " + ", ".join(f"{_md(p)} {(_as_float(v) or 0):.2f}" for p, v in list(votes.items())[:5])]
-        strategy = first_attr(result, ("strategy",))
-        if strategy:
-            details += ["", f"**strategy** {strategy}"]
         if timings:
             details += ["", "**timings (ms)** " + ", ".join(f"{k} {_as_float(v) or 0:.1f}" for k, v in timings.items())]
         level = rr.TextLogLevel.INFO

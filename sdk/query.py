@@ -1,0 +1,178 @@
+"""The typed values that flow between the stages of one query.
+
+    describe(image)            -> QueryFeatures
+    route(features)            -> Route
+    search_clusters(...)       -> ClusterSearch
+    merge(search)              -> Candidates
+    answer(candidates)         -> QueryResult
+
+Each stage of :class:`vforest.sdk.Index` takes one of these and returns the next.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Iterator, Optional
+
+import numpy as np
+
+__all__ = [
+    "QueryFeatures",
+    "SearchOptions",
+    "Route",
+    "ClusterHits",
+    "ClusterSearch",
+    "Candidates",
+    "Stopwatch",
+    "DEFAULT_VISIT",
+]
+
+DEFAULT_VISIT = 3  # clusters a query visits when neither `visit` nor `budget_ms` is given
+
+
+class Stopwatch:
+    """Milliseconds per named stage; ``with watch.stage("cnn"): ...`` adds to that stage."""
+
+    def __init__(self, started: Optional[float] = None) -> None:
+        self.started = time.perf_counter() if started is None else float(started)
+        self.ms: dict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[name] += (time.perf_counter() - t0) * 1000.0
+
+    def elapsed_ms(self) -> float:
+        return (time.perf_counter() - self.started) * 1000.0
+
+
+@dataclass(frozen=True)
+class QueryFeatures:
+    """What :meth:`Index.describe` extracts from one image; :meth:`Index.search` needs nothing else.
+
+    ``keypoints`` are (x, y, size, angle) in the pixels of the image the local features were
+    extracted from, which is the original scaled by ``scale`` (<= 1).
+    """
+
+    image_bgr: Optional[np.ndarray]  # the decoded 8-bit BGR image, original size (None once dropped from a cache)
+    global_descriptor: np.ndarray  # (dim,) float32, final (whitened, normalised)
+    keypoints: np.ndarray  # (n, 4) float32
+    descriptors: np.ndarray  # (n, descriptor_dim) local descriptors
+    scale: float
+    timings: dict = field(default_factory=dict, compare=False)  # decode_resize, cnn, local_features (ms)
+    started: float = field(default=0.0, compare=False)  # time.perf_counter() when describe began
+
+    @property
+    def n_keypoints(self) -> int:
+        return int(self.descriptors.shape[0])
+
+    def keypoints_in_original(self) -> np.ndarray:
+        """``keypoints`` with position and size in the original image's pixels."""
+        if self.scale == 1.0 or not len(self.keypoints):
+            return self.keypoints
+        kp = self.keypoints.copy()
+        kp[:, :3] /= self.scale
+        return kp
+
+
+class OptionsError(ValueError):
+    """Raised by :meth:`SearchOptions.checked`; the Index re-raises it as its QueryError."""
+
+
+def _positive_int(name: str, v) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+        raise OptionsError(f"{name} must be a positive integer, got {v!r}")
+    return int(v)
+
+
+@dataclass(frozen=True)
+class SearchOptions:
+    """The keyword arguments of :meth:`Index.search`, checked once.
+
+    ``visit``: clusters the query visits, nearest first (default 3, or every cluster with a
+    ``budget_ms``, which then decides how many fit).  ``global_weight``: weight of the
+    global-descriptor term in the merge (0 ranks by BoW alone).
+    """
+
+    top_k: int = 5
+    visit: Optional[int] = None
+    budget_ms: Optional[float] = None
+    metric: str = "l1"
+    global_weight: Optional[float] = None
+    exclude: Optional[np.ndarray] = None
+
+    @classmethod
+    def checked(cls, *, top_k=5, visit=None, budget_ms=None, metric="l1", global_weight=None, exclude=None,
+                n_images: int) -> "SearchOptions":
+        top_k = _positive_int("top_k", top_k)
+        if visit is not None:
+            visit = _positive_int("visit", visit)
+        if budget_ms is not None and (isinstance(budget_ms, bool) or not isinstance(budget_ms, (int, float))
+                                      or not math.isfinite(budget_ms) or budget_ms <= 0):
+            raise OptionsError(f"budget_ms must be a positive number of milliseconds, got {budget_ms!r}")
+        if metric not in ("l1", "l2"):
+            raise OptionsError(f"unknown metric {metric!r}; use 'l1' or 'l2'")
+        if global_weight is not None and (isinstance(global_weight, bool) or not isinstance(global_weight, (int, float))
+                                          or not math.isfinite(global_weight) or global_weight < 0):
+            raise OptionsError(f"global_weight must be a finite number >= 0, got {global_weight!r}")
+        if exclude is not None:
+            try:
+                arr = np.fromiter((int(i) for i in exclude), dtype=np.int64)
+            except (TypeError, ValueError):
+                raise OptionsError("exclude must be an iterable of database image indices") from None
+            if arr.size and (arr.min() < 0 or arr.max() >= n_images):
+                raise OptionsError(f"exclude holds image indices outside [0, {n_images})")
+            exclude = np.unique(arr)
+        return cls(top_k, visit, None if budget_ms is None else float(budget_ms), metric,
+                   None if global_weight is None else float(global_weight), exclude)
+
+    def visit_limit(self, n_clusters: int) -> int:
+        if self.visit is not None:
+            return min(self.visit, n_clusters)
+        return n_clusters if self.budget_ms is not None else min(DEFAULT_VISIT, n_clusters)
+
+
+@dataclass(frozen=True)
+class Route:
+    """Clusters ordered nearest first, and the routing distance to every cluster (cluster order)."""
+
+    order: np.ndarray  # (k,) int64
+    distances: np.ndarray  # (k,) float32
+
+
+@dataclass(frozen=True)
+class ClusterHits:
+    """One visited cluster's BoW candidates."""
+
+    cluster: int
+    image_indices: np.ndarray  # (m,) int64, bundle order
+    scores: np.ndarray  # (m,) float64, the cluster's raw BoW scores
+    image_count: int  # images in the cluster (the z-score's population)
+    query_words: np.ndarray  # (n_keypoints,) int32: each query feature's word in this cluster's tree
+    postings: int  # posting-list entries read
+
+
+@dataclass(frozen=True)
+class ClusterSearch:
+    """Every visited cluster, in visiting order, and why the search stopped short if it did."""
+
+    visited: tuple[ClusterHits, ...]
+    clusters_visited: tuple[int, ...]
+    budget_exhausted: bool = False
+    global_only_reason: Optional[str] = None  # set when BoW cannot rank (no keypoints, no time)
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Database images ranked best first with their merged scores."""
+
+    image_indices: np.ndarray  # int64
+    scores: np.ndarray  # float64
+    global_only_reason: Optional[str] = None
