@@ -132,8 +132,7 @@ def evaluate_bundle(
     bundle_path: str | os.PathLike,
     *,
     top_k: int = 10,
-    clusters: Optional[int] = None,
-    strategy: Optional[str] = None,
+    visit: Optional[int] = None,
     budget_ms: Optional[float] = None,
     metric: str = "l1",
     model_path: Optional[str] = None,
@@ -143,99 +142,206 @@ def evaluate_bundle(
     progress: bool = False,
     build_report: Optional[str] = None,
 ) -> dict:
-    """Query every dataset query against a bundle and score the rankings."""
+    """Query every dataset query against a bundle (``Index.query``) and score the rankings."""
+    search = {"visit": visit, "budget_ms": budget_ms, "metric": metric}
+    return evaluate_searches(dataset, [(bundle_path, search)], top_k=top_k, model_path=model_path, threads=threads,
+                             d_max=d_max, tracer=tracer, progress=progress, build_report=build_report)[0]
+
+
+def evaluate_searches(
+    dataset: Dataset,
+    runs: Sequence[tuple[str | os.PathLike, dict]],
+    *,
+    top_k: int = 10,
+    model_path: Optional[str] = None,
+    threads: int = 2,
+    d_max: Optional[float] = None,
+    tracer=None,
+    progress: bool = False,
+    build_report: Optional[str] = None,
+    describe_cache: Optional[dict] = None,
+) -> list[dict]:
+    """Score several ``(bundle, Index.search keywords)`` runs on the same queries; one result dict per run.
+
+    Each bundle is opened once and each query described once per bundle (``Index.describe``); then
+    every run searches it (``Index.search``), in an order rotated query by query, so timings of the
+    runs see the same machine load.  This is the shipped query path: ``Index.query`` is
+    ``search(describe(image))``.  ``describe_cache``: a dict shared between calls, so bundles that
+    describe alike (:func:`describe_signature`) describe each query image once; cached features drop
+    the decoded image.  ``tracer`` records the first run's queries.
+    """
     from vforest.sdk import Index
 
-    bundle_path = os.fspath(bundle_path)
-    if not os.path.isfile(bundle_path):
-        raise EvalError(f"bundle not found: {bundle_path}")
     if isinstance(top_k, bool) or not isinstance(top_k, int) or top_k < 1:
         raise EvalError(f"--top-k must be a positive integer, got {top_k!r}")
-    # build timings are not inside the bundle (builds are byte-reproducible); they are in the
-    # builder's --report JSON: given, or found beside the bundle as <stem>.report.json
+    if not runs:
+        raise EvalError("no search configuration to evaluate")
+    paths = list(dict.fromkeys(os.fspath(b) for b, _ in runs))
+    for b in paths:
+        if not os.path.isfile(b):
+            raise EvalError(f"bundle not found: {b}")
+    opened: dict[str, dict] = {}
+    try:
+        for b in paths:
+            t0 = time.perf_counter()
+            index = Index.open(b, model_path=model_path, threads=threads)
+            opened[b] = {"index": index, "open_ms": (time.perf_counter() - t0) * 1000.0}
+            ds_b, to_gallery, place_of_label, n_matched, n_full = _match_bundle(dataset, index)
+            opened[b].update(dataset=ds_b, to_gallery=to_gallery, place_of_label=place_of_label, n_matched=n_matched,
+                             n_full=n_full, bundle_of_gallery={int(g): i for i, g in enumerate(to_gallery) if g >= 0},
+                             signature=describe_signature(index) if describe_cache is not None else "",
+                             query_of_path={qq.path: qq for qq in ds_b.queries},
+                             cluster_of=np.array([r.cluster for r in index.images], np.int64),
+                             bundle_of_index=_inverse(to_gallery, len(ds_b.gallery)),
+                             report=_read_build_report(b, build_report))
+        states = [{"rankings": [], "votes": [], "stage_ms": {}, "visited": [], "global_only": 0, "reached": []}
+                  for _ in runs]
+        queries = dataset.queries
+        for qi, q in enumerate(queries):
+            if tracer is not None and hasattr(tracer, "truth"):
+                tracer.truth = q.place
+            features = {}
+            for ri in [(qi + j) % len(runs) for j in range(len(runs))]:
+                b, kw = os.fspath(runs[ri][0]), runs[ri][1]
+                o = opened[b]
+                qb = o["query_of_path"].get(q.path)
+                if qb is None:  # no correct answer among the images this bundle holds: dropped for it
+                    continue
+                if b not in features:
+                    features[b] = _describe(o["index"], q.path, describe_cache, o["signature"])
+                ds_b = o["dataset"]
+                excluded = [o["bundle_of_gallery"][j] for j in ds_b.excluded(qb) if j in o["bundle_of_gallery"]]
+                res = o["index"].search(features[b], top_k=top_k, exclude=excluded or None,
+                                        tracer=tracer if ri == 0 else None, **kw)
+                st = states[ri]
+                st["rankings"].append([int(o["to_gallery"][h.image_index]) for h in res.hits])
+                st["votes"].append(o["place_of_label"].get(res.place) if res.place is not None else None)
+                for name, v in res.timings_ms.items():
+                    st["stage_ms"].setdefault(name, []).append(v)
+                st["stage_ms"].setdefault("search", []).append(res.timings.search)
+                st["visited"].append(len(res.clusters_visited))
+                st["global_only"] += bool(res.used_global_only)
+                # reach: a correct answer lies in a cluster the query visited
+                right = [o["bundle_of_index"][j] for j in ds_b.relevant(qb) if o["bundle_of_index"][j] >= 0]
+                st["reached"].append(bool(set(o["cluster_of"][right].tolist()) & set(res.clusters_visited)))
+            if progress and (qi + 1) % 50 == 0:
+                print(f"  {qi + 1}/{len(queries)} queries", file=sys.stderr, flush=True)
+        outs = []
+        for (b, kw), st in zip(runs, states):
+            o = opened[os.fspath(b)]
+            index = o["index"]
+            report_src, report_text = o["report"]
+            out = score_rankings(o["dataset"], st["rankings"], top_k=top_k, d_max=d_max, place_predictions=st["votes"])
+            out.update({
+                "dataset": o["dataset"].summary(),
+                "bundle": {
+                    "path": os.fspath(b),
+                    "size_bytes": os.path.getsize(b),
+                    "n_images": index.n_images,
+                    "n_clusters": index.n_clusters,
+                    "n_images_matched": o["n_matched"],
+                    "model": f"{index.model.architecture} {index.model.weights} {index.model.pooling} "
+                             f"{index.model.input_size}px {index.model.quantization}",
+                    "random_init": bool(index.model.is_random_init),
+                    "build_time_s": _build_time_from_report(report_text),
+                    "build_stages": _build_stages(report_text),
+                    "build_report": report_src,
+                },
+                "query": {**{"visit": None, "budget_ms": None, "metric": "l1"}, **kw, "threads": threads,
+                          "mean_clusters_visited": float(np.mean(st["visited"])) if st["visited"] else 0.0,
+                          "global_only_fraction": st["global_only"] / max(1, len(st["visited"])),
+                          "reach": float(np.mean(st["reached"])) if st["reached"] else 0.0},
+                "n_gallery_in_dataset": o["n_full"],
+                "open_ms": o["open_ms"],
+                "latency_ms": M.latency_summary(st["stage_ms"]),
+            })
+            outs.append(out)
+        return outs
+    finally:
+        for o in opened.values():
+            o["index"].close()
+
+
+def describe_signature(index) -> str:
+    """Equal for two bundles exactly when ``Index.describe`` gives both the same features."""
+    import hashlib
+
+    b = index.bundle
+    g = b.global_config
+    h = hashlib.sha256()
+    h.update(str(b.model.onnx_sha256).encode())
+    h.update(repr((g.dim, g.l2_normalize, g.distance, b.local_config)).encode())
+    for a in (g.whitening_mean, g.whitening_matrix):
+        if a is not None:
+            h.update(np.ascontiguousarray(a, np.float32).tobytes())
+    return h.hexdigest()
+
+
+def _describe(index, path: str, cache: Optional[dict], signature: str):
+    if cache is None:
+        return index.describe(path)
+    key = (signature, path)
+    got = cache.get(key)
+    if got is None:
+        import dataclasses
+
+        got = cache[key] = dataclasses.replace(index.describe(path), image_bgr=None)
+    return got
+
+
+def _inverse(to_gallery: np.ndarray, n_gallery: int) -> np.ndarray:
+    """gallery index -> bundle image index (-1 where the bundle lacks it)."""
+    out = -np.ones(n_gallery, np.int64)
+    for i, g in enumerate(to_gallery):
+        if g >= 0:
+            out[int(g)] = i
+    return out
+
+
+def _read_build_report(bundle_path: str, build_report: Optional[str]) -> tuple[Optional[str], str]:
+    """Build timings are not inside the bundle (builds are byte-reproducible); they are in the builder's
+    --report JSON: given, or found beside the bundle as <stem>.report.json."""
     report_src = os.fspath(build_report) if build_report else None
     if report_src is None:
         cand = os.path.splitext(bundle_path)[0] + ".report.json"
         report_src = cand if os.path.isfile(cand) else None
-    report_text = "{}"
-    if report_src is not None:
-        try:
-            with open(report_src, encoding="utf-8") as fh:
-                report_text = fh.read()
-        except OSError as exc:
-            raise EvalError(f"cannot read build report {report_src}: {exc}") from None
-    t0 = time.perf_counter()
-    index = Index.open(bundle_path, model_path=model_path, threads=threads)
-    open_ms = (time.perf_counter() - t0) * 1000.0
+    if report_src is None:
+        return None, "{}"
     try:
-        records = index.images
-        to_gallery = dataset.map_bundle_sources([r.source for r in records])
-        n_matched = int((to_gallery >= 0).sum())
-        if n_matched == 0:
-            raise EvalError(
-                f"none of the bundle's {len(records)} image sources (e.g. {records[0].source if records else '-'!r}) "
-                f"matches a gallery image of dataset {dataset.name!r} (e.g. {dataset.gallery[0].source!r}); "
-                f"was the bundle built from {dataset.image_root}?")
-        # relevance is relative to what the database holds: a bundle built from part of the gallery is
-        # scored against that part (queries with no correct answer in it are dropped and counted)
-        n_full = len(dataset.gallery)
-        kept = sorted(set(int(j) for j in to_gallery if j >= 0))
-        if len(kept) < n_full:
-            renum = {old: new for new, old in enumerate(kept)}
-            dataset = dataset.restrict_gallery(kept)
-            to_gallery = np.array([renum.get(int(j), -1) for j in to_gallery], np.int64)
-        # the bundle's place labels may be spelled differently from the dataset's: translate each bundle
-        # label to the dataset place most of its matched images have
-        from collections import Counter
+        with open(report_src, encoding="utf-8") as fh:
+            return report_src, fh.read()
+    except OSError as exc:
+        raise EvalError(f"cannot read build report {report_src}: {exc}") from None
 
-        label_votes: dict[str, Counter] = {}
-        for r, j in zip(records, to_gallery):
-            if j >= 0:
-                label_votes.setdefault(r.place, Counter())[dataset.gallery[int(j)].place] += 1
-        place_of_label = {lab: c.most_common(1)[0][0] for lab, c in label_votes.items()}
-        rankings, votes, stage_ms, visited, global_only = [], [], {}, [], 0
-        bundle_of_gallery = {int(g): i for i, g in enumerate(to_gallery) if g >= 0}
-        for qi, q in enumerate(dataset.queries):
-            excluded = [bundle_of_gallery[j] for j in dataset.excluded(q) if j in bundle_of_gallery]
-            if tracer is not None and hasattr(tracer, "truth"):
-                tracer.truth = q.place
-            res = index.query(q.path, top_k=top_k, clusters=clusters, strategy=strategy,
-                              budget_ms=budget_ms, tracer=tracer, metric=metric, exclude=excluded or None)
-            rankings.append([int(to_gallery[h.image_index]) for h in res.hits])
-            votes.append(place_of_label.get(res.place) if res.place is not None else None)
-            for s, v in res.timings_ms.items():
-                stage_ms.setdefault(s, []).append(v)
-            stage_ms.setdefault("search", []).append(res.timings.search)
-            visited.append(len(res.clusters_visited))
-            global_only += bool(res.used_global_only)
-            if progress and (qi + 1) % 50 == 0:
-                print(f"  {qi + 1}/{len(dataset.queries)} queries", file=sys.stderr, flush=True)
-        out = score_rankings(dataset, rankings, top_k=top_k, d_max=d_max, place_predictions=votes)
-        out.update({
-            "dataset": dataset.summary(),
-            "bundle": {
-                "path": bundle_path,
-                "size_bytes": os.path.getsize(bundle_path),
-                "n_images": index.n_images,
-                "n_clusters": index.n_clusters,
-                "n_images_matched": n_matched,
-                "model": f"{index.model.architecture} {index.model.weights} {index.model.pooling} "
-                         f"{index.model.input_size}px {index.model.quantization}",
-                "random_init": bool(index.model.is_random_init),
-                "build_time_s": _build_time_from_report(report_text),
-                "build_stages": _build_stages(report_text),
-                "build_report": report_src,
-            },
-            "query": {"clusters": clusters, "strategy": strategy, "budget_ms": budget_ms, "metric": metric,
-                      "threads": threads, "mean_clusters_visited": float(np.mean(visited)),
-                      "global_only_fraction": global_only / max(1, len(visited))},
-            "n_gallery_in_dataset": n_full,
-            "open_ms": open_ms,
-            "latency_ms": M.latency_summary(stage_ms),
-        })
-        return out
-    finally:
-        index.close()
+
+def _match_bundle(dataset: Dataset, index) -> tuple[Dataset, np.ndarray, dict, int, int]:
+    """The bundle's images as dataset gallery indices, and its place labels as the dataset's."""
+    from collections import Counter
+
+    records = index.images
+    to_gallery = dataset.map_bundle_sources([r.source for r in records])
+    n_matched = int((to_gallery >= 0).sum())
+    if n_matched == 0:
+        raise EvalError(
+            f"none of the bundle's {len(records)} image sources (e.g. {records[0].source if records else '-'!r}) "
+            f"matches a gallery image of dataset {dataset.name!r} (e.g. {dataset.gallery[0].source!r}); "
+            f"was the bundle built from {dataset.image_root}?")
+    # relevance is relative to what the database holds: a bundle built from part of the gallery is
+    # scored against that part (queries with no correct answer in it are dropped and counted)
+    n_full = len(dataset.gallery)
+    kept = sorted(set(int(j) for j in to_gallery if j >= 0))
+    if len(kept) < n_full:
+        renum = {old: new for new, old in enumerate(kept)}
+        dataset = dataset.restrict_gallery(kept)
+        to_gallery = np.array([renum.get(int(j), -1) for j in to_gallery], np.int64)
+    # the bundle's place labels may be spelled differently from the dataset's: translate each bundle
+    # label to the dataset place most of its matched images have
+    label_votes: dict[str, Counter] = {}
+    for r, j in zip(records, to_gallery):
+        if j >= 0:
+            label_votes.setdefault(r.place, Counter())[dataset.gallery[int(j)].place] += 1
+    place_of_label = {lab: c.most_common(1)[0][0] for lab, c in label_votes.items()}
+    return dataset, to_gallery, place_of_label, n_matched, n_full
 
 
 # ------------------------------------------------------------------------------------ CLI
@@ -303,8 +409,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--data-root", default=None, help="folder holding the datasets (default: $VFOREST_DATA, "
                                                       "else ../shared/datasets beside the project)")
     p.add_argument("--protocol", default="given", choices=PROTOCOLS)
-    p.add_argument("--clusters", type=int, default=None, help="visit the L nearest clusters (default: the SDK's)")
-    p.add_argument("--strategy", default=None, choices=["nearest", "l-nearest", "budget"])
+    p.add_argument("--visit", type=int, default=None, metavar="L",
+                   help="clusters each query visits, nearest first (default: the SDK's)")
     p.add_argument("--budget-ms", type=float, default=None)
     p.add_argument("--metric", default="l1", choices=["l1", "l2"])
     p.add_argument("--top-k", type=int, default=10)
@@ -324,8 +430,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     args = _parser().parse_args(argv)
     if args.top_k < 1:
         raise EvalError("--top-k must be >= 1")
-    if args.clusters is not None and args.clusters < 1:
-        raise EvalError("--clusters must be >= 1")
+    if args.visit is not None and args.visit < 1:
+        raise EvalError("--visit must be >= 1")
     if args.json:
         jdir = os.path.dirname(os.path.abspath(args.json))
         if not os.path.isdir(jdir):
@@ -349,7 +455,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             raise EvalError(f"--trace needs the viewer extra (pip install 'vforest[viewer]'): {exc}") from None
         tracer = _TruthTracer(QueryTracer(args.trace, image_root=ds.image_root, top_k=min(args.top_k, 10)))
     try:
-        res = evaluate_bundle(ds, args.bundle, top_k=args.top_k, clusters=args.clusters, strategy=args.strategy,
+        res = evaluate_bundle(ds, args.bundle, top_k=args.top_k, visit=args.visit,
                               budget_ms=args.budget_ms, metric=args.metric, model_path=args.model,
                               threads=args.threads, d_max=d_max, tracer=tracer, progress=not args.quiet,
                               build_report=args.build_report)
