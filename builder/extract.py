@@ -391,6 +391,53 @@ def _work(item):
     return _WORKER(*item)
 
 
+class FeatureCache:
+    """Extraction results kept on disk between builds (``vforest build --feature-cache DIR``).
+
+    An entry is keyed by the image's path, size and modification time, the model's sha256 and the
+    local-feature config, so a rebuild with another k or vocabulary re-extracts nothing and a
+    changed image, model or feature setting is extracted anew.  Results with a problem are not kept.
+    """
+
+    def __init__(self, folder: str | os.PathLike, model: ModelDescriptor, local_config: LocalFeatureConfig, sift: bool):
+        self.folder = Path(folder)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise BuildError(f"cannot create the feature cache folder {self.folder}: {exc}") from None
+        salt = json.dumps([model.onnx_sha256, asdict(local_config), bool(sift)], sort_keys=True, default=str)
+        self._salt = hashlib.sha256(salt.encode()).hexdigest()
+
+    def _file(self, image: Path) -> Optional[Path]:
+        try:
+            st = image.stat()
+        except OSError:
+            return None
+        key = f"{self._salt}|{image.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+        return self.folder / (hashlib.sha256(key.encode()).hexdigest()[:32] + ".npz")
+
+    def get(self, index: int, image: Path) -> Optional[Extracted]:
+        f = self._file(image)
+        if f is None or not f.is_file():
+            return None
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError):
+            return None  # a damaged entry is extracted anew
+        return Extracted(index, **{k: (v if v.dtype != np.bool_ else None) for k, v in arrays.items()})
+
+    def put(self, image: Path, result: Extracted) -> None:
+        f = self._file(image)
+        if f is None or result.issue is not None:
+            return
+        arrays = {k: (v if v is not None else np.zeros(0, np.bool_))
+                  for k, v in vars(result).items() if k not in ("index", "issue")}
+        tmp = f.with_name(f"{f.stem}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, f)
+
+
 def extract_all(
     images_dir: Path,
     sources: list[str],
@@ -403,12 +450,46 @@ def extract_all(
     sift: bool = True,
     progress_bar=None,
     stop_on=None,
+    cache_dir: str | os.PathLike | None = None,
 ) -> list[Extracted]:
     """Extract every image (results in input order, whatever the worker count).
 
     ``stop_on(result) -> bool``: stop early (pending work is cancelled) and return what was done,
-    ending with that result -- used by ``--strict``.
+    ending with that result -- used by ``--strict``.  ``cache_dir``: a :class:`FeatureCache` folder.
     """
+    if cache_dir is None:
+        return _extract(images_dir, sources, local_config, onnx_bytes, model_path, model, workers=workers, sift=sift,
+                        progress_bar=progress_bar, stop_on=stop_on)
+    cache = FeatureCache(cache_dir, model, local_config, sift)
+    found = [cache.get(i, Path(images_dir) / s) for i, s in enumerate(sources)]
+    todo = [i for i, r in enumerate(found) if r is None]
+    if progress_bar is not None:
+        progress_bar.update(len(sources) - len(todo))
+    fresh = _extract(images_dir, [sources[i] for i in todo], local_config, onnx_bytes, model_path, model,
+                     workers=workers, sift=sift, progress_bar=progress_bar, stop_on=stop_on)
+    for r in fresh:
+        r.index = todo[r.index]
+        cache.put(Path(images_dir) / sources[r.index], r)
+        found[r.index] = r
+    if stop_on is not None and len(fresh) < len(todo):  # stopped early: what was done, up to the stop
+        last = fresh[-1].index if fresh else -1
+        return [r for r in found[: last + 1] if r is not None]
+    return [r for r in found if r is not None]
+
+
+def _extract(
+    images_dir: Path,
+    sources: list[str],
+    local_config: LocalFeatureConfig,
+    onnx_bytes: bytes,
+    model_path: Path,
+    model: ModelDescriptor,
+    *,
+    workers: int = 1,
+    sift: bool = True,
+    progress_bar=None,
+    stop_on=None,
+) -> list[Extracted]:
     items = list(enumerate(sources))
     results: list[Extracted] = []
     if workers <= 1 or len(items) < 2:
