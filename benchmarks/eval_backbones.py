@@ -20,9 +20,33 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 import eval_common as EC  # noqa: E402
-from eval_compare import Features, eval_global, finalise_global  # noqa: E402
 
 from vforest.builder.datasets import load_dataset  # noqa: E402
+from vforest.builder.evaluation import score_rankings  # noqa: E402
+from vforest.builder.globaldesc import apply_global_config, learn_global_config  # noqa: E402
+from vforest.sdk.routing import distances_to, nearest_first  # noqa: E402
+
+
+def finalise_global(raw_gal, raw_qry, preset: str):
+    """The builder's global-descriptor config, learned on the gallery only, applied as the SDK does."""
+    cfg = learn_global_config(raw_gal, None, preset)
+    return apply_global_config(raw_gal, cfg), apply_global_config(raw_qry, cfg), cfg.distance
+
+
+def eval_global(ds, gal, qry, distance: str, top_k: int = 10) -> dict:
+    """Exhaustive kNN with the routing distance of sdk/routing.py."""
+    import numpy as np
+
+    rankings, ms = [], []
+    for qi, q in enumerate(ds.queries):
+        t0 = time.perf_counter()
+        order = nearest_first(distances_to(qry[qi][None], gal, distance)[0])
+        ms.append((time.perf_counter() - t0) * 1e3)
+        ex = set(ds.excluded(q))
+        rankings.append([int(i) for i in order[: top_k + len(ex)] if int(i) not in ex][:top_k])
+    out = score_rankings(ds, rankings, top_k=top_k)
+    out.update(search_ms_p50=float(np.percentile(ms, 50)), search_ms_p95=float(np.percentile(ms, 95)))
+    return out
 
 SPECS = [("effnet_gem", "compact"), ("effnet_gem", "raw-l2"), ("vgg16rand_gem128", "compact"),
          ("vgg16rand_gem128", "raw-l2"), ("vgg16rand_flatten128", "paper"), ("vgg16rand_gem", "compact"),
@@ -55,7 +79,7 @@ def main(argv=None) -> int:
                 dist = "l2"
             else:
                 g, q, dist = finalise_global(raw[gi], raw[qi], preset)
-            res = eval_global(ds, Features(bb, g, q, dist, [], []))
+            res = eval_global(ds, g, q, dist)
             out.append(dict(backbone=EC.BACKBONES[bb]["label"], preset=preset, protocol=proto, dim=int(g.shape[1]),
                             **{k: v for k, v in res.items() if k.startswith(("recall@", "mAP@", "search_ms"))},
                             chance_r1=res["chance"]["recall@1"], n_queries=res["n_queries"]))

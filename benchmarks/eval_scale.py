@@ -17,7 +17,7 @@ How the synthetic databases are made (same statistics as ie_tower):
   nearest-centroid search over k random 512-D centroids.
 
 Measured per query (p50/p95 over the queries): search = routing + descent + inverted-file
-scoring (sdk.vocabulary.score_cluster) + merge (sdk.scoring.merge_candidates, BoW-only
+scoring (sdk.vocabulary.score_cluster) + merge (sdk.scoring.hybrid_merge, BoW-only
 "query_z").  Index size = bytes of the arrays a bundle stores for the BoW part
 (trees, idf, inverted files, norms; uncompressed).  Resident memory = the decoded index
 bytes one query needs (flat: the whole inverted file; forest: the l visited clusters),
@@ -74,7 +74,8 @@ def synth(rng, n, counts_pool, p_word):
 def run(sizes, n_queries=40, seed=0, log=print):
     import eval_common as EC
     from vforest.builder.vocabulary import train_vocabulary_tree
-    from vforest.sdk.scoring import merge_candidates
+    from vforest.sdk.query import ClusterHits
+    from vforest.sdk.scoring import hybrid_merge
     from vforest.sdk.vocabulary import bow_vector, quantize, score_cluster
 
     rng = np.random.default_rng(seed)
@@ -129,9 +130,9 @@ def run(sizes, n_queries=40, seed=0, log=print):
                     cl = clusters[int(c)]
                     wid, wts = bow_vector(quantize(cl.tree, qd), cl.idf)
                     loc, sc = score_cluster(cl, wid, wts)
-                    per_c.append((int(c), cl.image_start + np.asarray(loc, np.int64), sc))
-                info = {int(c): clusters[int(c)] for c in order}
-                merge_candidates(per_c, clusters_info=info, mode="query_z")
+                    per_c.append(ClusterHits(int(c), cl.image_start + np.asarray(loc, np.int64), np.asarray(sc, np.float64),
+                                             int(cl.image_count), np.zeros(0, np.int32), 0))
+                hybrid_merge(per_c, gq, np.zeros((0, 512), np.float16), global_weight=0.0)
                 ms.append((time.perf_counter() - t0) * 1e3)
                 resident.append(sum(cluster_bytes(clusters[int(c)]) for c in order))
             total = sum(cluster_bytes(c, with_tree=False) for c in clusters) + cluster_bytes(clusters[0]) \

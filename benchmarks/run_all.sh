@@ -7,8 +7,9 @@ cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 OUT=${OUT:-benchmarks/results}
 
-# 1. features, extracted once and shared by every row
-$PY benchmarks/method_common.py                      # RootSIFT cache (method engineer's script)
+# 1. features: the raw CNN caches of the backbone comparison and the RootSIFT cache of the scale benchmark
+# (the bundle benchmarks share the builder's own feature cache, /tmp/vforest_cache/features)
+$PY benchmarks/method_common.py
 $PY benchmarks/eval_common.py effnet_gem vgg16rand_gem vgg16rand_flatten vgg16rand_gem128 vgg16rand_flatten128
 
 # 1b. global-descriptor-only kNN per backbone / preset (full query sets)
@@ -19,8 +20,8 @@ $PY benchmarks/eval_compare.py --out "$OUT" \
     --backbones effnet_gem:compact,vgg16rand_gem:compact,vgg16rand_flatten:paper \
     --protocols given,cross-clip --words 100,256,512,1000 --ks 10,25
 
-# 2b. interleaved (load-fair) search timing
-$PY benchmarks/eval_timing.py --out "$OUT" --limit 100
+# 2b. merge weight x visited clusters, accuracy, reach and interleaved search timing
+$PY benchmarks/method_merge.py --out "$OUT"
 
 # 3. scale (synthetic databases with ie_tower statistics)
 $PY benchmarks/eval_scale.py --out "$OUT" --sizes 2000,10000,50000,100000
@@ -32,5 +33,5 @@ $PY -m vforest.sdk.cli build ../shared/datasets/ie_tower/data --metadata /tmp/vf
     --branching 10 --depth 3 --workers 2
 for proto in given cross-clip; do
   $PY -m vforest.sdk.cli eval --dataset ie_tower --bundle /tmp/vforest_cache/ie_tower.vfb --protocol "$proto" \
-      --clusters 3 --top-k 10 --json "/tmp/vforest_cache/eval_ie_tower_$proto.json"
+      --visit 3 --top-k 10 --json "/tmp/vforest_cache/eval_ie_tower_$proto.json"
 done
