@@ -12,17 +12,20 @@ How the synthetic databases are made (same statistics as ie_tower):
   builder.vocabulary.build_cluster_index does, from those word ids;
 * queries are real ie_tower query images' descriptors (quantised by the real trees);
 * the forest has k = n / 100 clusters capped to [10, 1000] of equal size n / k (a balanced
-  decomposition), every cluster with its own inverted file over the same real tree
-  (identical descent cost to a per-cluster tree of the same size); routing is a real
-  nearest-centroid search over k random 512-D centroids.
+  decomposition), every cluster with its own inverted file and a copy of the same real tree
+  (identical descent cost to a per-cluster tree of the same size);
+* each database is written as a real bundle (format writer, the real embedded EfficientNet
+  model, random 64-D global descriptors around random centroids) and opened with
+  ``vforest.sdk.Index`` with a cache that holds all of it;
+* each query is a ``QueryFeatures`` of a real ie_tower query image's descriptors and a random
+  global descriptor, answered by ``Index.search`` (``global_weight=0``: BoW alone), every
+  configuration on each query in rotation, after one warm-up pass.
 
-Measured per query (p50/p95 over the queries): search = routing + descent + inverted-file
-scoring (sdk.vocabulary.score_cluster) + merge (sdk.scoring.hybrid_merge, BoW-only
-"query_z").  Index size = bytes of the arrays a bundle stores for the BoW part
-(trees, idf, inverted files, norms; uncompressed).  Resident memory = the decoded index
-bytes one query needs (flat: the whole inverted file; forest: the l visited clusters),
-i.e. what the bundle reader's decoded-cluster cache must hold, plus the measured RSS
-growth of this process while building the flat index.  Accuracy is NOT measured here.
+Measured per query (p50/p95 over the queries): the SDK's search stage (routing + descent +
+scoring + merge).  Index size = bytes of the arrays a bundle stores for the BoW part (trees,
+idf, inverted files, norms; uncompressed).  Resident memory = the decoded index bytes one query
+needs (flat: the whole inverted file; forest: the l visited clusters), i.e. what the index's
+cluster cache must hold.  Accuracy is NOT measured here.
 
     python benchmarks/eval_scale.py --out benchmarks/results [--sizes 2000,10000,50000,100000]
 """
@@ -31,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -41,11 +45,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from vforest.format.model import ClusterIndex  # noqa: E402
-
-
-def rss_bytes() -> int:
-    with open("/proc/self/statm") as fh:
-        return int(fh.read().split()[1]) * 4096
 
 
 def index_from_words(tree, words: np.ndarray, counts: np.ndarray, image_start: int = 0) -> ClusterIndex:
@@ -71,24 +70,84 @@ def synth(rng, n, counts_pool, p_word):
     return counts, np.minimum(words, len(p_word) - 1)
 
 
-def run(sizes, n_queries=40, seed=0, log=print):
+GLOBAL_DIM = 64  # synthetic global descriptors (routing and the hybrid merge read them)
+
+
+def local_features_sample(rng, n_gallery: int, n_queries: int):
+    """RootSIFT of a seeded sample of ie_tower gallery frames and of evenly spread query frames,
+    extracted as Index.describe does (sdk.features, LocalFeatureConfig defaults)."""
+    import eval_common as EC
+    from vforest.format.model import LocalFeatureConfig
+    from vforest.sdk.features import SiftExtractor, load_image, resize_max_side
+
+    rows = EC.ie_tower_rows()
+    gal = [r for r in rows if r["split"] == "gallery"]
+    qry = [r for r in rows if r["split"] == "query"]
+    cfg = LocalFeatureConfig()
+    ex = SiftExtractor(cfg)
+
+    def extract(r):
+        small, _ = resize_max_side(load_image(EC.data_dir() / r["image_path"]), int(cfg.max_side))
+        return ex.extract(small).descriptors
+
+    g = [extract(gal[i]) for i in rng.choice(len(gal), n_gallery, replace=False)]
+    q = [extract(qry[i]) for i in np.linspace(0, len(qry) - 1, n_queries).round().astype(int)]
+    return g, q
+
+
+def synthetic_bundle(path: Path, n: int, k: int, tree, p_word, rng, counts_pool, model_path: Path) -> list[ClusterIndex]:
+    """A real bundle on disk: k balanced clusters over the same real tree, synthetic word streams,
+    random global descriptors around random centroids, and the real embedded model."""
+    from vforest.builder.extract import load_model
+    from vforest.format import write_bundle
+    from vforest.format.model import (BundleContent, Decomposition, GlobalDescriptorConfig, ImageRecord,
+                                      LocalFeatureConfig)
+
+    onnx_bytes, model = load_model(model_path)
+    sizes = np.full(k, n // k)
+    sizes[: n - sizes.sum()] += 1
+    clusters, start = [], 0
+    for c in range(k):
+        counts, words = synth(rng, int(sizes[c]), counts_pool, p_word)
+        clusters.append(index_from_words(tree, words, counts, start))
+        start += int(sizes[c])
+    centroids = rng.standard_normal((k, GLOBAL_DIM)).astype(np.float32)
+    centroids /= np.linalg.norm(centroids, axis=1, keepdims=True)
+    labels = np.repeat(np.arange(k), sizes)
+    desc = centroids[labels] + 0.3 * rng.standard_normal((n, GLOBAL_DIM)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    out_dim = int(model.output_dim)
+    content = BundleContent(
+        producer="vforest eval_scale (synthetic)", created_unix=0, model=model,
+        global_config=GlobalDescriptorConfig(
+            preset="compact", distance="l2", l2_normalize=True, dim=GLOBAL_DIM,
+            whitening_mean=np.zeros(out_dim, np.float32),
+            whitening_matrix=(rng.standard_normal((GLOBAL_DIM, out_dim)) / np.sqrt(out_dim)).astype(np.float32)),
+        local_config=LocalFeatureConfig(),
+        decomposition=Decomposition(algorithm="kmeans++", k=k, distance="l2", centroids=centroids,
+                                    cluster_sizes=sizes.astype(np.int64), balance=float(n / (k * sizes.max())),
+                                    distortion=0.0, seed=0),
+        clusters=clusters,
+        images=[ImageRecord(image_id=f"s{i:07d}", place=f"p{i // 4}", source=f"s{i:07d}.jpg", cluster=int(labels[i]))
+                for i in range(n)],
+        image_descriptors=desc.astype(np.float16), onnx_model=onnx_bytes, build_report_json="{}")
+    write_bundle(path, content, zstd_level=1)
+    return clusters
+
+
+def run(sizes, n_queries=40, seed=0, log=print, workdir: Path = Path("/tmp/vforest_cache/eval_scale")):
     import eval_common as EC
     from vforest.builder.vocabulary import train_vocabulary_tree
-    from vforest.sdk.query import ClusterHits
-    from vforest.sdk.scoring import hybrid_merge
-    from vforest.sdk.vocabulary import bow_vector, quantize, score_cluster
+    from vforest.sdk import Index, QueryFeatures
+    from vforest.sdk.vocabulary import quantize
 
+    workdir.mkdir(parents=True, exist_ok=True)
+    model_path, _ = EC.export("effnet_gem")
     rng = np.random.default_rng(seed)
-    sift = EC.sift_features()
-    splits = sift["splits"]
-    per = sift["per_image"]
-    gal = [per[i] for i in np.flatnonzero(splits == "gallery")]
-    qry = [per[i] for i in np.flatnonzero(splits == "query")]
+    gal, queries = local_features_sample(rng, n_gallery=420, n_queries=n_queries)
     counts_pool = np.array([len(d) for d in gal])
-    train = np.concatenate([gal[i] for i in rng.choice(len(gal), 120, replace=False)])
-    sample = np.concatenate([gal[i] for i in rng.choice(len(gal), 300, replace=False)])
-    queries = [qry[i] for i in np.linspace(0, len(qry) - 1, n_queries).round().astype(int)]
-    del sift, per
+    train = np.concatenate(gal[:120])
+    sample = np.concatenate(gal[120:])
     trees = {}
     for w, (b, d) in {1000: (10, 3), 10000: (10, 4)}.items():
         t0 = time.perf_counter()
@@ -98,55 +157,50 @@ def run(sizes, n_queries=40, seed=0, log=print):
         log(f"tree W={w}: {trees[w][0].n_words} words ({time.perf_counter() - t0:.0f} s)")
     rows = []
     for n in sizes:
-        configs = [("flat BoW", 1, 10000, 1), ("flat BoW", 1, 1000, 1)]
         k = int(min(1000, max(10, n // 100)))
-        configs += [("DCNN-vForest", k, 1000, 1), ("DCNN-vForest", k, 1000, 3)]
+        configs = [("flat BoW", 1, 10000, 1), ("flat BoW", 1, 1000, 1), ("DCNN-vForest", k, 1000, 1),
+                   ("DCNN-vForest", k, 1000, 3)]
         built = {}
-        for method, kk, w, l in configs:
-            key = (kk, w)
-            if key not in built:
+        for _, kk, w, _ in configs:
+            if (kk, w) not in built:
                 tree, pw = trees[w]
-                rss0 = rss_bytes()
+                path = workdir / f"n{n}_k{kk}_w{w}.vfb"
                 t0 = time.perf_counter()
-                sizes_c = np.full(kk, n // kk)
-                sizes_c[: n - sizes_c.sum()] += 1
-                clusters, start = [], 0
-                for c in range(kk):
-                    counts, words = synth(rng, int(sizes_c[c]), counts_pool, pw)
-                    clusters.append(index_from_words(tree, words, counts, start))
-                    start += int(sizes_c[c])
-                centroids = rng.standard_normal((kk, 512)).astype(np.float32)
-                built[key] = (clusters, centroids, time.perf_counter() - t0, rss_bytes() - rss0)
-                log(f"n={n} built k={kk} W={w} in {built[key][2]:.1f} s")
-            clusters, centroids, bs, drss = built[key]
-            ms, resident = [], []
-            gq = rng.standard_normal(512).astype(np.float32)
-            for qd in queries:
-                t0 = time.perf_counter()
-                d = centroids - gq[None]
-                order = np.argsort(np.einsum("ij,ij->i", d, d), kind="stable")[:l]
-                per_c = []
-                for c in order:
-                    cl = clusters[int(c)]
-                    wid, wts = bow_vector(quantize(cl.tree, qd), cl.idf)
-                    loc, sc = score_cluster(cl, wid, wts)
-                    per_c.append(ClusterHits(int(c), cl.image_start + np.asarray(loc, np.int64), np.asarray(sc, np.float64),
-                                             int(cl.image_count), np.zeros(0, np.int32), 0))
-                hybrid_merge(per_c, gq, np.zeros((0, 512), np.float16), global_weight=0.0)
-                ms.append((time.perf_counter() - t0) * 1e3)
-                resident.append(sum(cluster_bytes(clusters[int(c)]) for c in order))
-            total = sum(cluster_bytes(c, with_tree=False) for c in clusters) + cluster_bytes(clusters[0]) \
-                - cluster_bytes(clusters[0], with_tree=False)
-            # trees: one per cluster in a real forest
-            total_forest = sum(cluster_bytes(c) for c in clusters)
+                clusters = synthetic_bundle(path, n, kk, tree, pw, rng, counts_pool, model_path)
+                total = (sum(cluster_bytes(c) for c in clusters) if kk > 1 else cluster_bytes(clusters[0]))
+                postings = int(sum(int(c.inverted.offsets[-1]) for c in clusters))
+                del clusters
+                # a cache that holds the whole index: the comparison is of search work, not of decoding
+                index = Index.open(path, cache_bytes=8 << 30)
+                built[(kk, w)] = (index, total, postings, time.perf_counter() - t0, path.stat().st_size)
+                log(f"n={n} wrote and opened k={kk} W={w} ({path.stat().st_size / 1e6:.0f} MB) "
+                    f"in {built[(kk, w)][3]:.1f} s")
+        feats = [QueryFeatures(image_bgr=None, global_descriptor=(g / np.linalg.norm(g)).astype(np.float32),
+                               keypoints=np.zeros((len(qd), 4), np.float32), descriptors=qd, scale=1.0)
+                 for qd, g in zip(queries, rng.standard_normal((len(queries), GLOBAL_DIM)).astype(np.float32))]
+        ms = {c: [] for c in configs}
+        resident = {c: [] for c in configs}
+        for warm in (True, False):  # a first pass decodes every cluster the queries visit
+            for qi, f in enumerate(feats):
+                for j in range(len(configs)):  # every configuration on each query, in rotation
+                    cfg = configs[(qi + j) % len(configs)]
+                    index = built[(cfg[1], cfg[2])][0]
+                    res = index.search(f, visit=cfg[3], global_weight=0.0)
+                    if not warm:
+                        ms[cfg].append(res.timings.search)
+                        resident[cfg].append(sum(index.bundle.cluster_info(c).decoded_bytes for c in res.clusters_visited))
+        for cfg in configs:
+            method, kk, w, l = cfg
+            _, total, postings, bs, size = built[(kk, w)]
             rows.append(dict(n=n, method=method, k=kk, words_per_tree=w, l=l,
-                             search_ms_p50=float(np.percentile(ms, 50)), search_ms_p95=float(np.percentile(ms, 95)),
-                             index_bytes=int(total_forest if kk > 1 else total),
-                             resident_bytes_per_query=int(np.mean(resident)),
-                             build_rss_growth_bytes=int(drss), synth_build_s=bs,
-                             postings=int(sum(int(c.inverted.offsets[-1]) for c in clusters))))
+                             search_ms_p50=float(np.percentile(ms[cfg], 50)),
+                             search_ms_p95=float(np.percentile(ms[cfg], 95)),
+                             index_bytes=int(total), bundle_bytes=int(size),
+                             resident_bytes_per_query=int(np.mean(resident[cfg])), synth_build_s=bs, postings=postings))
             log(f"n={n} {method} k={kk} W={w} l={l}: p50 {rows[-1]['search_ms_p50']:.2f} ms, "
                 f"index {rows[-1]['index_bytes'] / 1e6:.1f} MB, resident/query {rows[-1]['resident_bytes_per_query'] / 1e6:.1f} MB")
+        for index, *_ in built.values():
+            index.close()
         del built
     return rows
 
@@ -196,7 +250,9 @@ def main(argv=None) -> int:
           "descriptors per point, 2 shared CPU cores (noisy). See the script's docstring for how the databases are "
           "synthesised (real trees, real per-image descriptor counts and word frequencies, images independent). "
           "Accuracy is not measured here. Index bytes are uncompressed BoW arrays (trees, idf, inverted files, norms); "
-          "resident = decoded index bytes a query needs (the bundle reader's decoded-cluster cache).", "",
+          "resident = decoded index bytes a query needs (the index's cluster cache). Every figure is the SDK's "
+          "search stage from `Index.search` on real bundles, configurations interleaved query by query; load "
+          f"average {os.getloadavg()[0]:.1f} at the end of the run.", "",
           "![scale](eval_scale.png)", "",
           "| n | method | k | words/tree | l | search p50 ms | search p95 ms | index MB | resident/query MB | postings |",
           "|---|---|---|---|---|---|---|---|---|---|"]
