@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -187,3 +188,289 @@ def make_synthetic_content(
         onnx_model=onnx_model,
         build_report_json=json.dumps({"synthetic": True, "seed": seed, "n_images": n_images}, sort_keys=True),
     )
+
+
+# --------------------------------------------------------------------------- hostile bundles
+# Tools to take a bundle file apart and put it back with every checksum recomputed, so tests and
+# the fuzzer (format/fuzz.py) reach the semantic checks instead of stopping at a CRC.
+
+#: FlatBuffers layout of vforest.fbs: table -> [(field, slot, kind)]; kind is a struct format for
+#: scalars, "str" for strings, "vec" for scalar vectors, a table name, or "[Table]" for a vector of tables.
+SCHEMA: dict[str, list[tuple[str, int, str]]] = {
+    "Bundle": [("format_major", 0, "<H"), ("format_minor", 1, "<H"), ("producer", 2, "str"), ("created_unix", 3, "<q"),
+               ("model", 4, "ModelDescriptor"), ("global_config", 5, "GlobalDescriptorConfig"),
+               ("local_config", 6, "LocalFeatureConfig"), ("decomposition", 7, "Decomposition"), ("clusters", 8, "[Cluster]"),
+               ("images", 9, "Images"), ("image_descriptors_section", 10, "<i"), ("build_report_json", 11, "str")],
+    "ModelDescriptor": [("architecture", 0, "str"), ("weights", 1, "str"), ("input_size", 2, "<I"), ("mean", 3, "vec<d"),
+                        ("std", 4, "vec<d"), ("pooling", 5, "str"), ("output_dim", 6, "<I"), ("quantization", 7, "str"),
+                        ("onnx_sha256", 8, "str"), ("input_name", 9, "str"), ("output_name", 10, "str"), ("gem_p", 11, "<d"),
+                        ("onnx_section", 12, "<i")],
+    "GlobalDescriptorConfig": [("preset", 0, "str"), ("distance", 1, "str"), ("l2_normalize", 2, "<B"), ("dim", 3, "<I"),
+                               ("whitening_mean_section", 4, "<i"), ("whitening_matrix_section", 5, "<i")],
+    "LocalFeatureConfig": [("kind", 0, "str"), ("max_features", 1, "<I"), ("max_side", 2, "<I"), ("rootsift", 3, "<B"),
+                           ("descriptor_dim", 4, "<I")],
+    "Decomposition": [("algorithm", 0, "str"), ("k", 1, "<I"), ("distance", 2, "str"), ("centroids_section", 3, "<i"),
+                      ("cluster_sizes_section", 4, "<i"), ("balance", 5, "<d"), ("distortion", 6, "<d"), ("seed", 7, "<q")],
+    "VocabularyTree": [("branching", 0, "<I"), ("depth", 1, "<I"), ("n_nodes", 2, "<I"), ("n_words", 3, "<I"),
+                       ("centres_section", 4, "<i"), ("children_section", 5, "<i"), ("node_word_section", 6, "<i")],
+    "InvertedFile": [("nnz", 0, "<Q"), ("offsets_section", 1, "<i"), ("images_section", 2, "<i"), ("weights_section", 3, "<i")],
+    "Cluster": [("image_start", 0, "<Q"), ("image_count", 1, "<Q"), ("tree", 2, "VocabularyTree"), ("idf_section", 3, "<i"),
+                ("inverted", 4, "InvertedFile"), ("norms_l1_section", 5, "<i"), ("norms_l2_section", 6, "<i"),
+                ("score_mean", 7, "<d"), ("score_std", 8, "<d")],
+    "Images": [("count", 0, "<Q"), ("cluster_section", 1, "<i"), ("flags_section", 2, "<i"), ("position_section", 3, "<i"),
+               ("heading_section", 4, "<i"), ("string_offsets_section", 5, "<i"), ("string_data_section", 6, "<i")],
+}
+
+
+@dataclass(frozen=True)
+class MetaField:
+    """A field present in the metadata buffer: ``path`` like ``clusters/1/tree/branching``."""
+
+    path: str
+    kind: str  # struct format ("<I", ...), "str" or "vec<d"
+    pos: int  # absolute byte position of the scalar / of the string or vector length prefix
+
+
+def zstd_rle_frame(n: int, byte: int = 0, *, body: Optional[bytes] = None) -> bytes:
+    """A zstd frame declaring ``n`` content bytes, made of RLE blocks of ``byte`` (the densest frame zstd has).
+
+    With ``body`` the frame header is followed by ``body`` instead of the blocks (a frame that
+    declares ``n`` bytes but is broken after its header).  Built by hand so a test can declare
+    gigabytes in kilobytes without compressing them.
+    """
+    import struct
+
+    head = struct.pack("<IBB", 0xFD2FB528, 0b11000000, 0x50) + struct.pack("<Q", n)  # 8-byte FCS, 1 MiB window
+    if body is not None:
+        return head + body
+    block = 1 << 17
+    full, rest = divmod(n, block)
+    sizes = [block] * full + ([rest] if rest or not full else [])
+    out = [head]
+    for j, s in enumerate(sizes):
+        last = 1 if j == len(sizes) - 1 else 0
+        out.append(((s << 3) | (1 << 1) | last).to_bytes(3, "little") + bytes([byte]))
+    return b"".join(out)
+
+
+class BundleParts:
+    """A bundle file taken apart: metadata buffer, section entries and stored payloads.
+
+    Edit ``meta`` (through :meth:`set_field`), entries and payloads (through :meth:`set_array` or
+    :meth:`set_stored`), then :meth:`to_bytes` lays the file out again as the writer does and
+    recomputes every section CRC and the header CRC.  Nothing is validated: this makes hostile
+    bundles on purpose.
+    """
+
+    def __init__(self, data: bytes) -> None:
+        from . import layout as L
+
+        h = L.HEADER_STRUCT.unpack(data[: L.HEADER_SIZE])
+        mo, ml, to, tl, n = h[7], h[8], h[9], h[10], h[11]
+        self.version = (h[2], h[3])
+        self.meta = bytearray(data[mo : mo + ml])
+        self.entries = np.frombuffer(data[to : to + tl], dtype=L.SECTION_DTYPE, count=n).copy()
+        self.payloads = [bytes(data[int(e["offset"]) : int(e["offset"]) + int(e["length"])]) for e in self.entries]
+
+    @classmethod
+    def read(cls, path) -> "BundleParts":
+        with open(path, "rb") as f:
+            return cls(f.read())
+
+    def copy(self) -> "BundleParts":
+        other = object.__new__(BundleParts)
+        other.version, other.meta, other.entries, other.payloads = self.version, bytearray(self.meta), self.entries.copy(), list(self.payloads)
+        return other
+
+    # ---------------------------------------------------------------- sections
+    def index(self, name: str) -> int:
+        hits = np.flatnonzero(self.entries["name"] == name.encode())
+        if not hits.size:
+            raise KeyError(name)
+        return int(hits[0])
+
+    def name(self, i: int) -> str:
+        return bytes(self.entries["name"][i]).decode("utf-8", "replace")
+
+    def array(self, i: int) -> np.ndarray:
+        """Section ``i`` decoded as the section table describes it (a writable copy)."""
+        import zstandard
+
+        from . import layout as L
+
+        e = self.entries[i]
+        raw = self.payloads[i]
+        if int(e["codec"]) == L.CODEC_ZSTD:
+            raw = zstandard.ZstdDecompressor().decompress(raw, max_output_size=int(e["uncompressed_length"]))
+        shape = tuple(int(x) for x in e["shape"][: int(e["ndim"])])
+        return np.frombuffer(raw, dtype=L.DTYPE_CODES[int(e["dtype"])]).reshape(shape).copy()
+
+    def set_array(self, i: int, arr: np.ndarray, *, codec: Optional[str] = None) -> None:
+        """Replace section ``i`` with ``arr`` (its dtype and shape), keeping the codec unless told."""
+        import zstandard
+
+        from . import layout as L
+
+        arr = np.ascontiguousarray(arr)
+        raw = arr.tobytes()
+        c = (L.CODEC_ZSTD if codec == "zstd" else L.CODEC_RAW) if codec else int(self.entries[i]["codec"])
+        stored = zstandard.ZstdCompressor(level=3, write_content_size=True).compress(raw) if c == L.CODEC_ZSTD else raw
+        self.set_stored(i, stored, codec=c, uncompressed_length=len(raw), dtype=arr.dtype.str, shape=arr.shape)
+
+    def set_stored(self, i: int, stored: bytes, *, codec: int, uncompressed_length: int, dtype: str, shape: tuple[int, ...]) -> None:
+        """Replace section ``i``'s stored bytes and declared layout verbatim."""
+        from . import layout as L
+
+        e = self.entries[i]
+        e["codec"], e["uncompressed_length"] = codec, uncompressed_length
+        e["dtype"], e["ndim"] = L.DTYPE_TO_CODE[np.dtype(dtype).str], len(shape)
+        e["shape"] = list(shape) + [0] * (L.MAX_NDIM - len(shape))
+        self.payloads[i] = bytes(stored)
+
+    # ---------------------------------------------------------------- metadata
+    def fields(self) -> list[MetaField]:
+        """Every scalar, string and scalar vector present in the metadata (absent = schema default, not editable)."""
+        import flatbuffers
+
+        buf = bytes(self.meta)
+        out: list[MetaField] = []
+
+        def walk(tab: "flatbuffers.table.Table", tname: str, prefix: str) -> None:
+            for fname, slot, kind in SCHEMA[tname]:
+                o = tab.Offset(4 + 2 * slot)
+                if not o:
+                    continue
+                p = tab.Pos + o
+                path = prefix + fname
+                if kind in ("str",) or kind.startswith("vec"):
+                    out.append(MetaField(path, kind, tab.Indirect(p)))
+                elif kind.startswith("["):
+                    start, n = tab.Vector(o), tab.VectorLen(o)
+                    for j in range(min(n, 4096)):
+                        walk(flatbuffers.table.Table(buf, tab.Indirect(start + 4 * j)), kind[1:-1], f"{path}/{j}/")
+                elif kind in SCHEMA:
+                    walk(flatbuffers.table.Table(buf, tab.Indirect(p)), kind, path + "/")
+                else:
+                    out.append(MetaField(path, kind, p))
+
+        root = flatbuffers.table.Table(buf, int.from_bytes(buf[:4], "little"))
+        walk(root, "Bundle", "")
+        return out
+
+    def field(self, path: str) -> MetaField:
+        for f in self.fields():
+            if f.path == path:
+                return f
+        raise KeyError(f"{path} is not present in the metadata")
+
+    def get_field(self, path: str):
+        import struct
+
+        f = self.field(path)
+        if f.kind == "str":
+            n = int.from_bytes(self.meta[f.pos : f.pos + 4], "little")
+            return bytes(self.meta[f.pos + 4 : f.pos + 4 + n])
+        if f.kind.startswith("vec"):
+            n = int.from_bytes(self.meta[f.pos : f.pos + 4], "little")
+            return list(struct.unpack_from(f"<{n}{f.kind[4:]}", self.meta, f.pos + 4))
+        return struct.unpack_from(f.kind, self.meta, f.pos)[0]
+
+    def set_field(self, path: str, value) -> None:
+        """Overwrite a present field in place: a scalar, a string of the same byte length, or a vector's values."""
+        import struct
+
+        f = self.field(path)
+        if f.kind == "str":
+            n = int.from_bytes(self.meta[f.pos : f.pos + 4], "little")
+            value = bytes(value)
+            if len(value) != n:
+                raise ValueError(f"{path}: a string of {n} bytes can only be replaced by {n} bytes")
+            self.meta[f.pos + 4 : f.pos + 4 + n] = value
+        elif f.kind.startswith("vec"):
+            n = int.from_bytes(self.meta[f.pos : f.pos + 4], "little")
+            vals = list(value)[:n] + [0] * max(0, n - len(list(value)))
+            struct.pack_into(f"<{n}{f.kind[4:]}", self.meta, f.pos + 4, *vals)
+        else:
+            struct.pack_into(f.kind, self.meta, f.pos, value)
+
+    # ---------------------------------------------------------------- bytes
+    def to_bytes(self) -> bytes:
+        """The file, laid out as the writer does, with every section CRC and the header CRC recomputed."""
+        import zlib
+
+        from . import layout as L
+
+        meta = bytes(self.meta)
+        tab = self.entries.copy()
+        table_off = L.align(L.HEADER_SIZE + len(meta))
+        pos = L.align(table_off + len(tab) * L.SECTION_ENTRY_SIZE)
+        for i, payload in enumerate(self.payloads):
+            pos = L.align(pos)
+            tab[i]["offset"], tab[i]["length"], tab[i]["crc32"] = pos, len(payload), zlib.crc32(payload)
+            pos += len(payload)
+        file_size = L.align(pos)
+        table = tab.tobytes()
+        head = L.HEADER_STRUCT.pack(L.MAGIC, L.FILE_IDENTIFIER, self.version[0], self.version[1], L.HEADER_SIZE, 0, file_size,
+                                    L.HEADER_SIZE, len(meta), table_off, len(table), len(tab), L.SECTION_ENTRY_SIZE, b"", 0)[: L.HEADER_CRC_OFFSET]
+        crc = zlib.crc32(table, zlib.crc32(meta, zlib.crc32(head)))
+        out = bytearray(file_size)
+        out[: L.HEADER_SIZE] = head + crc.to_bytes(4, "little")
+        out[L.HEADER_SIZE : L.HEADER_SIZE + len(meta)] = meta
+        out[table_off : table_off + len(table)] = table
+        for i, payload in enumerate(self.payloads):
+            o = int(tab[i]["offset"])
+            out[o : o + len(payload)] = payload
+        return bytes(out)
+
+    def write(self, path) -> None:
+        with open(path, "wb") as f:
+            f.write(self.to_bytes())
+
+
+def tiny_onnx_model(seed: int = 0, input_size: int = 32, output_dim: int = 32) -> bytes:
+    """A small random-init conv net, (N,3,S,S) -> conv(S/8)/(S/8) -> relu -> global average pool -> (N, output_dim).
+
+    Real ONNX (needs the ``onnx`` package, a build dependency), so a synthetic bundle can be
+    opened and queried by the SDK.
+    """
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(seed)
+    k = max(1, input_size // 8)
+    w = (rng.standard_normal((output_dim, 3, k, k)) * 0.2).astype(np.float32)
+    b = (rng.standard_normal(output_dim) * 0.1).astype(np.float32)
+    nodes = [
+        helper.make_node("Conv", ["image", "W", "B"], ["c"], strides=[k, k], kernel_shape=[k, k]),
+        helper.make_node("Relu", ["c"], ["r"]),
+        helper.make_node("GlobalAveragePool", ["r"], ["p"]),
+        helper.make_node("Flatten", ["p"], ["descriptor"], axis=1),
+    ]
+    graph = helper.make_graph(
+        nodes, "tiny",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, ["N", 3, input_size, input_size])],
+        [helper.make_tensor_value_info("descriptor", TensorProto.FLOAT, ["N", output_dim])],
+        initializer=[numpy_helper.from_array(w, "W"), numpy_helper.from_array(b, "B")],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)], producer_name="vforest-format-testing")
+    model.ir_version = 8
+    return model.SerializeToString()
+
+
+def make_queryable_content(n_images: int = 24, n_clusters: int = 3, dim: int = 16, seed: int = 0, **kw) -> BundleContent:
+    """Synthetic content with a real embedded ONNX model, so ``vforest.sdk.Index`` can open and query it."""
+    onnx_bytes = tiny_onnx_model(seed, input_size=32, output_dim=2 * dim)
+    c = make_synthetic_content(n_images, n_clusters, dim, seed, onnx_model=onnx_bytes, whitening=True, **kw)
+    c.model.input_size = 32
+    c.model.quantization = "fp32"
+    c.model.pooling = "mac"
+    c.local_config.max_features = 200
+    c.local_config.max_side = 128
+    return c
+
+
+def query_image(seed: int = 0, side: int = 96) -> np.ndarray:
+    """A textured 8-bit BGR image with plenty of SIFT keypoints."""
+    rng = np.random.default_rng(seed)
+    img = (rng.random((side // 8, side // 8, 3)) * 255).astype(np.uint8)
+    return np.ascontiguousarray(np.kron(img, np.ones((8, 8, 1), np.uint8)))
