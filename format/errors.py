@@ -37,6 +37,10 @@ class DecompressionError(CorruptBundleError):
     """A compressed section is malformed or decodes to a size other than declared."""
 
 
+class BundleLimitError(BundleError):
+    """The bundle declares more than this reader allows (a size limit, or memory it cannot get)."""
+
+
 class BundleClosedError(BundleError):
     """The bundle was used after :meth:`Bundle.close`."""
 

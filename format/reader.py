@@ -8,6 +8,7 @@ checked before use, and any failure is a :class:`BundleError` subclass.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import mmap
@@ -29,6 +30,7 @@ from .errors import (
     BundleClosedError,
     BundleError,
     BundleIOError,
+    BundleLimitError,
     CorruptBundleError,
     DecompressionError,
     ForeignFileError,
@@ -47,7 +49,7 @@ from .model import (
     ModelDescriptor,
     VocabularyTree,
 )
-from .validate import check_cluster_arrays
+from . import validate as V
 
 PathLike = Union[str, "os.PathLike[str]"]
 F = TypeVar("F", bound=Callable[..., Any])
@@ -61,6 +63,8 @@ MAX_SECTIONS = 1 << 20
 
 #: Default ceiling for one decoded section (a vocabulary tree of ~8M nodes).
 DEFAULT_MAX_SECTION_BYTES = 2 << 30
+#: Default ceiling for one cluster: its sections decoded plus the SDK's descent tables (SPEC.md §8).
+DEFAULT_MAX_CLUSTER_BYTES = 1 << 30
 
 # Exceptions that code reading untrusted bytes may raise; converted to CorruptBundleError.
 _LOW_LEVEL_ERRORS = (
@@ -86,6 +90,9 @@ def _guard(where: str) -> Callable[[F], F]:
                 return fn(*args, **kwargs)
             except BundleError:
                 raise
+            except MemoryError:
+                path = getattr(args[0], "path", "?") if args else "?"
+                raise BundleLimitError(f"{path}: {where}: out of memory while reading the bundle") from None
             except _LOW_LEVEL_ERRORS as exc:
                 path = getattr(args[0], "path", "?") if args else "?"
                 raise CorruptBundleError(f"{path}: {where}: malformed data ({type(exc).__name__}: {exc})") from exc
@@ -134,6 +141,50 @@ class Section:
     crc32: int
 
 
+#: Embedded models larger than this are hashed while streaming, before their buffer is allocated.
+_STREAM_HASH_BYTES = 64 << 20
+
+_ITEMSIZE = {code: np.dtype(dt).itemsize for code, dt in L.DTYPE_CODES.items()}
+
+
+@dataclass(frozen=True)
+class _Declared:
+    index: int
+    codec: str
+    uncompressed_length: int
+
+
+#: Cluster table fields read at open: name -> (table, vtable slot, struct format, schema default).  Slots as in vforest.fbs.
+_CLUSTER_FIELDS = {
+    "image_start": ("cluster", 0, "<Q", 0), "image_count": ("cluster", 1, "<Q", 0), "idf": ("cluster", 3, "<i", -1),
+    "norms_l1": ("cluster", 5, "<i", -1), "norms_l2": ("cluster", 6, "<i", -1), "score_mean": ("cluster", 7, "<d", 0.0),
+    "score_std": ("cluster", 8, "<d", 1.0),
+    "branching": ("tree", 0, "<I", 0), "depth": ("tree", 1, "<I", 0), "n_nodes": ("tree", 2, "<I", 0), "n_words": ("tree", 3, "<I", 0),
+    "tree.centres": ("tree", 4, "<i", -1), "tree.children": ("tree", 5, "<i", -1), "tree.node_word": ("tree", 6, "<i", -1),
+    "nnz": ("inverted", 0, "<Q", 0), "inverted.offsets": ("inverted", 1, "<i", -1), "inverted.images": ("inverted", 2, "<i", -1),
+    "inverted.weights": ("inverted", 3, "<i", -1),
+}
+_CLUSTER_SECTIONS = ("tree.centres", "tree.children", "tree.node_word", "idf", "inverted.offsets", "inverted.images",
+                     "inverted.weights", "norms_l1", "norms_l2")
+
+
+def _vtable(buf: bytes, pos: int) -> tuple[int, ...]:
+    """Field offsets of the FlatBuffers table at ``pos`` (one read of its vtable)."""
+    vt = pos - struct.unpack_from("<i", buf, pos)[0]
+    vlen = struct.unpack_from("<H", buf, vt)[0]
+    if vlen < 4 or vt < 0 or pos < 0:
+        raise struct.error("bad vtable")
+    return struct.unpack_from(f"<{(vlen - 4) // 2}H", buf, vt + 4)
+
+
+def _subtable(buf: bytes, pos: int, offs: tuple[int, ...], slot: int) -> Optional[int]:
+    o = offs[slot] if slot < len(offs) else 0
+    if not o:
+        return None
+    p = pos + o
+    return p + struct.unpack_from("<I", buf, p)[0]
+
+
 @dataclass(frozen=True)
 class ClusterInfo:
     """Per-cluster facts available without decoding any section."""
@@ -148,6 +199,7 @@ class ClusterInfo:
     score_mean: float
     score_std: float
     decoded_bytes: int = 0  # bytes this cluster occupies in the cache once decoded (size cache_bytes above the largest)
+    cost_bytes: int = 0  # all its sections decoded plus the SDK's descent tables: what max_cluster_bytes bounds
 
 
 class _LRU:
@@ -197,21 +249,24 @@ class _LRU:
 
 
 def open_bundle(
-    path: PathLike, *, cache_bytes: int = 64 << 20, max_section_bytes: int = DEFAULT_MAX_SECTION_BYTES
+    path: PathLike, *, cache_bytes: int = 64 << 20, max_section_bytes: int = DEFAULT_MAX_SECTION_BYTES,
+    max_cluster_bytes: int = DEFAULT_MAX_CLUSTER_BYTES,
 ) -> "Bundle":
-    """Open a bundle (O(1): header, metadata and section table only)."""
-    return Bundle(path, cache_bytes=cache_bytes, max_section_bytes=max_section_bytes)
+    """Open a bundle: header, metadata and section table, with every check that needs no section bytes."""
+    return Bundle(path, cache_bytes=cache_bytes, max_section_bytes=max_section_bytes, max_cluster_bytes=max_cluster_bytes)
 
 
 class Bundle:
     """A read-only, memory-mapped bundle.  Thread-safe; use as a context manager."""
 
-    def __init__(self, path: PathLike, *, cache_bytes: int = 64 << 20, max_section_bytes: int = DEFAULT_MAX_SECTION_BYTES) -> None:
+    def __init__(self, path: PathLike, *, cache_bytes: int = 64 << 20, max_section_bytes: int = DEFAULT_MAX_SECTION_BYTES,
+                 max_cluster_bytes: int = DEFAULT_MAX_CLUSTER_BYTES) -> None:
         self.path = str(path)
         self._closed = False
         self._mm: Optional[mmap.mmap] = None
         self._cache = _LRU(cache_bytes)
         self._max_section = int(max_section_bytes)
+        self._max_cluster = int(max_cluster_bytes)
         self._lock = threading.Lock()
         self._verified: set[int] = set()
         self._memo: dict[str, Any] = {}
@@ -255,6 +310,7 @@ class Bundle:
             os.close(fd)
         try:
             self._parse_front(size)
+            self._check_at_open()
         except BaseException:
             self._release()
             raise
@@ -314,6 +370,9 @@ class Bundle:
             tab = np.frombuffer(table, dtype=rec)
         self._tab = tab
         self._check_table(size)
+        # python copies of the fields the open checks read per section (one conversion, not one per access)
+        self._layout_rows = tab[["codec", "dtype", "ndim", "uncompressed_length"]].tolist()
+        self._shape_rows = tab["shape"].tolist()
         self._fb = self._root()
 
     def _check_table(self, size: int) -> None:
@@ -358,6 +417,72 @@ class Bundle:
         if fmaj != self.header.version_major:
             raise CorruptBundleError(f"{self.path}: metadata format version {fmaj}.{fmin} disagrees with header {self.header.version_major}.{self.header.version_minor}")
         return root
+
+    def _fail(self, where: str, problem: Optional[str]) -> None:
+        if problem:
+            raise CorruptBundleError(f"{self.path}: {where}: {problem}")
+
+    def _declared(self, ref: int, where: str, dtype: str, shape: tuple[Optional[int], ...]) -> Section:
+        """The section a metadata field refers to, its dtype and shape checked against what the counts imply
+        (``None`` = any extent); reads no section bytes."""
+        i = self._sec_index(ref, f"{where}_section")
+        codec, dt, nd, ulen = self._layout_rows[i]
+        got = tuple(self._shape_rows[i][:nd])
+        n = _ITEMSIZE[dt]
+        for d in got:
+            n *= d
+        if L.DTYPE_CODES[dt] != dtype or nd != len(shape) or n != ulen or any(w is not None and g != w for g, w in zip(got, shape)):
+            s = self.section(i)
+            self._check_section(s, where, dtype, len(shape))  # the precise message for dtype / ndim / byte length
+            want = tuple("*" if w is None else w for w in shape)
+            raise CorruptBundleError(f"{self.path}: {where}: section {i} ({s.name!r}) has shape {got}, expected {want}".replace("'*'", "*"))
+        return _Declared(i, "zstd" if codec == L.CODEC_ZSTD else "raw", ulen)
+
+    @_guard("open checks")
+    def _check_at_open(self) -> None:
+        """Everything checkable from the metadata and the section table alone (SPEC.md §8): configs,
+        dimensions, every cluster's counts, layout and decoded size, and the image partition."""
+        p, fb = self.path, self._fb
+        lc, m = self.local_config, self.model
+        self.producer, self.build_report_json  # noqa: B018 - valid UTF-8
+        for i, name in enumerate(self._tab["name"].tolist()):
+            try:
+                name.decode("utf-8")
+            except UnicodeDecodeError:
+                raise CorruptBundleError(f"{p}: section {i}: name is not UTF-8") from None
+        g = self._table(fb.GlobalConfig(), "global_config")
+        dim = int(g.Dim())
+        self._fail("global_config", V.check_distance("distance", self._text(g.Distance(), "global_config.distance")))
+        if dim < 1:
+            raise CorruptBundleError(f"{p}: global_config.dim is 0")
+        wm, wx = g.WhiteningMeanSection(), g.WhiteningMatrixSection()
+        if (wm == -1) != (wx == -1):
+            raise CorruptBundleError(f"{p}: global_config: whitening needs both whitening_mean and whitening_matrix, or neither")
+        if wm == -1 and dim != m.output_dim:
+            raise CorruptBundleError(f"{p}: global_config.dim {dim} != model.output_dim {m.output_dim} without whitening")
+        if wm != -1:
+            self._declared(wm, "global_config.whitening_mean", "<f4", (m.output_dim,))
+            self._declared(wx, "global_config.whitening_matrix", "<f4", (dim, m.output_dim))
+        d = self._table(fb.Decomposition(), "decomposition")
+        k = self.n_clusters
+        if int(d.K()) != k:
+            raise CorruptBundleError(f"{p}: decomposition.k = {int(d.K())} but {k} clusters")
+        self._fail("decomposition", V.check_distance("distance", self._text(d.Distance(), "decomposition.distance")))
+        self._declared(d.CentroidsSection(), "decomposition.centroids", "<f4", (k, dim))
+        self._declared(d.ClusterSizesSection(), "decomposition.cluster_sizes", "<i8", (k,))
+        n = self.n_images
+        im = self._table(fb.Images(), "images")
+        for ref, name, dt, shape in ((im.ClusterSection(), "cluster", "<i4", (n,)), (im.FlagsSection(), "flags", "|u1", (n,)),
+                                     (im.PositionSection(), "position", "<f4", (n, 3)), (im.HeadingSection(), "heading", "<f4", (n,)),
+                                     (im.StringOffsetsSection(), "string_offsets", "<u8", (3 * n + 1,)),
+                                     (im.StringDataSection(), "string_data", "|u1", (None,))):
+            s = self._declared(ref, f"images.{name}", dt, shape)
+        if s.uncompressed_length > 3 * n * V.MAX_IMAGE_STRING_BYTES:
+            raise CorruptBundleError(f"{p}: images.string_data: {s.uncompressed_length} bytes for {n} images, over "
+                                     f"{V.MAX_IMAGE_STRING_BYTES} bytes per string")
+        self._declared(fb.ImageDescriptorsSection(), "image_descriptors", "<f2", (n, dim))
+        infos = [self.cluster_info(c) for c in range(k)]
+        self._fail("clusters", V.check_partition([i.image_start for i in infos], [i.image_count for i in infos], n))
 
     # ------------------------------------------------------------ lifecycle
     def _release(self) -> None:
@@ -464,7 +589,7 @@ class Bundle:
         arr.flags.writeable = False
         return self._cache.put(index, arr)
 
-    def _decode(self, s: Section, where: str) -> bytearray:
+    def _decode(self, s: Section, where: str) -> np.ndarray:
         p, n = self.path, s.uncompressed_length
         tag = f"{p}: {where}: section {s.index} ({s.name!r})"
         if n > s.length * L.ZSTD_MAX_RATIO + 4096:
@@ -479,7 +604,10 @@ class Bundle:
                 raise DecompressionError(f"{tag}: not a zstd frame ({exc})") from None
             if fp.content_size != n:
                 raise DecompressionError(f"{tag}: zstd frame declares {fp.content_size} bytes, section table declares {n}")
-            out = bytearray(n)
+            try:  # uninitialised: pages are only touched as the frame fills them, so a broken frame costs little
+                out = np.empty(n, dtype=np.uint8)
+            except MemoryError:
+                raise BundleLimitError(f"{tag}: cannot allocate the {n} bytes it declares") from None
             got = 0
             try:
                 dctx = zstandard.ZstdDecompressor(max_window_size=L.ZSTD_MAX_WINDOW)
@@ -500,6 +628,35 @@ class Bundle:
         if got != n or extra:
             raise DecompressionError(f"{tag}: decodes to {'more than' if extra else got} bytes, declared {n}")
         return out
+
+    def _stream_sha256(self, s: Section, where: str) -> str:
+        """sha256 of a zstd section's content, decoded in 1 MiB pieces (the same frame checks as :meth:`_decode`)."""
+        tag = f"{self.path}: {where}: section {s.index} ({s.name!r})"
+        n = s.uncompressed_length
+        if n > s.length * L.ZSTD_MAX_RATIO + 4096 or n > self._max_section:
+            raise DecompressionError(f"{tag}: declares {n} uncompressed bytes from {s.length} stored, over what zstd or this reader allows")
+        h, got = hashlib.sha256(), 0
+        with memoryview(self._mmap()) as mv:
+            data = mv[s.offset : s.offset + s.length]
+            try:
+                fp = zstandard.get_frame_parameters(data)
+                if fp.content_size != n:
+                    raise DecompressionError(f"{tag}: zstd frame declares {fp.content_size} bytes, section table declares {n}")
+                dctx = zstandard.ZstdDecompressor(max_window_size=L.ZSTD_MAX_WINDOW)
+                with dctx.stream_reader(data, read_across_frames=False, closefd=False) as r:
+                    while got <= n:
+                        piece = r.read(1 << 20)
+                        if not piece:
+                            break
+                        got += len(piece)
+                        h.update(piece)
+            except zstandard.ZstdError as exc:
+                raise DecompressionError(f"{tag}: zstd error after {got} bytes: {exc}") from None
+            finally:
+                data.release()
+        if got != n:
+            raise DecompressionError(f"{tag}: decodes to {got} bytes, declared {n}")
+        return h.hexdigest()
 
     def _release_pages(self, offset: int, length: int) -> None:
         """Drop the mapped pages of a compressed section from this process's resident set.
@@ -570,7 +727,7 @@ class Bundle:
         for name, ln in (("mean", m.MeanLength()), ("std", m.StdLength())):
             if ln != 3:
                 raise CorruptBundleError(f"{self.path}: metadata: model.{name} has {ln} values, expected 3")
-        return ModelDescriptor(
+        md = ModelDescriptor(
             architecture=t(m.Architecture(), "architecture"),
             weights=t(m.Weights(), "weights"),
             input_size=int(m.InputSize()),
@@ -584,6 +741,8 @@ class Bundle:
             output_name=t(m.OutputName(), "output_name"),
             gem_p=float(m.GemP()),
         )
+        self._fail("model", V.check_model_descriptor(md.input_size, md.output_dim, md.mean, md.std, md.gem_p))
+        return md
 
     @_guard("model.onnx")
     def onnx_model_bytes(self) -> Optional[bytes]:
@@ -592,10 +751,16 @@ class Bundle:
         idx = self._sec_index(m.OnnxSection(), "model.onnx_section", required=False)
         if idx < 0:
             return None
-        data = self.array(idx, "model.onnx", dtype="|u1", ndim=1).tobytes()
         sec = self.section(idx)
-        self._release_pages(sec.offset, sec.length)  # the caller gets a copy; the mapped pages are not needed
         want = self.model.onnx_sha256.lower()
+        if want and sec.codec == "zstd" and sec.uncompressed_length > _STREAM_HASH_BYTES:
+            self._check_section(sec, "model.onnx", "|u1", 1)
+            self._verify_section(sec)
+            got = self._stream_sha256(sec, "model.onnx")  # a large model is hashed before a buffer is allocated for it
+            if got != want:
+                raise CorruptBundleError(f"{self.path}: embedded ONNX model: sha256 differs from model.onnx_sha256 {want}")
+        data = self.array(idx, "model.onnx", dtype="|u1", ndim=1).tobytes()
+        self._release_pages(sec.offset, sec.length)  # the caller gets a copy; the mapped pages are not needed
         if want and hashlib.sha256(data).hexdigest() != want:
             raise CorruptBundleError(f"{self.path}: embedded ONNX model: sha256 differs from model.onnx_sha256 {want}")
         return data
@@ -618,6 +783,11 @@ class Bundle:
             wx = self.array(i, "global_config.whitening_matrix", dtype="<f4", ndim=2)
             if wx.shape != (dim, out_dim if wm is None else wm.shape[0]):
                 raise CorruptBundleError(f"{self.path}: global_config.whitening_matrix: shape {wx.shape}, expected ({dim}, {out_dim if wm is None else wm.shape[0]})")
+        if wm is not None and wm.shape != (out_dim,):
+            raise CorruptBundleError(f"{self.path}: global_config.whitening_mean: shape {wm.shape}, expected ({out_dim},) = model.output_dim")
+        for name, arr in (("whitening_mean", wm), ("whitening_matrix", wx)):
+            if arr is not None:
+                self._fail("global_config", V.check_finite(name, arr))
         return GlobalDescriptorConfig(
             preset=self._text(g.Preset(), "global_config.preset"),
             distance=self._text(g.Distance(), "global_config.distance"),
@@ -634,13 +804,15 @@ class Bundle:
     @_guard("metadata: local_config")
     def _local(self) -> LocalFeatureConfig:
         c = self._table(self._fb.LocalConfig(), "local_config")
-        return LocalFeatureConfig(
+        lc = LocalFeatureConfig(
             kind=self._text(c.Kind(), "local_config.kind"),
             max_features=int(c.MaxFeatures()),
             max_side=int(c.MaxSide()),
             rootsift=bool(c.Rootsift()),
             descriptor_dim=int(c.DescriptorDim()),
         )
+        self._fail("local_config", V.check_local_config(lc.kind, lc.descriptor_dim, lc.max_features, lc.max_side))
+        return lc
 
     @property
     def decomposition(self) -> Decomposition:
@@ -656,6 +828,16 @@ class Bundle:
         sizes = self.array(self._sec_index(d.ClusterSizesSection(), "decomposition.cluster_sizes_section"), "decomposition.cluster_sizes", dtype="<i8", ndim=1)
         if cent.shape[0] != k or sizes.shape != (k,):
             raise CorruptBundleError(f"{self.path}: decomposition: centroids {cent.shape} / cluster_sizes {sizes.shape} do not match k={k}")
+        dim = self.global_config.dim
+        if cent.shape[1] != dim:
+            raise CorruptBundleError(f"{self.path}: decomposition.centroids: dimension {cent.shape[1]} != global_config.dim {dim}")
+        self._fail("decomposition", V.check_finite("centroids", cent))
+        counts = np.array([self.cluster_info(c).image_count for c in range(k)], dtype=np.int64)
+        if (bad := np.flatnonzero(sizes != counts)).size:
+            c = int(bad[0])
+            raise CorruptBundleError(f"{self.path}: decomposition.cluster_sizes[{c}] = {int(sizes[c])}, but cluster {c} holds {int(counts[c])} images")
+        if not (np.isfinite(d.Balance()) and np.isfinite(d.Distortion())):
+            raise CorruptBundleError(f"{self.path}: decomposition: balance / distortion not finite")
         return Decomposition(
             algorithm=self._text(d.Algorithm(), "decomposition.algorithm"),
             k=k,
@@ -693,20 +875,62 @@ class Bundle:
         i = self._cluster_index(i)
         return self._memoize(f"ci{i}", lambda: self._cluster_info(i))
 
+    def _cluster_fields(self, i: int) -> dict[str, Any]:
+        """The scalar fields and section references of cluster ``i`` (read straight from the vtables:
+        open reads every cluster, and the generated accessors cost tens of microseconds each)."""
+        key = f"cf{i}"
+        got = self._memo.get(key)
+        if got is not None:
+            return got
+        buf = self._meta
+        root = struct.unpack_from("<I", buf, 0)[0]
+        vec = _subtable(buf, root, _vtable(buf, root), 8)
+        if vec is None or i >= struct.unpack_from("<I", buf, vec)[0]:
+            raise CorruptBundleError(f"{self.path}: metadata: cluster {i} is missing")
+        elem = vec + 4 + 4 * i
+        pos = {"cluster": elem + struct.unpack_from("<I", buf, elem)[0]}
+        offs = {"cluster": _vtable(buf, pos["cluster"])}
+        for name, slot in (("tree", 2), ("inverted", 4)):
+            p = _subtable(buf, pos["cluster"], offs["cluster"], slot)
+            if p is None:
+                raise CorruptBundleError(f"{self.path}: metadata: cluster {i} {name} is missing")
+            pos[name], offs[name] = p, _vtable(buf, p)
+        out: dict[str, Any] = {}
+        for name, (table, slot, fmt, default) in _CLUSTER_FIELDS.items():
+            o = offs[table][slot] if slot < len(offs[table]) else 0
+            out[name] = struct.unpack_from(fmt, buf, pos[table] + o)[0] if o else default
+        self._memo[key] = out
+        return out
+
+    def _cluster_refs(self, i: int) -> dict[str, int]:
+        f = self._cluster_fields(i)
+        return {name: f[name] for name in _CLUSTER_SECTIONS}
+
     @_guard("metadata: cluster")
     def _cluster_info(self, i: int) -> ClusterInfo:
-        c = self._fb_cluster(i)
-        t = self._table(c.Tree(), f"cluster {i} tree")
-        inv = self._table(c.Inverted(), f"cluster {i} inverted file")
-        start, count = int(c.ImageStart()), int(c.ImageCount())
-        if start + count > self.n_images:
-            raise CorruptBundleError(f"{self.path}: cluster {i}: image range [{start}, {start + count}) outside 0..{self.n_images}")
-        decoded = 0
-        for ref in (t.CentresSection(), t.ChildrenSection(), t.NodeWordSection(), inv.OffsetsSection(), inv.ImagesSection(), inv.WeightsSection()):
-            if 0 <= ref < len(self._tab) and self._tab["codec"][ref] == L.CODEC_ZSTD:
-                decoded += int(self._tab["uncompressed_length"][ref])
-        return ClusterInfo(start, count, int(t.NWords()), int(t.NNodes()), int(inv.Nnz()), int(t.Branching()), int(t.Depth()),
-                           float(c.ScoreMean()), float(c.ScoreStd()), decoded)
+        """Counts checked against each other, every section's shape against the counts, and the decoded
+        size against ``max_cluster_bytes``: all before any byte of the cluster is decoded."""
+        p, w = self.path, f"cluster {i}"
+        f = self._cluster_fields(i)
+        start, count, n = f["image_start"], f["image_count"], self.n_images
+        if start > n or count > n - start:
+            raise CorruptBundleError(f"{p}: {w}: image range [{start}, {start + count}) outside 0..{n}")
+        self._fail(w, V.check_cluster_counts(f["branching"], f["depth"], f["n_nodes"], f["n_words"], f["nnz"], count,
+                                             f["score_mean"], f["score_std"]))
+        dim = self.local_config.descriptor_dim
+        layout = V.cluster_layout(f["n_nodes"], f["n_words"], f["nnz"], f["branching"], count, dim)
+        decoded = total = 0
+        for name in _CLUSTER_SECTIONS:
+            dt, shape = layout[name]
+            s = self._declared(f[name], f"{w} {name}", dt, shape)
+            total += s.uncompressed_length
+            decoded += s.uncompressed_length if s.codec == "zstd" else 0
+        cost = total + V.descent_table_bytes(f["n_nodes"], f["n_words"], f["branching"], dim)
+        if cost > self._max_cluster:
+            raise BundleLimitError(f"{p}: {w}: needs {cost} bytes (sections decoded + descent tables), over this reader's "
+                                   f"per-cluster limit of {self._max_cluster} (open with a larger max_cluster_bytes if you trust it)")
+        return ClusterInfo(start, count, f["n_words"], f["n_nodes"], f["nnz"], f["branching"], f["depth"], f["score_mean"],
+                           f["score_std"], decoded, cost)
 
     def cluster(self, i: int) -> ClusterIndex:
         """Cluster ``i`` with its tree and inverted file (decoded lazily, LRU-cached)."""
@@ -714,29 +938,20 @@ class Bundle:
 
     @_guard("cluster")
     def _cluster(self, i: int) -> ClusterIndex:
-        info = self.cluster_info(i)
-        c = self._fb_cluster(i)
-        t, inv = c.Tree(), c.Inverted()
+        info = self.cluster_info(i)  # shapes and the per-cluster byte cap were checked from the metadata
         w = f"cluster {i}"
-        si = lambda v, name: self._sec_index(v, f"{w} {name}")  # noqa: E731
-        centres = self.array(si(t.CentresSection(), "tree.centres"), f"{w} tree.centres", dtype="<f2", ndim=2)
-        children = self.array(si(t.ChildrenSection(), "tree.children"), f"{w} tree.children", dtype="<i4", ndim=2)
-        node_word = self.array(si(t.NodeWordSection(), "tree.node_word"), f"{w} tree.node_word", dtype="<i4", ndim=1)
-        idf = self.array(si(c.IdfSection(), "idf"), f"{w} idf", dtype="<f4", ndim=1)
-        offsets = self.array(si(inv.OffsetsSection(), "inverted.offsets"), f"{w} inverted.offsets", dtype="<i8", ndim=1)
-        images = self.array(si(inv.ImagesSection(), "inverted.images"), f"{w} inverted.images", dtype="<u4", ndim=1)
-        weights = self.array(si(inv.WeightsSection(), "inverted.weights"), f"{w} inverted.weights", dtype="<f4", ndim=1)
-        l1 = self.array(si(c.NormsL1Section(), "norms_l1"), f"{w} norms_l1", dtype="<f4", ndim=1)
-        l2 = self.array(si(c.NormsL2Section(), "norms_l2"), f"{w} norms_l2", dtype="<f4", ndim=1)
-        if centres.shape[0] != info.n_nodes or images.shape[0] != info.nnz:
-            raise CorruptBundleError(f"{self.path}: {w}: n_nodes/nnz in metadata ({info.n_nodes}/{info.nnz}) differ from the sections ({centres.shape[0]}/{images.shape[0]})")
-        if centres.shape[1] != self.local_config.descriptor_dim:
-            raise CorruptBundleError(f"{self.path}: {w}: tree centres have dimension {centres.shape[1]}, local_config.descriptor_dim is {self.local_config.descriptor_dim}")
+        layout = V.cluster_layout(info.n_nodes, info.n_words, info.nnz, info.branching, info.image_count, self.local_config.descriptor_dim)
+        arrays = {}
+        for name, ref in self._cluster_refs(i).items():  # one section at a time
+            dt, shape = layout[name]
+            arrays[name] = self.array(ref, f"{w} {name}", dtype=dt, ndim=len(shape))
+        centres, children, node_word = arrays["tree.centres"], arrays["tree.children"], arrays["tree.node_word"]
+        idf, offsets, images, weights = arrays["idf"], arrays["inverted.offsets"], arrays["inverted.images"], arrays["inverted.weights"]
+        l1, l2 = arrays["norms_l1"], arrays["norms_l2"]
         key = f"checked{i}"
         if key not in self._memo:  # semantic check once per cluster (arrays are cached or immutable)
-            problem = check_cluster_arrays(info.branching, centres, children, node_word, info.n_words, idf, offsets, images, weights, l1, l2, info.image_count)
-            if problem:
-                raise CorruptBundleError(f"{self.path}: {w}: {problem}")
+            self._fail(w, V.check_cluster_arrays(info.branching, centres, children, node_word, info.n_words, idf, offsets, images,
+                                                 weights, l1, l2, info.image_count, depth=info.depth))
             self._memo[key] = True
         tree = VocabularyTree(info.branching, info.depth, centres, children, node_word)
         return ClusterIndex(tree, idf, InvertedFile(offsets, images, weights), info.image_start, info.image_count, l1, l2,
@@ -770,6 +985,9 @@ class Bundle:
         for name, shape in (("cluster", (n,)), ("flags", (n,)), ("position", (n, 3)), ("heading", (n,)), ("offsets", (3 * n + 1,))):
             if cols[name].shape != shape:
                 raise CorruptBundleError(f"{self.path}: images.{name}: shape {cols[name].shape}, expected {shape} for {n} images")
+        self._fail("images", V.check_image_columns(cols["flags"], cols["position"], cols["heading"], cols["offsets"], cols["data"]))
+        infos = [self.cluster_info(c) for c in range(self.n_clusters)]
+        self._fail("images.cluster", V.check_image_clusters(cols["cluster"], [i.image_start for i in infos], [i.image_count for i in infos]))
         return cols
 
     def _image_record(self, cols: dict[str, np.ndarray], i: int, data: Union[bytes, np.ndarray]) -> ImageRecord:
@@ -809,10 +1027,7 @@ class Bundle:
     def images(self) -> list[ImageRecord]:
         """All image records (built once, then cached)."""
         def build() -> list[ImageRecord]:
-            cols = self._image_columns()
-            off = cols["offsets"]
-            if off.size and (off[0] != 0 or (np.diff(off.astype(np.int64, copy=False)) < 0).any() or int(off[-1]) > cols["data"].size):
-                raise CorruptBundleError(f"{self.path}: images.string_offsets: not rising from 0 within the {cols['data'].size}-byte pool")
+            cols = self._image_columns()  # string offsets checked there
             data = cols["data"].tobytes()
             return [self._image_record(cols, i, data) for i in range(self.n_images)]
 
@@ -829,6 +1044,9 @@ class Bundle:
         arr = self.array(i, "image_descriptors", dtype="<f2", ndim=2)
         if arr.shape[0] != self.n_images:
             raise CorruptBundleError(f"{self.path}: image_descriptors: {arr.shape[0]} rows for {self.n_images} images")
+        if arr.shape[1] != self.global_config.dim:
+            raise CorruptBundleError(f"{self.path}: image_descriptors: dimension {arr.shape[1]} != global_config.dim {self.global_config.dim}")
+        self._fail("image_descriptors", V.check_finite("image_descriptors", arr))
         return arr
 
     # --------------------------------------------------------------- content
@@ -865,18 +1083,11 @@ class Bundle:
             self._verify_section(s)
             if s.codec == "zstd":
                 self._decode(s, "verify")
+        # The open checks already ran; these run the content checks of every part (the same functions
+        # the SDK's first use of each part runs, so inspect refuses exactly what a query would).
         self.model, self.global_config, self.local_config, self.producer, self.build_report_json  # noqa: B018
-        dec = self.decomposition
-        desc = self.image_descriptors
-        if desc.shape[1] != self.global_config.dim or dec.centroids.shape[1] != self.global_config.dim:
-            raise CorruptBundleError(f"{self.path}: descriptor dim {desc.shape[1]} / centroid dim {dec.centroids.shape[1]} != global_config.dim {self.global_config.dim}")
+        self.decomposition, self.image_descriptors  # noqa: B018
         self.onnx_model_bytes()
-        recs = self.images()
-        total = sum(self.cluster_info(c).image_count for c in range(self.n_clusters))
-        if total != self.n_images:
-            raise CorruptBundleError(f"{self.path}: clusters hold {total} images, the bundle has {self.n_images}")
+        self.images()
         for c in range(self.n_clusters):
-            cl = self.cluster(c)
-            for j in range(cl.image_start, cl.image_start + cl.image_count):
-                if recs[j].cluster != c:
-                    raise CorruptBundleError(f"{self.path}: image {j} lies in cluster {c}'s range but records cluster {recs[j].cluster}")
+            self.cluster(c)

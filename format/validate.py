@@ -1,16 +1,237 @@
-"""Semantic checks of per-cluster arrays, shared by the writer and the reader.
+"""The bundle's invariants, one implementation each, shared by the writer, the reader and ``inspect``.
 
-Each check returns ``None`` when the arrays are consistent, else a short
-description of the first problem.  They guarantee what the SDK relies on for
-memory safety and termination: every index is in range, tree descent only
-moves to higher node numbers, and the inverted file is a valid CSR.
+Each check returns ``None`` when the values are consistent, else a short description of the
+first problem (the caller adds the path and raises its own error type).  Together they
+guarantee what the SDK relies on: every size is bounded before anything is allocated, every
+index is in range, tree descent terminates within ``depth`` levels, the inverted file is a
+valid CSR whose norms match its postings, dimensions agree (so numpy never broadcasts), and
+every statistic the search divides by or compares is finite.  SPEC.md §8 lists them.
 """
 
 from __future__ import annotations
 
-from typing import Optional
+import math
+from typing import Optional, Sequence
 
 import numpy as np
+
+#: Widest vocabulary tree a bundle may declare.  A query gathers (descriptors, branching, dim)
+#: child centres per level, so this bounds the descent's working memory and time.
+MAX_BRANCHING = 64
+#: Deepest vocabulary tree (levels below the root).
+MAX_DEPTH = 32
+#: Local feature kinds the SDK extracts, with their descriptor dimension.
+LOCAL_FEATURE_KINDS: dict[str, int] = {"sift": 128}
+MAX_LOCAL_FEATURES = 1 << 20
+MAX_LOCAL_SIDE = 1 << 15
+MAX_CNN_INPUT = 4096
+DISTANCES = ("l1", "l2")
+#: Longest image_id, place or source string.
+MAX_IMAGE_STRING_BYTES = 4096
+
+
+def _finite(x: float) -> bool:
+    return math.isfinite(float(x))
+
+
+# ------------------------------------------------------------------ metadata (checked at open)
+def check_local_config(kind: str, descriptor_dim: int, max_features: int, max_side: int) -> Optional[str]:
+    if kind not in LOCAL_FEATURE_KINDS:
+        return f"unknown local feature kind {kind!r} (known: {', '.join(sorted(LOCAL_FEATURE_KINDS))})"
+    if descriptor_dim != LOCAL_FEATURE_KINDS[kind]:
+        return f"descriptor_dim {descriptor_dim}, but {kind} descriptors have {LOCAL_FEATURE_KINDS[kind]} dimensions"
+    if not 1 <= max_features <= MAX_LOCAL_FEATURES:
+        return f"max_features {max_features} outside 1..{MAX_LOCAL_FEATURES}"
+    if not 1 <= max_side <= MAX_LOCAL_SIDE:
+        return f"max_side {max_side} outside 1..{MAX_LOCAL_SIDE}"
+    return None
+
+
+def check_model_descriptor(input_size: int, output_dim: int, mean: Sequence[float], std: Sequence[float], gem_p: float) -> Optional[str]:
+    if not 1 <= input_size <= MAX_CNN_INPUT:
+        return f"input_size {input_size} outside 1..{MAX_CNN_INPUT}"
+    if output_dim < 1:
+        return "output_dim is 0"
+    if len(mean) != 3 or len(std) != 3:
+        return f"mean/std have {len(mean)}/{len(std)} values, expected 3"
+    if not all(_finite(v) for v in (*mean, *std, gem_p)):
+        return "mean, std or gem_p is not finite"
+    if min(std) <= 0:
+        return f"std {tuple(std)} must be positive (the input is divided by it)"
+    return None
+
+
+def check_distance(name: str, value: str) -> Optional[str]:
+    return None if value in DISTANCES else f"{name} {value!r} is not one of {', '.join(DISTANCES)}"
+
+
+def full_tree_nodes(branching: int, depth: int, cap: int = 1 << 62) -> int:
+    """Nodes of a complete tree (1 + b + ... + b^depth), saturating at ``cap``."""
+    total, level = 0, 1
+    for _ in range(depth + 1):
+        total += level
+        if total >= cap:
+            return cap
+        level *= branching
+    return total
+
+
+def check_cluster_counts(branching: int, depth: int, n_nodes: int, n_words: int, nnz: int, image_count: int,
+                         score_mean: float, score_std: float) -> Optional[str]:
+    """What a cluster's metadata declares must describe a possible tree and inverted file.
+
+    Every internal node has at least two children, so a tree has fewer internal nodes than
+    leaves: ``n_words <= n_nodes <= 2 * n_words - 1``; no image holds a word twice:
+    ``nnz <= image_count * n_words``.
+    """
+    if not 1 <= branching <= MAX_BRANCHING:
+        return f"tree branching {branching} outside 1..{MAX_BRANCHING}"
+    if depth > MAX_DEPTH:
+        return f"tree depth {depth} over {MAX_DEPTH}"
+    if n_words < 1:
+        return "tree has no words"
+    if not n_words <= n_nodes <= 2 * n_words - 1:
+        return f"tree of {n_nodes} nodes cannot have {n_words} leaves (need n_words <= n_nodes <= 2 * n_words - 1)"
+    if n_nodes > full_tree_nodes(branching, depth):
+        return f"tree of {n_nodes} nodes is larger than a complete tree of branching {branching} and depth {depth}"
+    if nnz > image_count * n_words:
+        return f"{nnz} postings for {image_count} images x {n_words} words"
+    if not (_finite(score_mean) and _finite(score_std)) or score_std <= 0:
+        return f"score calibration (score_mean {score_mean}, score_std {score_std}) must be finite with score_std > 0"
+    return None
+
+
+def cluster_layout(n_nodes: int, n_words: int, nnz: int, branching: int, image_count: int, descriptor_dim: int) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """dtype and shape of each section of a cluster, from its declared counts (SPEC.md §3)."""
+    return {
+        "tree.centres": ("<f2", (n_nodes, descriptor_dim)),
+        "tree.children": ("<i4", (n_nodes, branching)),
+        "tree.node_word": ("<i4", (n_nodes,)),
+        "idf": ("<f4", (n_words,)),
+        "inverted.offsets": ("<i8", (n_words + 1,)),
+        "inverted.images": ("<u4", (nnz,)),
+        "inverted.weights": ("<f4", (nnz,)),
+        "norms_l1": ("<f4", (image_count,)),
+        "norms_l2": ("<f4", (image_count,)),
+    }
+
+
+def descent_table_bytes(n_nodes: int, n_words: int, branching: int, descriptor_dim: int) -> int:
+    """Bytes the SDK derives from a tree to descend it (sdk/vocabulary.py, fast layout): float32
+    child blocks, child norms and ids per internal node, per-node maps, a transient float32 copy."""
+    internal = max(n_nodes - n_words, 0)
+    return internal * branching * (4 * descriptor_dim + 12) + n_nodes * (4 * descriptor_dim + 17)
+
+
+def check_partition(starts: Sequence[int], counts: Sequence[int], n_images: int) -> Optional[str]:
+    """Cluster image ranges ``[start, start + count)`` partition ``0..n_images-1``: no overlap, no gap."""
+    for c, (s, n) in enumerate(zip(starts, counts)):
+        if s > n_images or n > n_images - s:
+            return f"cluster {c}: image range [{s}, {s + n}) outside 0..{n_images}"
+    st = np.asarray(starts, dtype=np.int64)
+    ct = np.asarray(counts, dtype=np.int64)
+    keep = ct > 0
+    idx = np.flatnonzero(keep)
+    order = idx[np.argsort(st[keep], kind="stable")]
+    pos = 0
+    for c in order:
+        s, n = int(st[c]), int(ct[c])
+        if s != pos:
+            what = "overlaps the previous range" if s < pos else f"leaves images {pos}..{s - 1} in no cluster"
+            return f"cluster image ranges do not partition the {n_images} images: cluster {int(c)} [{s}, {s + n}) {what}"
+        pos = s + n
+    if pos != n_images:
+        return f"cluster image ranges do not partition the {n_images} images: they cover 0..{pos}"
+    return None
+
+
+def check_image_clusters(cluster_column: np.ndarray, starts: Sequence[int], counts: Sequence[int]) -> Optional[str]:
+    """``Images.cluster[i] == c`` for every image in cluster ``c``'s range (ranges already partition)."""
+    expected = np.empty(cluster_column.shape[0], dtype=np.int64)
+    for c, (s, n) in enumerate(zip(starts, counts)):
+        expected[s : s + n] = c
+    bad = np.flatnonzero(cluster_column != expected)
+    if bad.size:
+        i = int(bad[0])
+        return f"image {i} lies in cluster {int(expected[i])}'s range but records cluster {int(cluster_column[i])}"
+    return None
+
+
+def check_image_columns(flags: np.ndarray, position: np.ndarray, heading: np.ndarray, string_offsets: np.ndarray, pool: np.ndarray) -> Optional[str]:
+    off = string_offsets
+    if off.size and (int(off[0]) != 0 or int(off[-1]) > pool.size or (off[1:] < off[:-1]).any()):
+        return f"string offsets do not rise from 0 within the {pool.size}-byte string pool"
+    if off.size > 1 and int((off[1:] - off[:-1]).max()) > MAX_IMAGE_STRING_BYTES:
+        return f"an image string is longer than {MAX_IMAGE_STRING_BYTES} bytes"
+    # every string valid UTF-8 = the pool is, and no string starts inside a character
+    try:
+        pool.tobytes().decode("utf-8")
+    except UnicodeDecodeError:
+        return "the string pool is not valid UTF-8"
+    inner = off[off < pool.size].astype(np.int64)
+    if inner.size and ((pool[inner] & 0xC0) == 0x80).any():
+        return "a string offset splits a UTF-8 character"
+    has_pos = (flags & 1) != 0
+    if has_pos.any() and not np.isfinite(position[has_pos]).all():
+        return "an image position is not finite"
+    has_head = (flags & 2) != 0
+    if has_head.any() and not np.isfinite(heading[has_head]).all():
+        return "an image heading is not finite"
+    return None
+
+
+def check_finite(name: str, arr: np.ndarray, chunk: int = 1 << 22) -> Optional[str]:
+    """``arr`` holds no NaN or infinity (scanned in chunks: no full-size temporary)."""
+    flat = arr.reshape(-1)
+    for s in range(0, flat.size, chunk):
+        if not np.isfinite(flat[s : s + chunk]).all():
+            return f"{name}: contains NaN or infinity"
+    return None
+
+
+# ------------------------------------------------------------------ decoded cluster arrays
+def check_tree(branching: int, depth: Optional[int], centres: np.ndarray, children: np.ndarray, node_word: np.ndarray, n_words: int) -> Optional[str]:
+    """A rooted tree in node order: node 0 the root, every other node exactly one parent with a
+    lower number, leaves (``node_word >= 0``) without children, internal nodes with >= 2, word ids
+    a permutation of ``0..n_words-1``, and no leaf deeper than ``depth``."""
+    if centres.ndim != 2 or centres.shape[0] < 1:
+        return f"tree centres: shape {centres.shape}, expected (n_nodes >= 1, descriptor_dim)"
+    n_nodes = centres.shape[0]
+    if branching < 1:
+        return f"tree branching {branching} < 1"
+    if children.shape != (n_nodes, branching):
+        return f"tree children: shape {children.shape}, expected ({n_nodes}, {branching})"
+    if node_word.shape != (n_nodes,):
+        return f"tree node_word: shape {node_word.shape}, expected ({n_nodes},)"
+    rows = np.arange(n_nodes, dtype=np.int64)[:, None]
+    valid = children != -1
+    ok = ~valid | ((children > rows) & (children < n_nodes))
+    if not ok.all():
+        i, j = np.argwhere(~ok)[0]
+        return f"tree children[{i}, {j}] = {children[i, j]}: must be -1 or a node in ({i}, {n_nodes})"
+    parents = np.bincount(children[valid], minlength=n_nodes)
+    if n_nodes > 1 and (bad := np.flatnonzero(parents[1:] != 1)).size:
+        j = int(bad[0]) + 1
+        return f"tree node {j} has {int(parents[j])} parents, expected 1"
+    words = node_word[node_word >= 0]
+    if (node_word < -1).any() or words.size != n_words or (words.size and (int(words.max()) >= n_words or (np.bincount(words, minlength=n_words) != 1).any())):
+        return f"tree node_word: values must be -1 or each word id 0..{n_words - 1} exactly once ({n_words} leaves)"
+    n_children = valid.sum(axis=1)
+    leaf = node_word >= 0
+    if (n_children[leaf] > 0).any():
+        return f"tree leaf {int(np.flatnonzero(leaf & (n_children > 0))[0])} has children"
+    if (n_children[~leaf] < 2).any():
+        return f"tree internal node {int(np.flatnonzero(~leaf & (n_children < 2))[0])} has fewer than 2 children"
+    if depth is not None:
+        frontier = np.zeros(1, dtype=np.int64)
+        for level in range(min(depth, MAX_DEPTH) + 1):
+            kids = children[frontier]
+            frontier = kids[kids >= 0].astype(np.int64)
+            if not frontier.size:
+                break
+            if level >= depth:
+                return f"tree has nodes below its declared depth {depth}"
+    return None
 
 
 def check_cluster_arrays(
@@ -26,25 +247,12 @@ def check_cluster_arrays(
     norms_l1: np.ndarray,
     norms_l2: np.ndarray,
     image_count: int,
+    depth: Optional[int] = None,
 ) -> Optional[str]:
-    if centres.ndim != 2 or centres.shape[0] < 1:
-        return f"tree centres: shape {centres.shape}, expected (n_nodes >= 1, descriptor_dim)"
-    n_nodes = centres.shape[0]
-    if branching < 1:
-        return f"tree branching {branching} < 1"
-    if children.shape != (n_nodes, branching):
-        return f"tree children: shape {children.shape}, expected ({n_nodes}, {branching})"
-    if node_word.shape != (n_nodes,):
-        return f"tree node_word: shape {node_word.shape}, expected ({n_nodes},)"
-    if n_nodes and children.size:
-        rows = np.arange(n_nodes, dtype=np.int64)[:, None]
-        ok = (children == -1) | ((children > rows) & (children < n_nodes))
-        if not ok.all():
-            i, j = np.argwhere(~ok)[0]
-            return f"tree children[{i}, {j}] = {children[i, j]}: must be -1 or a node in ({i}, {n_nodes})"
-    words = node_word[node_word >= 0]
-    if (node_word < -1).any() or words.size != n_words or (words.size and int(words.max()) >= n_words):
-        return f"tree node_word: values must be -1 or word ids 0..{n_words - 1} ({n_words} leaves)"
+    """Every invariant of one cluster's decoded arrays (tree, idf, inverted file, norms)."""
+    problem = check_tree(branching, depth, centres, children, node_word, n_words)
+    if problem:
+        return problem
     if idf.shape != (n_words,):
         return f"idf: shape {idf.shape}, expected ({n_words},)"
     if offsets.shape != (n_words + 1,):
@@ -56,9 +264,35 @@ def check_cluster_arrays(
         return f"inverted offsets: must rise from 0 to nnz={nnz}"
     if nnz and int(images.max()) >= image_count:
         return f"inverted images: local image index {int(images.max())} >= image_count {image_count}"
+    if nnz > 1:
+        rising = np.diff(images.astype(np.int64)) > 0
+        starts = offsets[1:-1]
+        rising[starts[(starts > 0) & (starts < nnz)] - 1] = True  # a new word may start anywhere
+        if not rising.all():
+            return "inverted images: a word lists an image twice or out of order"
     if norms_l1.shape != (image_count,) or norms_l2.shape != (image_count,):
         return f"image norms: shapes {norms_l1.shape}/{norms_l2.shape}, expected ({image_count},)"
     for name, arr in (("tree centres", centres), ("idf", idf), ("inverted weights", weights), ("norms_l1", norms_l1), ("norms_l2", norms_l2)):
-        if not np.isfinite(arr).all():
-            return f"{name}: contains NaN or infinity"
+        problem = check_finite(name, arr)
+        if problem:
+            return problem
+    if (idf < 0).any() or (weights < 0).any():
+        return "idf and inverted weights must be non-negative"
+    # idf[w] = log(image_count / images holding w); a word in every image has idf 0 and may keep or drop its
+    # postings, a word with postings in no image has idf 0.  A posting's weight is tf * idf with tf in (0, 1].
+    df = np.diff(offsets)
+    with np.errstate(divide="ignore"):
+        want = np.where(df > 0, np.log(max(image_count, 1) / np.maximum(df, 1)), 0.0)
+    if not np.allclose(idf, want, rtol=1e-4, atol=1e-5):
+        j = int(np.flatnonzero(~np.isclose(idf, want, rtol=1e-4, atol=1e-5))[0])
+        return f"idf[{j}] = {float(idf[j]):.6g}, but {int(df[j])} of {image_count} images hold the word (idf {float(want[j]):.6g})"
+    if nnz and (weights > np.repeat(idf, df) * (1 + 1e-4) + 1e-7).any():
+        return "inverted weights: a weight exceeds its word's idf (tf > 1)"
+    w = weights.astype(np.float64)
+    l1 = np.bincount(images, weights=w, minlength=image_count)
+    l2 = np.sqrt(np.bincount(images, weights=w * w, minlength=image_count))
+    for name, stored, want in (("norms_l1", norms_l1, l1), ("norms_l2", norms_l2, l2)):
+        if not np.allclose(stored, want, rtol=1e-3, atol=1e-6):
+            i = int(np.flatnonzero(~np.isclose(stored, want, rtol=1e-3, atol=1e-6))[0])
+            return f"{name}[{i}] = {float(stored[i]):.6g}, but the image's postings give {float(want[i]):.6g}"
     return None

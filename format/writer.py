@@ -25,7 +25,7 @@ from .fb import LocalFeatureConfig as fbLocal
 from .fb import ModelDescriptor as fbModel
 from .fb import VocabularyTree as fbTree
 from .model import BundleContent, ClusterIndex
-from .validate import check_cluster_arrays
+from . import validate as V
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -99,8 +99,22 @@ def _check_content(c: BundleContent) -> None:
             raise InvalidContentError(f"image {i}: cluster {im.cluster} outside 0..{d.k - 1}")
         if im.position is not None and len(im.position) != 3:
             raise InvalidContentError(f"image {i}: position must be (x, y, z)")
+        for what in ("image_id", "place", "source"):
+            if len(str(getattr(im, what)).encode("utf-8")) > V.MAX_IMAGE_STRING_BYTES:
+                raise InvalidContentError(f"image {i}: {what} longer than {V.MAX_IMAGE_STRING_BYTES} bytes")
     if len(c.model.mean) != 3 or len(c.model.std) != 3:
         raise InvalidContentError("model.mean and model.std must have 3 values")
+    # the invariants the reader checks at open (format/validate.py): never write a bundle it would refuse
+    m, lc = c.model, c.local_config
+    for where, problem in (
+        ("model", V.check_model_descriptor(int(m.input_size), int(m.output_dim), m.mean, m.std, float(m.gem_p))),
+        ("local_config", V.check_local_config(lc.kind, int(lc.descriptor_dim), int(lc.max_features), int(lc.max_side))),
+        ("global_config", V.check_distance("distance", c.global_config.distance)),
+        ("decomposition", V.check_distance("distance", d.distance)),
+        ("clusters", V.check_partition([int(cl.image_start) for cl in c.clusters], [int(cl.image_count) for cl in c.clusters], n)),
+    ):
+        if problem:
+            raise InvalidContentError(f"{where}: {problem}")
 
 
 def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zstd: bool) -> int:
@@ -115,8 +129,12 @@ def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zst
     l1 = np.asarray(cl.image_norms_l1, dtype=np.float32)
     l2 = np.asarray(cl.image_norms_l2, dtype=np.float32)
     n_words = int((node_word >= 0).sum()) if node_word.ndim == 1 else -1
-    problem = check_cluster_arrays(
-        int(t.branching), centres, children, node_word, n_words, idf, offsets, images, weights, l1, l2, int(cl.image_count)
+    problem = V.check_cluster_counts(int(t.branching), int(t.depth), int(centres.shape[0]) if centres.ndim else 0, n_words,
+                                     int(images.shape[0]) if images.ndim else 0, int(cl.image_count),
+                                     float(cl.score_mean), float(cl.score_std))
+    problem = problem or V.check_cluster_arrays(
+        int(t.branching), centres, children, node_word, n_words, idf, offsets, images, weights, l1, l2, int(cl.image_count),
+        depth=int(t.depth),
     )
     if problem:
         raise InvalidContentError(f"cluster {i}: {problem}")

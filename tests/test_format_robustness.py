@@ -154,9 +154,8 @@ def test_bad_dtype_codec_shape(tmp_path, small_bytes):
     i = _index(tab, "image_descriptors")
     tab[i]["shape"][0] += 1  # shape no longer matches the byte length
     p = _write(tmp_path, _put_sections(bytearray(small_bytes), tab))
-    with open_bundle(p) as b:
-        with pytest.raises(CorruptBundleError, match="image_descriptors.*shape"):
-            b.image_descriptors  # noqa: B018
+    with pytest.raises(CorruptBundleError, match="image_descriptors.*shape"):
+        open_bundle(p)  # checked from the section table at open
 
 
 def _replace_payload(data: bytes, name: str, payload: bytes, ulen: int, shape: tuple[int, ...]) -> bytearray:
@@ -195,26 +194,32 @@ def test_bomb_declared_small_decodes_large(tmp_path, small_bytes):
             b.cluster(0)
 
 
-def test_bomb_declared_huge(tmp_path, small_bytes):
-    name = "cluster/1/inverted.weights"
+def _declare_huge(small_bytes: bytes, name: str, huge: int, itemsize: int) -> bytearray:
     tab = _sections(small_bytes)
     e = tab[_index(tab, name)]
-    huge = 1 << 40
-    buf = bytearray(small_bytes)
-    e["uncompressed_length"] = huge * 4
+    e["uncompressed_length"] = huge * itemsize
     e["shape"][0] = huge
     e["codec"] = L.CODEC_ZSTD
     tab[_index(tab, name)] = e
-    p = _write(tmp_path, _put_sections(buf, tab))
+    return _put_sections(bytearray(small_bytes), tab)
+
+
+def test_bomb_declared_huge(tmp_path, small_bytes):
+    # a cluster section: its shape no longer matches the cluster's counts, refused at open
+    p = _write(tmp_path, _declare_huge(small_bytes, "cluster/1/inverted.weights", 1 << 40, 4))
+    with pytest.raises(CorruptBundleError, match="inverted.weights.*expected"):
+        open_bundle(p)
+    # a section of free length: refused before decoding
+    p = _write(tmp_path, _declare_huge(small_bytes, "model.onnx", 1 << 40, 1))
     with open_bundle(p) as b:
         with pytest.raises(DecompressionError, match="more than zstd can produce"):
-            b.cluster(1)
+            b.onnx_model_bytes()
     # plausible for zstd, but over the reader's per-section ceiling
     payload = zstandard.ZstdCompressor(level=3).compress(b"\0" * (4 << 20))
-    p = _write(tmp_path, _replace_payload(small_bytes, name, payload, 4 << 20, (1 << 20,)))
+    p = _write(tmp_path, _replace_payload(small_bytes, "model.onnx", payload, 4 << 20, (4 << 20,)))
     with open_bundle(p, max_section_bytes=1 << 20) as b:
         with pytest.raises(DecompressionError, match="over the limit"):
-            b.cluster(1)
+            b.onnx_model_bytes()
 
 
 def test_valid_crc_but_bad_semantics(tmp_path, small_bytes):
