@@ -1,0 +1,42 @@
+"""Structure-aware fuzzing of bundles (format/fuzz.py), bounded for CI: a few hundred cases.
+
+Every case is a valid bundle mutated with its checksums recomputed, run through Index.open and
+two queries (and inspect when accepted) in a child under a 4 GiB address-space limit, with a
+timeout.  The long run is benchmarks/fuzz_bundles.py.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from vforest.format.fuzz import MUTATORS, run_fuzz
+
+CASES = 300
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    return run_fuzz(CASES, workdir=tmp_path_factory.mktemp("fuzz"), master_seed=20261216, batch=CASES // 2, workers=2,
+                    timeout_s=30.0, limit_bytes=4 << 30, rss_limit_mb=512.0)
+
+
+def test_every_case_ran(report):
+    assert report.cases == CASES
+
+
+def test_no_crash_hang_traceback_or_foreign_error(report):
+    bad = {k: report.counts.get(k, 0) for k in ("crash", "hang", "foreign", "changed")}
+    assert bad == {"crash": 0, "hang": 0, "foreign": 0, "changed": 0}, report.findings[:5]
+
+
+def test_no_accepted_bundle_that_inspect_refuses(report):
+    assert report.counts.get("inspect_refuses", 0) == 0, [f for f in report.findings if f["outcome"] == "inspect_refuses"][:5]
+
+
+def test_no_case_over_512_mb(report):
+    assert not report.over_rss, report.over_rss[:3]
+
+
+def test_the_fuzzer_reaches_both_outcomes_with_every_mutator(report):
+    assert report.counts.get("accepted", 0) > 0 and report.counts.get("refused", 0) > 0
+    assert set(MUTATORS) <= set(report.mutations), sorted(report.mutations)
