@@ -245,12 +245,10 @@ def zstd_rle_frame(n: int, byte: int = 0, *, body: Optional[bytes] = None) -> by
         return head + body
     block = 1 << 17
     full, rest = divmod(n, block)
-    sizes = [block] * full + ([rest] if rest or not full else [])
-    out = [head]
-    for j, s in enumerate(sizes):
-        last = 1 if j == len(sizes) - 1 else 0
-        out.append(((s << 3) | (1 << 1) | last).to_bytes(3, "little") + bytes([byte]))
-    return b"".join(out)
+    rle = lambda size, last: ((size << 3) | (1 << 1) | last).to_bytes(3, "little") + bytes([byte])  # noqa: E731
+    if rest or not full:
+        return head + rle(block, 0) * full + rle(rest, 1)
+    return head + rle(block, 0) * (full - 1) + rle(block, 1)
 
 
 class BundleParts:
@@ -292,13 +290,15 @@ class BundleParts:
     def name(self, i: int) -> str:
         return bytes(self.entries["name"][i]).decode("utf-8", "replace")
 
-    def array(self, i: int) -> np.ndarray:
-        """Section ``i`` decoded as the section table describes it (a writable copy)."""
+    def array(self, i: int, max_bytes: int = 64 << 20) -> np.ndarray:
+        """Section ``i`` decoded as the section table describes it (a writable copy); ValueError over ``max_bytes``."""
         import zstandard
 
         from . import layout as L
 
         e = self.entries[i]
+        if int(e["uncompressed_length"]) > max_bytes:
+            raise ValueError(f"section {i} declares {int(e['uncompressed_length'])} bytes, over {max_bytes}")
         raw = self.payloads[i]
         if int(e["codec"]) == L.CODEC_ZSTD:
             raw = zstandard.ZstdDecompressor().decompress(raw, max_output_size=int(e["uncompressed_length"]))
