@@ -453,8 +453,11 @@ class Bundle:
         g = self._table(fb.GlobalConfig(), "global_config")
         dim = int(g.Dim())
         self._fail("global_config", V.check_distance("distance", self._text(g.Distance(), "global_config.distance")))
-        if dim < 1:
-            raise CorruptBundleError(f"{p}: global_config.dim is 0")
+        if not 1 <= dim <= V.MAX_GLOBAL_DIM:
+            raise CorruptBundleError(f"{p}: global_config.dim {dim} outside 1..{V.MAX_GLOBAL_DIM}")
+        onnx = self._table(fb.Model(), "model").OnnxSection()
+        if onnx != -1 and (s := self._declared(onnx, "model.onnx", "|u1", (None,))).uncompressed_length > V.MAX_EMBEDDED_MODEL_BYTES:
+            raise CorruptBundleError(f"{p}: model.onnx: {s.uncompressed_length} bytes, over the {V.MAX_EMBEDDED_MODEL_BYTES}-byte limit of an embedded model")
         wm, wx = g.WhiteningMeanSection(), g.WhiteningMatrixSection()
         if (wm == -1) != (wx == -1):
             raise CorruptBundleError(f"{p}: global_config: whitening needs both whitening_mean and whitening_matrix, or neither")

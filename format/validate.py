@@ -25,6 +25,10 @@ LOCAL_FEATURE_KINDS: dict[str, int] = {"sift": 128}
 MAX_LOCAL_FEATURES = 1 << 20
 MAX_LOCAL_SIDE = 1 << 15
 MAX_CNN_INPUT = 4096
+#: Largest global descriptor (model output or after whitening); VGG16 pool5 flattened is 25,088.
+MAX_GLOBAL_DIM = 1 << 16
+#: Largest embedded ONNX model (the exported networks are tens of megabytes); bounds the time to hash it.
+MAX_EMBEDDED_MODEL_BYTES = 512 << 20
 DISTANCES = ("l1", "l2")
 #: Longest image_id, place or source string.
 MAX_IMAGE_STRING_BYTES = 4096
@@ -50,8 +54,8 @@ def check_local_config(kind: str, descriptor_dim: int, max_features: int, max_si
 def check_model_descriptor(input_size: int, output_dim: int, mean: Sequence[float], std: Sequence[float], gem_p: float) -> Optional[str]:
     if not 1 <= input_size <= MAX_CNN_INPUT:
         return f"input_size {input_size} outside 1..{MAX_CNN_INPUT}"
-    if output_dim < 1:
-        return "output_dim is 0"
+    if not 1 <= output_dim <= MAX_GLOBAL_DIM:
+        return f"output_dim {output_dim} outside 1..{MAX_GLOBAL_DIM}"
     if len(mean) != 3 or len(std) != 3:
         return f"mean/std have {len(mean)}/{len(std)} values, expected 3"
     if not all(_finite(v) for v in (*mean, *std, gem_p)):

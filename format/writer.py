@@ -228,6 +228,8 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
     m, g, lc, d = c.model, c.global_config, c.local_config, c.decomposition
 
     # --- model
+    if c.onnx_model is not None and len(c.onnx_model) > V.MAX_EMBEDDED_MODEL_BYTES:
+        raise InvalidContentError(f"embedded ONNX model of {len(c.onnx_model)} bytes, over {V.MAX_EMBEDDED_MODEL_BYTES}")
     onnx_sec = s.add_bytes("model.onnx", bytes(c.onnx_model)) if c.onnx_model is not None else -1
     strs = [_str(b, x) for x in (m.architecture, m.weights, m.pooling, m.quantization, m.onnx_sha256, m.input_name, m.output_name)]
     mean_vec = b.CreateNumpyVector(np.asarray([float(v) for v in m.mean], dtype="<f8"))

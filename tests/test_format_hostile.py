@@ -165,10 +165,10 @@ def test_cluster_over_the_per_cluster_cap_refused_at_open(seed_path, tmp_path):
     _one_line(ei.value)
 
 
-def test_broken_frame_declaring_gigabytes_costs_no_memory(seed_path, tmp_path):
+def test_broken_frame_declaring_hundreds_of_megabytes_costs_no_memory(seed_path, tmp_path):
     bp = _parts(seed_path)
     i = bp.index("model.onnx")
-    n = int(1.9 * GiB)
+    n = 500 << 20  # under the 512 MiB model limit, so it reaches the decoder
     frame = zstd_rle_frame(n, body=b"\xff" * (n // L.ZSTD_MAX_RATIO + 16))  # passes the ratio bound, broken after the header
     bp.set_stored(i, frame, codec=L.CODEC_ZSTD, uncompressed_length=n, dtype="|u1", shape=(n,))
     p = _save(bp, tmp_path)
@@ -184,10 +184,10 @@ def test_broken_frame_declaring_gigabytes_costs_no_memory(seed_path, tmp_path):
     assert out["peak_mb"] < 300, out
 
 
-def test_valid_frame_of_gigabytes_with_the_wrong_model_hash_costs_no_memory(seed_path, tmp_path):
+def test_valid_frame_of_hundreds_of_megabytes_with_the_wrong_model_hash_costs_no_memory(seed_path, tmp_path):
     bp = _parts(seed_path)
     i = bp.index("model.onnx")
-    n = int(1.9 * GiB)
+    n = 500 << 20
     bp.set_stored(i, zstd_rle_frame(n), codec=L.CODEC_ZSTD, uncompressed_length=n, dtype="|u1", shape=(n,))
     p = _save(bp, tmp_path)
     out = _child(
@@ -200,6 +200,14 @@ def test_valid_frame_of_gigabytes_with_the_wrong_model_hash_costs_no_memory(seed
     )
     assert out["outcome"] == "refused" and "sha256" in out["message"], out
     assert out["peak_mb"] < 300, out
+
+
+def test_embedded_model_over_the_limit_refused_at_open(seed_path, tmp_path):
+    bp = _parts(seed_path)
+    n = int(1.9 * GiB)
+    bp.set_stored(bp.index("model.onnx"), zstd_rle_frame(n), codec=L.CODEC_ZSTD, uncompressed_length=n, dtype="|u1", shape=(n,))
+    with pytest.raises(CorruptBundleError, match="model.onnx.*limit"):
+        open_bundle(_save(bp, tmp_path))
 
 
 def test_string_pool_larger_than_its_strings_can_be_refused_at_open(seed_path, tmp_path):
