@@ -209,8 +209,10 @@ def test_bomb_declared_huge(tmp_path, small_bytes):
     p = _write(tmp_path, _declare_huge(small_bytes, "cluster/1/inverted.weights", 1 << 40, 4))
     with pytest.raises(CorruptBundleError, match="inverted.weights.*expected"):
         open_bundle(p)
-    # a section of free length: refused before decoding
-    p = _write(tmp_path, _declare_huge(small_bytes, "model.onnx", 1 << 40, 1))
+    # a section of free length: over the embedded-model limit at open, else refused before decoding
+    with pytest.raises(CorruptBundleError, match="limit"):
+        open_bundle(_write(tmp_path, _declare_huge(small_bytes, "model.onnx", 1 << 40, 1)))
+    p = _write(tmp_path, _declare_huge(small_bytes, "model.onnx", 500 << 20, 1))
     with open_bundle(p) as b:
         with pytest.raises(DecompressionError, match="more than zstd can produce"):
             b.onnx_model_bytes()
