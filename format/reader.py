@@ -636,8 +636,10 @@ class Bundle:
         """sha256 of a zstd section's content, decoded in 1 MiB pieces (the same frame checks as :meth:`_decode`)."""
         tag = f"{self.path}: {where}: section {s.index} ({s.name!r})"
         n = s.uncompressed_length
-        if n > s.length * L.ZSTD_MAX_RATIO + 4096 or n > self._max_section:
-            raise DecompressionError(f"{tag}: declares {n} uncompressed bytes from {s.length} stored, over what zstd or this reader allows")
+        if n > s.length * L.ZSTD_MAX_RATIO + 4096:
+            raise DecompressionError(f"{tag}: declares {n} bytes from {s.length} compressed bytes, more than zstd can produce (decompression bomb?)")
+        if n > self._max_section:
+            raise DecompressionError(f"{tag}: declares {n} uncompressed bytes, over the limit of {self._max_section}")
         h, got = hashlib.sha256(), 0
         with memoryview(self._mmap()) as mv:
             data = mv[s.offset : s.offset + s.length]
