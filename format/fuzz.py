@@ -390,8 +390,8 @@ def _child_main(args: dict) -> None:  # pragma: no cover - runs in a subprocess
 
     def answers(path: str):
         with Index.open(path, threads=1) as idx:
-            a = idx.query(textured, clusters=idx.n_clusters)
-            b = idx.query(flat, clusters=idx.n_clusters)
+            a = idx.query(textured, visit=idx.n_clusters)
+            b = idx.query(flat, visit=idx.n_clusters)
             return [h.image_index for h in a.hits], [h.image_index for h in b.hits]
 
     reference = {}

@@ -116,7 +116,7 @@ def test_wide_tree_query_stays_bounded_in_a_child(queryable_path, tmp_path):
         from vforest.sdk import Index
         from vforest.format.testing import query_image
         with Index.open({str(p)!r}, threads=1) as idx:
-            idx.query(query_image(1), clusters=3)
+            idx.query(query_image(1), visit=3)
         """,
         limit_bytes=3 * GiB,
     )
@@ -345,7 +345,7 @@ def test_index_refuses_zero_norms_at_query_not_a_changed_answer(queryable_path, 
         bp.set_array(i, np.zeros_like(bp.array(i)))
     p = _save(bp, tmp_path)
     with Index.open(p, threads=1) as idx, pytest.raises(BundleError, match="norms"):
-        idx.query(query_image(3), clusters=3)
+        idx.query(query_image(3), visit=3)
 
 
 def test_index_refuses_unknown_kind_at_open(queryable_path, tmp_path):
@@ -371,5 +371,5 @@ def test_codec_change_alone_is_accepted_and_answers_the_same(queryable_path, tmp
         b.verify()
     img = query_image(5)
     with Index.open(queryable_path, threads=1) as a, Index.open(p, threads=1) as b:
-        ra, rb = a.query(img, clusters=3), b.query(img, clusters=3)
+        ra, rb = a.query(img, visit=3), b.query(img, visit=3)
     assert [h.image_index for h in ra.hits] == [h.image_index for h in rb.hits]
