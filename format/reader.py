@@ -145,6 +145,8 @@ class Section:
 _STREAM_HASH_BYTES = 64 << 20
 
 _ITEMSIZE = {code: np.dtype(dt).itemsize for code, dt in L.DTYPE_CODES.items()}
+_ITEMSIZE_BY_NAME = {dt: np.dtype(dt).itemsize for dt in L.DTYPE_CODES.values()}
+_CODE_BY_NAME = {dt: code for code, dt in L.DTYPE_CODES.items()}
 
 
 @dataclass(frozen=True)
@@ -925,11 +927,20 @@ class Bundle:
         dim = self.local_config.descriptor_dim
         layout = V.cluster_layout(f["n_nodes"], f["n_words"], f["nnz"], f["branching"], count, dim)
         decoded = total = 0
+        rows, shapes, nsec = self._layout_rows, self._shape_rows, len(self._layout_rows)
         for name in _CLUSTER_SECTIONS:
             dt, shape = layout[name]
-            s = self._declared(f[name], f"{w} {name}", dt, shape)
-            total += s.uncompressed_length
-            decoded += s.uncompressed_length if s.codec == "zstd" else 0
+            ref = f[name]
+            if 0 <= ref < nsec:  # fast path of _declared (open reads every cluster)
+                codec, code, nd, ulen = rows[ref]
+                nbytes = _ITEMSIZE_BY_NAME[dt]
+                for d in shape:
+                    nbytes *= d
+                if code == _CODE_BY_NAME[dt] and nd == len(shape) and ulen == nbytes and shapes[ref][:nd] == list(shape):
+                    total += ulen
+                    decoded += ulen if codec == L.CODEC_ZSTD else 0
+                    continue
+            self._declared(ref, f"{w} {name}", dt, shape)  # raises with the precise message
         cost = total + V.descent_table_bytes(f["n_nodes"], f["n_words"], f["branching"], dim)
         if cost > self._max_cluster:
             raise BundleLimitError(f"{p}: {w}: needs {cost} bytes (sections decoded + descent tables), over this reader's "
