@@ -3,8 +3,9 @@
 A case takes a valid seed bundle apart (:class:`~vforest.format.testing.BundleParts`), applies one
 to three structure-aware mutations (metadata fields, section values, shapes, references, codecs,
 size bombs, tree and inverted-file edits), reassembles it with valid CRCs, and runs it through
-``Index.open`` + two queries (one with keypoints visiting every cluster, one without) and, when
-accepted, through ``inspect``'s full verify.  Cases run in batches inside child processes under
+``Index.open`` + two queries (one with keypoints visiting every cluster, one without), then uses
+every cluster and image record (so every first-use check runs) and, when accepted, runs
+``inspect``'s full verify.  Cases run in batches inside child processes under
 an address-space limit; the parent restarts a child after a hang (timeout), a crash or a case
 over the RSS threshold, so each is attributed to one case.
 
@@ -392,6 +393,11 @@ def _child_main(args: dict) -> None:  # pragma: no cover - runs in a subprocess
         with Index.open(path, threads=1) as idx:
             a = idx.query(textured, visit=idx.n_clusters)
             b = idx.query(flat, visit=idx.n_clusters)
+            # then every part a query could use (a query without keypoints decodes no cluster), so that
+            # "accepted" means every first-use check passed, as inspect's verify requires
+            for c in range(idx.n_clusters):
+                idx.bundle.cluster(c)
+            idx.images  # noqa: B018
             return [h.image_index for h in a.hits], [h.image_index for h in b.hits]
 
     reference = {}
