@@ -35,14 +35,14 @@ from typing import Iterable, Optional
 import numpy as np
 
 from vforest.format.model import LocalFeatureConfig, ModelDescriptor
-from vforest.sdk.features import ImageError, SiftExtractor, cnn_input, load_image
+from vforest.sdk.features import ImageError, ImageTooLargeError, SiftExtractor, cnn_input, load_image
 
 from .errors import BuildError, MetadataError, ModelFileError
 
 IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm", ".pbm"})
 
 # issue kinds that remove an image from the build (errors) vs. keep it (warnings)
-SKIP_KINDS = ("unreadable", "empty_file", "missing_file", "duplicate_id", "bad_row", "cnn_failed")
+SKIP_KINDS = ("unreadable", "too_large", "empty_file", "missing_file", "duplicate_id", "bad_row", "cnn_failed")
 WARN_KINDS = ("no_keypoints",)
 
 
@@ -356,6 +356,8 @@ class Extractor:
         path = self.images_dir / source
         try:
             bgr = load_image(path)
+        except ImageTooLargeError as exc:  # refused from its header, before decoding
+            return Extracted(index, issue=Issue("too_large", source, str(exc).replace(str(path), "file")))
         except ImageError as exc:
             kind = "empty_file" if "empty" in str(exc) else ("missing_file" if "not found" in str(exc) else "unreadable")
             return Extracted(index, issue=Issue(kind, source, str(exc).replace(str(path), "file")))

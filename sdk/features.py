@@ -18,12 +18,19 @@ from vforest.format.model import LocalFeatureConfig, ModelDescriptor
 
 ImageInput = Union[str, os.PathLike, np.ndarray]
 
-# Refuse absurd inputs before OpenCV allocates for them (a 100k x 100k image is 10 GB).
+# Refuse absurd inputs before OpenCV allocates for them (a 100k x 100k image is 10 GB).  Files are
+# checked from their header (vforest.sdk.image_header) before decoding; arrays by their shape.
 MAX_IMAGE_PIXELS = 80_000_000
+# A file larger than this is refused before it is read into memory.
+MAX_IMAGE_FILE_BYTES = 512 << 20
 
 
 class ImageError(ValueError):
     """An input image is missing, unreadable, empty or of an unsupported layout."""
+
+
+class ImageTooLargeError(ImageError):
+    """An image declares (or has) more than MAX_IMAGE_PIXELS pixels; refused before decoding."""
 
 
 @dataclass
@@ -36,36 +43,84 @@ class LocalFeatures:
 def load_image(image: ImageInput) -> np.ndarray:
     """Return an 8-bit BGR image (H, W, 3) from a path or an array.
 
+    Files: JPEG, PNG, BMP, TIFF (8/16-bit), WebP or PNM, at most MAX_IMAGE_PIXELS pixels as
+    declared by the header (checked before decoding) and MAX_IMAGE_FILE_BYTES bytes.
     Arrays may be grey (H, W) or (H, W, 1), BGR (H, W, 3) or BGRA (H, W, 4),
-    uint8 or uint16 (16-bit is scaled to 8-bit), or float in [0, 1].
+    uint8 or uint16 (16-bit is scaled to 8-bit), or float with values in [0, 1]
+    (other float ranges are refused, not clipped).
     """
     if isinstance(image, (str, os.PathLike)):
         path = os.fspath(image)
         if not os.path.isfile(path):
             raise ImageError(f"image file not found: {path}")
-        if os.path.getsize(path) == 0:
+        size = os.path.getsize(path)
+        if size == 0:
             raise ImageError(f"image file is empty (0 bytes): {path}")
-        data = np.fromfile(path, dtype=np.uint8)
-        arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-        if arr is None:
-            raise ImageError(f"cannot decode image (not an image, or truncated/corrupt): {path}")
-        return _to_bgr8(arr, source=path)
+        if size > MAX_IMAGE_FILE_BYTES:
+            raise ImageTooLargeError(f"image file is {size} bytes, over the {MAX_IMAGE_FILE_BYTES}-byte limit: {path}")
+        try:
+            data = np.fromfile(path, dtype=np.uint8)
+        except OSError as exc:
+            raise ImageError(f"cannot read image file {path}: {exc.strerror or exc}") from None
+        return _to_bgr8(decode_image(data, source=path), source=path)
     if isinstance(image, np.ndarray):
         return _to_bgr8(image, source="array")
     raise ImageError(f"unsupported image input of type {type(image).__name__}; pass a path or a numpy array")
+
+
+def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "bytes") -> np.ndarray:
+    """Decode encoded image bytes with OpenCV after checking the header's dimensions.
+
+    Raises :class:`ImageTooLargeError` when the header declares more than MAX_IMAGE_PIXELS
+    pixels and :class:`ImageError` for an unsupported, truncated or undecodable file; never
+    lets ``cv2.error`` or ``MemoryError`` through.
+    """
+    from .image_header import ImageHeaderError, read_image_header
+
+    buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.reshape(-1)
+    try:
+        header = read_image_header(buf)
+    except ImageHeaderError as exc:
+        raise ImageError(f"cannot decode image ({exc}) [{source}]") from None
+    if header.pixels > MAX_IMAGE_PIXELS:
+        raise ImageTooLargeError(
+            f"image too large: its {header.format} header declares {header.width}x{header.height} pixels "
+            f"(limit {MAX_IMAGE_PIXELS}) [{source}]"
+        )
+    try:
+        arr = cv2.imdecode(buf, flags)
+    except cv2.error as exc:
+        raise ImageError(f"cannot decode image ({_cv_reason(exc)}) [{source}]") from None
+    except MemoryError:
+        raise ImageError(f"cannot decode image (out of memory for {header.width}x{header.height}) [{source}]") from None
+    if arr is None:
+        raise ImageError(f"cannot decode image (not an image, or truncated/corrupt) [{source}]")
+    return arr
+
+
+def _cv_reason(exc: "cv2.error") -> str:
+    """The one-line reason of an OpenCV error (its message without the source location)."""
+    text = (getattr(exc, "err", "") or str(exc)).strip()
+    return (text.splitlines()[-1] if text else "OpenCV error")[:200]
 
 
 def _to_bgr8(arr: np.ndarray, source: str) -> np.ndarray:
     if arr.size == 0 or arr.ndim < 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
         raise ImageError(f"image is empty (shape {arr.shape}) [{source}]")
     if arr.shape[0] * arr.shape[1] > MAX_IMAGE_PIXELS:
-        raise ImageError(f"image too large: {arr.shape[1]}x{arr.shape[0]} pixels (limit {MAX_IMAGE_PIXELS}) [{source}]")
+        raise ImageTooLargeError(f"image too large: {arr.shape[1]}x{arr.shape[0]} pixels (limit {MAX_IMAGE_PIXELS}) [{source}]")
     if arr.dtype == np.uint16:
         arr = (arr >> 8).astype(np.uint8)
     elif arr.dtype in (np.float32, np.float64):
         if not np.isfinite(arr).all():
             raise ImageError(f"float image contains NaN or inf [{source}]")
-        arr = np.clip(arr * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        lo, hi = float(arr.min()), float(arr.max())
+        if lo < 0.0 or hi > 1.0:
+            raise ImageError(
+                f"float image values must be in [0, 1], got {lo:g}..{hi:g}; "
+                f"pass 0..255 data as uint8 (or divide by 255) [{source}]"
+            )
+        arr = (arr * 255.0 + 0.5).astype(np.uint8)
     elif arr.dtype != np.uint8:
         raise ImageError(f"unsupported image dtype {arr.dtype} (use uint8, uint16 or float in [0,1]) [{source}]")
     if arr.ndim == 2:

@@ -51,16 +51,21 @@ def load_reduced(path: Any, min_side: int) -> Optional[np.ndarray]:
     decode of a 1280x720 frame); falls back to :func:`to_bgr8`."""
     import cv2
 
+    from vforest.sdk.features import MAX_IMAGE_FILE_BYTES, ImageError, decode_image
+
     try:
+        if os.path.getsize(os.fspath(path)) > MAX_IMAGE_FILE_BYTES:
+            return None
         data = np.fromfile(os.fspath(path), dtype=np.uint8)
     except OSError:
         return None
     for flag, factor in ((cv2.IMREAD_REDUCED_COLOR_4, 4), (cv2.IMREAD_REDUCED_COLOR_2, 2)):
         if data.size == 0:
             break
-        img = cv2.imdecode(data, flag)
-        if img is None:
-            break
+        try:  # the header's size is checked before OpenCV allocates (decode bombs)
+            img = decode_image(data, flag, source=os.fspath(path))
+        except ImageError:
+            return None
         if max(img.shape[:2]) >= min_side:
             return img
         if max(img.shape[:2]) * factor < min_side:  # small original: decode it whole
