@@ -620,17 +620,9 @@ def config_from_args(args) -> BuildConfig:
 
 
 def write_text_atomic(path: Path, text: str) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
-        raise
+    from vforest.format.atomic import write_atomic
+
+    write_atomic(path, text)
 
 
 def main(argv: Optional[list[str]] = None) -> int:

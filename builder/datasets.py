@@ -503,12 +503,15 @@ def write_build_csv(dataset: Dataset, path: str | os.PathLike) -> int:
     """
     has_pos = all(g.position is not None for g in dataset.gallery)
     has_heading = all(g.heading is not None for g in dataset.gallery)
-    tmp = os.fspath(path) + ".tmp"
-    with open(tmp, "w", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(["image", "place"] + (["x", "y", "z"] if has_pos else []) + (["heading"] if has_heading else []))
-        for g in dataset.gallery:
-            w.writerow([g.source.replace("\\", "/"), g.place] + (list(g.position) if has_pos else [])
-                       + ([g.heading] if has_heading else []))
-    os.replace(tmp, path)
+    import io
+
+    from vforest.format.atomic import write_atomic
+
+    fh = io.StringIO(newline="")
+    w = csv.writer(fh)
+    w.writerow(["image", "place"] + (["x", "y", "z"] if has_pos else []) + (["heading"] if has_heading else []))
+    for g in dataset.gallery:
+        w.writerow([g.source.replace("\\", "/"), g.place] + (list(g.position) if has_pos else [])
+                   + ([g.heading] if has_heading else []))
+    write_atomic(path, fh.getvalue())
     return len(dataset.gallery)

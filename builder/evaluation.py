@@ -360,10 +360,9 @@ def main(argv: Optional[list[str]] = None) -> int:
         res["trace"] = os.path.abspath(args.trace)
     print(format_table(res))
     if args.json:
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as fh:
-            json.dump(res, fh, indent=2, sort_keys=True)
-        os.replace(tmp, args.json)
+        from vforest.format.atomic import write_atomic
+
+        write_atomic(args.json, json.dumps(res, indent=2, sort_keys=True))
         print(f"wrote {args.json}")
     return 0
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
@@ -106,15 +105,13 @@ def plot_sweep(result: dict, png_path: Path, title: str = "") -> None:
         ax.legend()
     fig.suptitle(title or f"decomposition sweep: {result['n_images']} images, {result['dim']}-D")
     fig.tight_layout()
-    png_path = Path(png_path)
-    tmp = png_path.with_name(f".{png_path.name}.tmp-{os.getpid()}.png")
+    from vforest.format.atomic import atomic_output
+
     try:
-        fig.savefig(tmp, format="png", metadata={"Software": None})
-        os.replace(tmp, png_path)
+        with atomic_output(png_path) as fh:
+            fig.savefig(fh, format="png", metadata={"Software": None})
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import tempfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +13,7 @@ import numpy as np
 import zstandard
 
 from . import layout as L
+from .atomic import atomic_output
 from .errors import InvalidContentError
 from .fb import Bundle as fbBundle
 from .fb import Cluster as fbCluster
@@ -318,7 +318,7 @@ def _pack_table(items: list[_PlannedSection], data_start: int) -> tuple[np.ndarr
 
 
 def write_bundle(path: PathLike, content: BundleContent, *, zstd_level: int = 19) -> None:
-    """Write ``content`` to ``path`` atomically (temp file + fsync + rename).
+    """Write ``content`` to ``path`` atomically (:func:`vforest.format.atomic.atomic_output`).
 
     The output depends only on ``content`` and ``zstd_level``: the same content
     gives a byte-identical file.  Raises :class:`InvalidContentError` for
@@ -341,38 +341,15 @@ def write_bundle(path: PathLike, content: BundleContent, *, zstd_level: int = 19
     crc = zlib.crc32(table_bytes, zlib.crc32(metadata, zlib.crc32(head)))
     header = head + crc.to_bytes(4, "little")
 
-    parent = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(header)
-            f.write(metadata)
-            f.write(b"\0" * (table_off - meta_off - len(metadata)))
-            f.write(table_bytes)
-            pos = table_off + table_len
-            for i, it in enumerate(items):
-                off = int(table[i]["offset"])
-                f.write(b"\0" * (off - pos))
-                f.write(it.payload)
-                pos = off + it.payload.nbytes
-            f.write(b"\0" * (file_size - pos))
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    try:  # make the rename durable; best effort (not all platforms allow it)
-        dfd = os.open(parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
+    with atomic_output(path) as f:
+        f.write(header)
+        f.write(metadata)
+        f.write(b"\0" * (table_off - meta_off - len(metadata)))
+        f.write(table_bytes)
+        pos = table_off + table_len
+        for i, it in enumerate(items):
+            off = int(table[i]["offset"])
+            f.write(b"\0" * (off - pos))
+            f.write(it.payload)
+            pos = off + it.payload.nbytes
+        f.write(b"\0" * (file_size - pos))

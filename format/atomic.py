@@ -1,0 +1,117 @@
+"""The one atomic file writer of the project: temporary file beside the target, fsync, rename.
+
+Every file vforest writes (bundles, signatures, models, reports, CSVs, plots) goes through
+:func:`atomic_output` or :func:`write_atomic`, so a reader of the target sees the old file or
+the new one, never a partial one.
+
+The temporary file is ``.<name>.<pid>-<random>.tmp`` in the target's folder.  A process killed
+before its rename (SIGKILL, power loss) leaves that file behind; the next write of the same
+target removes every such file whose process id is no longer running (a live writer's file is
+left alone).  The pid in the name is what makes an orphan recognisable.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+from pathlib import Path
+from typing import BinaryIO, Iterator, Union
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+_SUFFIX = ".tmp"
+
+
+def temp_name(target: Path, pid: int | None = None) -> str:
+    """The temporary file name a write of ``target`` by process ``pid`` uses."""
+    return f".{target.name}.{os.getpid() if pid is None else int(pid)}-{secrets.token_hex(4)}{_SUFFIX}"
+
+
+def _pid_of(name: str, target_name: str) -> int | None:
+    """The writer's pid encoded in a temporary file name of ``target_name``, or None if it is not one."""
+    prefix = f".{target_name}."
+    if not (name.startswith(prefix) and name.endswith(_SUFFIX)):
+        return None
+    middle = name[len(prefix) : -len(_SUFFIX)]
+    pid, dash, tag = middle.partition("-")
+    if not dash or not pid.isdigit() or len(tag) != 8:
+        return None
+    return int(pid)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # exists (another user's), or we cannot tell: keep its file
+    return True
+
+
+def remove_stale_temporaries(target: PathLike) -> list[Path]:
+    """Remove the temporary files of ``target`` left by writers that are no longer running.
+
+    Returns the removed paths.  Does nothing on Windows, where a pid cannot be probed safely.
+    """
+    if os.name == "nt":
+        return []
+    target = Path(target)
+    parent = target.parent if str(target.parent) else Path(".")
+    removed: list[Path] = []
+    try:
+        entries = list(os.scandir(parent))
+    except OSError:
+        return removed
+    for entry in entries:
+        pid = _pid_of(entry.name, target.name)
+        if pid is None or pid == os.getpid() or _alive(pid):
+            continue
+        try:
+            if entry.is_file(follow_symlinks=False):
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:
+            pass
+    return removed
+
+
+@contextlib.contextmanager
+def atomic_output(target: PathLike) -> Iterator[BinaryIO]:
+    """Yield a binary file; when the block ends normally it replaces ``target`` atomically.
+
+    The data is fsynced before the rename and the folder after it (best effort).  If the block
+    raises (or is interrupted), the temporary file is removed and ``target`` is left untouched.
+    Stale temporary files of ``target`` from dead writers are removed first.
+    """
+    target = Path(target)
+    parent = target.parent if str(target.parent) else Path(".")
+    remove_stale_temporaries(target)
+    tmp = parent / temp_name(target)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)  # umask applies
+    try:
+        with os.fdopen(fd, "wb") as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    try:  # make the rename durable; not all platforms allow opening a folder
+        dfd = os.open(parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
+def write_atomic(target: PathLike, data: Union[bytes, bytearray, memoryview, str], *, encoding: str = "utf-8") -> None:
+    """Write ``data`` (bytes, or text encoded with ``encoding``) to ``target`` atomically."""
+    payload = data.encode(encoding) if isinstance(data, str) else data
+    with atomic_output(target) as f:
+        f.write(payload)
