@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vforest.format.atomic import write_atomic
 from vforest.format.model import ModelDescriptor
 from vforest.sdk.features import ImageError, cnn_input, load_image
 
@@ -110,7 +111,8 @@ def _finalise(src: str, dst: str, model: ModelDescriptor, extra_meta: dict) -> b
     """Attach the descriptor metadata, write `dst` atomically, return its bytes."""
     import onnx
 
-    proto = onnx.load(src)
+    # load_external_data=False: a tensor kept in an external file stays a reference and is refused below
+    proto = onnx.load(src, load_external_data=False)
     del proto.metadata_props[:]
     entries = {METADATA_KEY: descriptor_metadata(model), **extra_meta}
     for k in sorted(entries):
@@ -119,21 +121,30 @@ def _finalise(src: str, dst: str, model: ModelDescriptor, extra_meta: dict) -> b
     proto.producer_name = "vforest-export"
     proto.doc_string = f"vforest global descriptor: {model.architecture} {model.pooling} {model.quantization} ({model.weights})"
     data = proto.SerializeToString()
-    tmp = f"{dst}.tmp-{os.getpid()}"
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, dst)
+    _check_self_contained(data)
+    write_atomic(dst, data)
     return data
+
+
+def _check_self_contained(data: bytes) -> None:
+    from vforest.sdk.cnn import CnnError, check_self_contained
+
+    try:
+        check_self_contained(data)
+    except CnnError as exc:
+        raise ExportError(str(exc)) from None
 
 
 def _session(path_or_bytes, threads: int = 2):
     import onnxruntime as ort
 
+    data = Path(path_or_bytes).read_bytes() if isinstance(path_or_bytes, (str, os.PathLike)) else bytes(path_or_bytes)
+    _check_self_contained(data)
     so = ort.SessionOptions()
     so.intra_op_num_threads = int(threads)
     so.inter_op_num_threads = 1
     so.log_severity_level = 3
-    return ort.InferenceSession(path_or_bytes, sess_options=so, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(data, sess_options=so, providers=["CPUExecutionProvider"])
 
 
 def _run_all(sess, inputs: list[np.ndarray]) -> np.ndarray:

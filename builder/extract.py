@@ -284,7 +284,7 @@ def load_model(model_path: Path) -> tuple[bytes, ModelDescriptor]:
     elsewhere may instead carry a sidecar JSON (``model.onnx.json`` or ``model.json``) holding the
     ModelDescriptor fields; its ``onnx_sha256``, when given, must match the file.
     """
-    from vforest.sdk.cnn import CnnError, read_model_descriptor
+    from vforest.sdk.cnn import CnnError, ModelExternalDataError, check_self_contained, read_model_descriptor
 
     model_path = Path(model_path)
     if not model_path.is_file():
@@ -295,6 +295,10 @@ def load_model(model_path: Path) -> tuple[bytes, ModelDescriptor]:
         raise ModelFileError(f"cannot read ONNX model {model_path}: {exc.strerror or exc}") from None
     if not data:
         raise ModelFileError(f"ONNX model {model_path} is empty (0 bytes)")
+    try:
+        check_self_contained(data)  # a sidecar descriptor does not make an external-data model acceptable
+    except ModelExternalDataError as exc:
+        raise ModelFileError(f"{model_path}: {exc}") from None
     sha = sha256_bytes(data)
     sidecar = next((p for p in sidecar_candidates(model_path) if p.is_file()), None)
     try:

@@ -63,19 +63,72 @@ def _read_model(source: ModelSource) -> bytes:
     return data
 
 
+class ModelExternalDataError(ModelLoadError):
+    """The ONNX model references data outside itself (external data); only self-contained models load."""
+
+
+def check_self_contained(data: bytes) -> None:
+    """Refuse an ONNX model whose tensors reference external data, or that is not an ONNX model.
+
+    The one check used by export, build and open (see :mod:`vforest.sdk.onnx_scan`).
+    """
+    from .onnx_scan import MalformedModelError, find_external_data
+
+    try:
+        ref = find_external_data(data)
+    except MalformedModelError as exc:
+        raise ModelLoadError(f"cannot load the ONNX model (corrupt or not an ONNX file): {exc}") from None
+    if ref is not None:
+        raise ModelExternalDataError(
+            f"the ONNX model is not self-contained: {ref} keeps its values in an external file; "
+            f"re-save it with all tensors inside the model (onnx.save(..., save_as_external_data=False))"
+        )
+
+
 def _session(data: bytes, threads: int):
     import onnxruntime as ort
 
+    check_self_contained(data)
     so = ort.SessionOptions()
     so.intra_op_num_threads = max(1, int(threads))
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.log_severity_level = 3  # errors only; we raise our own
+    so.add_session_config_entry("session.load_model_format", "ONNX")  # never the ORT flatbuffer format
     try:
         return ort.InferenceSession(data, sess_options=so, providers=["CPUExecutionProvider"])
+    except MemoryError:
+        raise ModelLoadError("cannot load the ONNX model: out of memory") from None
     except Exception as exc:  # onnxruntime raises InvalidProtobuf, Fail, InvalidGraph, ...
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ModelLoadError(f"cannot load the ONNX model (corrupt or not an ONNX file): {msg[:300]}") from None
+        raise ModelLoadError(f"cannot load the ONNX model (corrupt or not an ONNX file): {_first_line(exc)}") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return (text.splitlines()[0] if text else type(exc).__name__)[:300]
+
+
+# Bounds on a ModelDescriptor (which a bundle supplies) before its values size any allocation.
+MAX_INPUT_SIZE = 4096
+MAX_OUTPUT_DIM = 1 << 20
+
+
+def _check_descriptor(d: ModelDescriptor) -> None:
+    """Refuse a descriptor whose values would make preprocessing allocate without bound or broadcast wrongly."""
+    try:
+        size, dim = int(d.input_size), int(d.output_dim)
+        mean = np.asarray(d.mean, dtype=np.float64)
+        std = np.asarray(d.std, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ModelMismatchError("the model descriptor's input_size, output_dim, mean or std is not numeric") from None
+    if not 1 <= size <= MAX_INPUT_SIZE:
+        raise ModelMismatchError(f"model input_size {size} outside 1..{MAX_INPUT_SIZE}")
+    if not 1 <= dim <= MAX_OUTPUT_DIM:
+        raise ModelMismatchError(f"model output_dim {dim} outside 1..{MAX_OUTPUT_DIM}")
+    if mean.shape != (3,) or std.shape != (3,):
+        raise ModelMismatchError(f"model mean and std must have 3 values each, got {mean.size} and {std.size}")
+    if not (np.isfinite(mean).all() and np.isfinite(std).all() and (std > 0).all()):
+        raise ModelMismatchError("model mean and std must be finite, and std positive")
 
 
 def sha256_hex(data: bytes) -> str:
@@ -123,6 +176,7 @@ class GlobalDescriber:
             raise ModelMismatchError(
                 f"ONNX model sha256 {digest} does not match the model descriptor's onnx_sha256 {expected or '<empty>'}"
             )
+        _check_descriptor(descriptor)
         self.descriptor = descriptor
         self.sha256 = digest
         self.threads = int(threads)
@@ -204,8 +258,19 @@ class GlobalDescriber:
         if x.ndim != 4 or x.shape[1:] != (3, s, s) or x.shape[0] == 0:
             raise ValueError(f"raw() expects a (n, 3, {s}, {s}) batch with n >= 1, got shape {x.shape}")
         x = np.ascontiguousarray(x, dtype=np.float32)
-        out = self._session.run([self.descriptor.output_name], {self.descriptor.input_name: x})[0]
-        return np.asarray(out, dtype=np.float32).reshape(x.shape[0], -1)
+        try:
+            out = self._session.run([self.descriptor.output_name], {self.descriptor.input_name: x})[0]
+        except MemoryError:
+            raise ModelLoadError("out of memory running the ONNX model") from None
+        except Exception as exc:  # onnxruntime's Fail / RuntimeException for a graph that cannot run
+            raise ModelLoadError(f"the ONNX model failed to run: {_first_line(exc)}") from None
+        out = np.asarray(out, dtype=np.float32)
+        n = int(self.descriptor.output_dim)
+        if out.size != x.shape[0] * n:
+            raise ModelMismatchError(
+                f"the ONNX model returned {out.shape} for {x.shape[0]} image(s); its descriptor says output_dim={n}"
+            )
+        return out.reshape(x.shape[0], n)
 
     def finalize(self, raw: np.ndarray) -> np.ndarray:
         """Apply the config (whitening, L2) to raw ONNX outputs: (n, output_dim) -> (n, dim) float32."""
