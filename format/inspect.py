@@ -133,6 +133,30 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
         p(f"  {s['index']:>4} {s['name']:<34} {s['offset']:>12} {_human(s['length']):>11} {s['codec']:<5} "
           f"{_human(s['uncompressed_length']):>11} {s['dtype']:<4} {str(tuple(s['shape'])):<16} {s['crc32']}")
     p("checksums     all ok")
+    sig = info.get("signature")
+    if sig is not None:
+        p(f"signature     {sig['status']}" + (f"  signer {sig['signer']}" if sig.get("signer") else ""))
+
+
+def signature_summary(bundle_path: str) -> dict[str, Any]:
+    """Who signed the bundle (``BUNDLE.sig``) and whether the signature matches its bytes."""
+    from .signing import SignatureError, SigningUnavailableError, read_signature, verify_bundle
+
+    try:
+        sig = read_signature(bundle_path)
+    except SignatureError as exc:
+        return {"status": f"unreadable ({exc})", "signer": None}
+    if sig is None:
+        return {"status": "none (unsigned)", "signer": None}
+    out = {"signer": sig.fingerprint, "file": sig.path}
+    try:  # checks the signature against the key it names: integrity since signing, not trust
+        verify_bundle(bundle_path, [sig.public_key])
+        out["status"] = "valid Ed25519 signature"
+    except SigningUnavailableError:
+        out["status"] = "present, not verified (install vforest[sign])"
+    except SignatureError as exc:
+        out["status"] = f"INVALID ({exc})"
+    return out
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -146,6 +170,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     except BundleError as exc:
         print(f"vforest inspect: error: {exc}", file=sys.stderr)
         return 2
+    info["signature"] = signature_summary(args.bundle)
     if args.json:
         print(json.dumps(info, indent=2))
     else:

@@ -20,7 +20,12 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "eval": ("vforest.builder.evaluation", "evaluate a bundle on a dataset (Recall@k, mAP, latency)", "build"),
     "trace": ("vforest.viewer.cli", "write a Rerun trace of queries against a bundle", "viewer"),
     "view": ("vforest.viewer.cli", "open a .rrd recording in the Rerun viewer", "viewer"),
+    "keygen": ("vforest.format.signing", "make an Ed25519 key pair for signing bundles", "sign"),
+    "sign": ("vforest.format.signing", "sign a bundle with an Ed25519 key (writes BUNDLE.sig)", "sign"),
+    "verify": ("vforest.format.signing", "check that a bundle is signed by a trusted key", "sign"),
 }
+# subcommands whose module serves several commands: it gets the command name as argv[0]
+_NAMED = {"trace", "view", "keygen", "sign", "verify"}
 
 
 def _usage() -> str:
@@ -48,9 +53,7 @@ def _dispatch(argv: list[str]) -> int:
         print(f"vforest: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module_name, _, extra = COMMANDS[name]
-    args = argv[1:] if name != "view" else ["view", *argv[1:]]
-    if name == "trace":
-        args = ["trace", *argv[1:]]
+    args = [name, *argv[1:]] if name in _NAMED else argv[1:]
     try:
         try:
             module = importlib.import_module(module_name)

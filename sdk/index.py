@@ -286,8 +286,13 @@ class Index:
         model_path: str | os.PathLike | None = None,
         threads: int = 2,
         cache_bytes: int = 64 << 20,
+        trusted_keys=None,
     ) -> "Index":
         """Open a bundle (memory-mapped, O(1) in its size) and load its CNN.
+
+        ``trusted_keys`` (Ed25519 public keys: paths, PEM/raw bytes or key objects; needs
+        ``vforest[sign]``): refuse the bundle unless ``<path>.sig`` signs it with one of them
+        (:mod:`vforest.format.signing`; hashes the whole file once).
 
         The ONNX model is the one embedded in the bundle, or ``model_path`` when given
         (for bundles built without ``--embed-model``).  Its sha256 must equal the
@@ -304,6 +309,10 @@ class Index:
         # also holds the reader's arrays); the reader only needs a small cache of its own.
         bundle = open_bundle(path, cache_bytes=max(cache_bytes // 8, 1))
         try:
+            if trusted_keys is not None:
+                from vforest.format.signing import verify_bundle
+
+                verify_bundle(bundle, trusted_keys)
             onnx_bytes, source = cls._model_bytes(bundle, model_path, path)
             expected = str(bundle.model.onnx_sha256).lower()
             actual = hashlib.sha256(onnx_bytes).hexdigest()

@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--model", default=None, metavar="PATH",
                     help="ONNX model, for bundles without an embedded one (must be the bundle's model)")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default 2)")
+    ap.add_argument("--trusted-key", action="append", default=None, metavar="PUB",
+                    help="refuse the bundle unless BUNDLE.sig signs it with this Ed25519 public key (repeatable; "
+                         "needs vforest[sign])")
     ap.add_argument("--json", action="store_true", help="print one JSON document instead of text")
     ap.add_argument("--trace", default=None, metavar="FILE.rrd", help="write a Rerun recording of the queries")
     ap.add_argument("--image-root", default=None, metavar="DIR",
@@ -98,7 +101,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     failures = 0
     out_json = []
     try:
-        with Index.open(args.bundle, model_path=args.model, threads=args.threads) as index:
+        with Index.open(args.bundle, model_path=args.model, threads=args.threads,
+                        trusted_keys=args.trusted_key) as index:
             if args.trace:
                 tracer = _open_tracer(args.trace, args.image_root)
             for img in args.images:
