@@ -306,13 +306,21 @@ def load_dataset(name_or_csv: str | os.PathLike, data_root: str | os.PathLike | 
 
 
 # ---------------------------------------------------------------------------------------------------
+MAX_CSV_BYTES = 256 << 20  # a dataset CSV larger than this is refused before it is read
+
+
 def _read_csv(path: Path) -> list[dict[str, str]]:
     if not path.is_file():
         raise DatasetError(f"metadata CSV not found: {path}")
+    size = path.stat().st_size
+    if size > MAX_CSV_BYTES:
+        raise DatasetError(f"CSV {path} is {size} bytes, over the {MAX_CSV_BYTES}-byte limit")
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:
             rows = list(csv.DictReader(fh))
-    except (UnicodeDecodeError, csv.Error) as exc:
+    except UnicodeDecodeError as exc:
+        raise DatasetError(f"cannot read CSV {path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except csv.Error as exc:  # e.g. a field over the csv module's size limit
         raise DatasetError(f"cannot read CSV {path}: {exc}") from None
     if not rows:
         raise DatasetError(f"CSV {path} has no data rows")

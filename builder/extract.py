@@ -41,6 +41,9 @@ from .errors import BuildError, MetadataError, ModelFileError
 
 IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm", ".pbm"})
 
+# a metadata CSV larger than this is refused before it is read into memory
+MAX_METADATA_CSV_BYTES = 256 << 20
+
 # issue kinds that remove an image from the build (errors) vs. keep it (warnings)
 SKIP_KINDS = ("unreadable", "too_large", "empty_file", "missing_file", "duplicate_id", "bad_row", "cnn_failed")
 WARN_KINDS = ("no_keypoints",)
@@ -139,6 +142,9 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
     name = csv_path.name
     if not csv_path.is_file():
         raise MetadataError(f"metadata CSV not found: {csv_path}")
+    size = csv_path.stat().st_size
+    if size > MAX_METADATA_CSV_BYTES:
+        raise MetadataError(f"metadata CSV {csv_path} is {size} bytes, over the {MAX_METADATA_CSV_BYTES}-byte limit")
     try:
         text = csv_path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -152,6 +158,8 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
         header = next(reader)
     except StopIteration:
         raise MetadataError(f"metadata CSV {csv_path} is empty; expected a header row 'image,place[,x,y,z][,heading]'") from None
+    except csv.Error as exc:
+        raise MetadataError(f"metadata CSV {csv_path}: unreadable header row: {exc}") from None
     cols = {h.strip().lower(): i for i, h in enumerate(header)}
     missing = [c for c in ("image", "place") if c not in cols]
     if missing:
@@ -165,7 +173,10 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
     rows: list[tuple[int, ImageEntry]] = []
     issues: list[Issue] = []
     held_back: list[str] = []
-    for lineno, rec in enumerate(reader, start=2):
+    for lineno, rec in enumerate(_records(reader, name), start=2):
+        if isinstance(rec, MetadataError):  # a row the csv module cannot parse (e.g. a field over its size limit)
+            issues.append(Issue("bad_row", name, f"{name} line {lineno}: {rec}", line=lineno))
+            continue
         if not rec or all(not c.strip() for c in rec):
             continue
         try:
@@ -202,6 +213,17 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
         except MetadataError as exc:
             issues.append(Issue("bad_row", name, str(exc), line=lineno))
     return rows, issues, held_back
+
+
+def _records(reader, name: str):
+    """The reader's rows; a row that csv cannot parse is yielded as a MetadataError (and reading goes on)."""
+    while True:
+        try:
+            yield next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            yield MetadataError(str(exc))
 
 
 def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None) -> InputSet:

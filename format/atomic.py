@@ -89,7 +89,11 @@ def atomic_output(target: PathLike) -> Iterator[BinaryIO]:
     parent = target.parent if str(target.parent) else Path(".")
     remove_stale_temporaries(target)
     tmp = parent / temp_name(target)
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)  # umask applies
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)  # umask applies
+    except OSError as exc:
+        why = "its folder does not exist" if isinstance(exc, FileNotFoundError) else (exc.strerror or str(exc))
+        raise type(exc)(exc.errno, f"cannot write {target}: {why}") from None
     try:
         with os.fdopen(fd, "wb") as f:
             yield f

@@ -10,6 +10,7 @@ from typing import Any, Optional
 from .errors import BundleError
 from .layout import FORMAT_VERSION
 from .reader import Bundle, open_bundle
+from .text import printable
 
 RANDOM_INIT_WARNING = (
     "WARNING: RANDOM-INIT WEIGHTS - this bundle's CNN was NOT trained; global descriptors "
@@ -102,7 +103,8 @@ def _human(n: int) -> str:
 
 
 def _print_text(info: dict[str, Any], out: Any) -> None:
-    p = lambda *a: print(*a, file=out)  # noqa: E731
+    # every string here may come from the bundle: print each line with control characters escaped
+    p = lambda *a: print(printable(" ".join(str(x) for x in a)), file=out)  # noqa: E731
     m, h = info["model"], info["header"]
     p(f"bundle        {info['path']}")
     p(f"format        {info['format_version']} (reader {info['reader_version']})")
@@ -168,7 +170,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         with open_bundle(args.bundle) as b:
             info = describe(b)
     except BundleError as exc:
-        print(f"vforest inspect: error: {exc}", file=sys.stderr)
+        print(printable(f"vforest inspect: error: {exc}"), file=sys.stderr)
         return 2
     info["signature"] = signature_summary(args.bundle)
     if args.json:

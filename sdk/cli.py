@@ -8,6 +8,7 @@ runtime subcommands work on a device without the builder's dependencies.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 # subcommand -> (module, one-line help, needs extra)
@@ -72,16 +73,42 @@ def _dispatch(argv: list[str]) -> int:
                 raise KeyboardInterrupt from None
             # Our own errors (BundleError, ImageError, BuildError, ...) subclass these;
             # the message says what is wrong, so no traceback.
-            print(f"vforest {name}: error: {exc}", file=sys.stderr)
+            print(_one_line(f"vforest {name}: error: {exc}"), file=sys.stderr)
             return 2
+        except MemoryError:
+            if _SIGINT_SEEN.is_set():
+                raise KeyboardInterrupt from None
+            print(f"vforest {name}: error: out of memory", file=sys.stderr)
+            return 2
+        except Exception as exc:  # a library's own exception type (cv2.error, csv.Error, ...) that escaped
+            if _SIGINT_SEEN.is_set():
+                raise KeyboardInterrupt from None
+            if os.environ.get("VFOREST_TRACEBACK"):
+                raise
+            print(_one_line(f"vforest {name}: error: {type(exc).__module__}.{type(exc).__name__}: {exc} "
+                            f"(an unexpected error; VFOREST_TRACEBACK=1 shows where)"), file=sys.stderr)
+            return 70
     except KeyboardInterrupt:
         print(f"vforest {name}: interrupted", file=sys.stderr)
         raise
 
 
+def _one_line(text: str) -> str:
+    """An error message as one line with control characters escaped (it may quote bundle strings)."""
+    from vforest.format.text import printable
+
+    return printable(" ".join(str(text).split("\n")).strip())
+
+
+def _quiet_libraries() -> None:
+    """OpenCV logs decoder complaints on stderr; the CLI reports errors itself, one line each."""
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "SILENT")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``vforest ARGS...`` in this process and return its exit status (130 when interrupted)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    _quiet_libraries()
     try:
         return _dispatch(argv)
     except KeyboardInterrupt:
@@ -128,6 +155,7 @@ def run() -> None:
     import signal
 
     signal.signal(signal.SIGINT, _on_sigint)
+    _quiet_libraries()
     try:
         code = _dispatch(list(sys.argv[1:]))
     except KeyboardInterrupt:

@@ -146,12 +146,31 @@ def resize_max_side(img: np.ndarray, max_side: int) -> tuple[np.ndarray, float]:
     return out, scale
 
 
+# Bounds on a LocalFeatureConfig (which a bundle supplies) before OpenCV sees its values.
+MAX_FEATURES_LIMIT = 1_000_000
+MAX_SIDE_LIMIT = 16384
+
+
+class FeatureConfigError(ValueError):
+    """A local-feature configuration OpenCV cannot or must not run (unknown kind, absurd sizes)."""
+
+
+def check_local_config(config: LocalFeatureConfig) -> None:
+    """Refuse a LocalFeatureConfig whose sizes are outside what the builder can write (no cv2.error later)."""
+    n, side = int(config.max_features), int(config.max_side)
+    if not 1 <= n <= MAX_FEATURES_LIMIT:
+        raise FeatureConfigError(f"local features: max_features {n} outside 1..{MAX_FEATURES_LIMIT}")
+    if not 16 <= side <= MAX_SIDE_LIMIT:
+        raise FeatureConfigError(f"local features: max_side {side} outside 16..{MAX_SIDE_LIMIT} pixels")
+
+
 class SiftExtractor:
     """OpenCV SIFT with a feature cap, a maximum side and optional RootSIFT."""
 
     def __init__(self, config: LocalFeatureConfig):
         if config.kind != "sift":
-            raise ValueError(f"unsupported local feature kind {config.kind!r}")
+            raise FeatureConfigError(f"unsupported local feature kind {config.kind!r}")
+        check_local_config(config)
         self.config = config
         self._sift = cv2.SIFT_create(nfeatures=int(config.max_features))
 

@@ -16,8 +16,9 @@ import json
 import sys
 from typing import Optional
 
+from vforest.format.text import printable
 from vforest.sdk.features import ImageError
-from vforest.sdk.index import STRATEGIES, Index, QueryError
+from vforest.sdk.index import STRATEGIES, Index
 from vforest.sdk.result import QueryResult
 
 
@@ -86,7 +87,8 @@ def format_result(name: str, res: QueryResult) -> str:
     lines.append(
         "  timings ms: " + ", ".join(f"{k} {v:.1f}" for k, v in t.as_dict().items())
     )
-    return "\n".join(lines)
+    # bundle strings (places, image ids) may hold terminal escapes: every line is printed escaped
+    return "\n".join(printable(line) for line in lines)
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -114,17 +116,14 @@ def main(argv: Optional[list[str]] = None) -> int:
                     if args.json:
                         out_json.append({"image": img, "error": str(exc)})
                     else:
-                        print(f"{img}: error: {exc}", file=sys.stderr)
+                        print(printable(f"{img}: error: {exc}"), file=sys.stderr)
                     continue
                 if args.json:
                     out_json.append({"image": img, **res.to_dict()})
                 else:
                     print(format_result(img, res))
-    except QueryError as exc:
-        print(f"vforest query: error: {exc}", file=sys.stderr)
-        return 2
-    except (ValueError, OSError) as exc:
-        print(f"vforest query: error: {exc}", file=sys.stderr)
+    except (ValueError, OSError) as exc:  # QueryError, BundleError, ModelMismatchError, SignatureError, ...
+        print(printable(f"vforest query: error: {exc}"), file=sys.stderr)
         return 2
     finally:
         if tracer is not None:

@@ -1,0 +1,169 @@
+"""Every `vforest` subcommand, run as the console script runs it, through hostile inputs:
+decode bombs, undecodable images, a 1 MB CSV field, an external-data model, a bundle with
+absurd local-feature settings, garbage bundles, keys and recordings.  Each must exit non-zero
+with exactly one clear line on stderr and no traceback; and bundle strings print escaped."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import hostile_inputs as HI
+import test_sdk_helpers as H
+from vforest.format import write_bundle
+from vforest.sdk.cli import COMMANDS
+
+ESC, BEL = "\x1b", "\x07"
+HOSTILE_TEXT = f"{ESC}]0;pwned{BEL}{ESC}[2J\u202eroom"
+
+
+@pytest.fixture(scope="module")
+def w(tmp_path_factory, vgg16_gem64):
+    d = tmp_path_factory.mktemp("hostile_cli")
+    imgs = H.synthetic_images(8, seed=9)
+    ids = [f"img{i}" for i in range(8)]
+    places = [f"room{i // 4}" for i in range(8)]
+    content = H.build_content(imgs, ids, places, k=2)
+    good = d / "good.vfb"
+    write_bundle(good, content, zstd_level=3)
+    # a bundle whose strings carry terminal escapes
+    evil_records = [dataclasses.replace(r, place=HOSTILE_TEXT, image_id=f"{r.image_id}{ESC}[31m") for r in content.images]
+    evil = d / "escapes.vfb"
+    write_bundle(evil, dataclasses.replace(content, images=evil_records, producer=f"evil{ESC}[5m{BEL}"), zstd_level=3)
+    # absurd local-feature settings (uint32 max: OpenCV cannot even take it)
+    huge = d / "huge_features.vfb"
+    write_bundle(huge, dataclasses.replace(content, local_config=dataclasses.replace(content.local_config, max_features=2**32 - 1)), zstd_level=3)
+    # an embedded model whose weights live in ./secret.bin
+    ext_model, values = HI.external_data_onnx(H.tiny_onnx_model())
+    ext = d / "external.vfb"
+    md = H.model_descriptor(ext_model)
+    write_bundle(ext, dataclasses.replace(content, onnx_model=ext_model, model=dataclasses.replace(content.model, onnx_sha256=md.onnx_sha256)), zstd_level=3)
+    values.tofile(d / "secret.bin")
+    (d / "external.onnx").write_bytes(ext_model)
+    (d / "external.onnx.json").write_text(json.dumps(dataclasses.asdict(md)))
+    garbage = d / "garbage.vfb"
+    garbage.write_bytes(b"\x89VFB\r\n\x1a\nVFRB" + os.urandom(500))
+    bombs = d / "bombs"
+    bombs.mkdir()
+    HI.png_bomb(bombs / "png_bomb.png")
+    HI.jpeg_declaring(bombs / "jpeg_bomb.jpg")
+    (bombs / "text.jpg").write_text("not an image")
+    big_csv = d / "big.csv"
+    big_csv.write_text("image,place,split\n" + f"png_bomb.png,{'x' * (1 << 20)},gallery\njpeg_bomb.jpg,b,query\n")
+    big_header = d / "big_header.csv"
+    big_header.write_text("image,place" + "y" * (1 << 20) + "\npng_bomb.png,a\n")
+    (d / "bad.key").write_text("-----BEGIN PRIVATE KEY-----\nnot base64\n-----END PRIVATE KEY-----\n")
+    (d / "garbage.rrd").write_bytes(b"RRF2" + os.urandom(300))
+    good_img = d / "q.png"
+    cv2.imwrite(str(good_img), imgs[1])
+    return {"d": d, "good": good, "evil": evil, "huge": huge, "ext": ext, "garbage": garbage, "bombs": bombs,
+            "big_csv": big_csv, "big_header": big_header, "model": vgg16_gem64[0], "img": good_img}
+
+
+def _vforest(args: list, cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
+    env = dict(os.environ)
+    env.pop("VFOREST_TRACEBACK", None)
+    return subprocess.run([sys.executable, "-m", "vforest.sdk.cli", *map(str, args)], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+# (command, arguments built from the fixture, text the one stderr line must contain)
+CASES = [
+    ("inspect", lambda w: [w["garbage"]], "error"),
+    ("inspect", lambda w: [w["bombs"]], "directory"),
+    ("query", lambda w: [w["good"], w["bombs"] / "png_bomb.png"], "30000x30000"),
+    ("query", lambda w: [w["good"], w["bombs"] / "jpeg_bomb.jpg"], "60000x60000"),
+    ("query", lambda w: [w["good"], w["bombs"] / "text.jpg"], "cannot decode image"),
+    ("query", lambda w: [w["huge"], w["img"]], "max_features"),
+    ("query", lambda w: [w["ext"], w["img"]], "not self-contained"),
+    ("query", lambda w: [w["garbage"], w["img"]], "error"),
+    ("export-model", lambda w: ["--arch", "vgg16", "--random-init", "--input-size", "64", "--calibration-images",
+                                w["bombs"], "-o", w["d"] / "m.onnx"], "could be read"),
+    ("build", lambda w: [w["bombs"], "--model", w["model"], "-o", w["d"] / "o.vfb", "--quiet"], "none of the"),
+    ("build", lambda w: [w["bombs"], "--metadata", w["big_header"], "--model", w["model"], "-o", w["d"] / "o.vfb", "--quiet"],
+     "field larger than field limit"),
+    ("build", lambda w: [w["bombs"], "--model", w["d"] / "external.onnx", "-o", w["d"] / "o.vfb", "--quiet"], "not self-contained"),
+    ("sweep", lambda w: [w["bombs"], "--model", w["model"], "-o", w["d"] / "s.png"], "none of the"),
+    ("eval", lambda w: ["--dataset", w["big_csv"], "--bundle", w["good"]], "field larger than field limit"),
+    ("trace", lambda w: [w["good"], w["bombs"] / "png_bomb.png", "-o", w["d"] / "t.rrd"], "30000x30000"),
+    ("trace", lambda w: [w["huge"], w["img"], "-o", w["d"] / "t2.rrd"], "max_features"),
+    ("view", lambda w: [w["garbage"].with_suffix(".rrd"), "--no-spawn"], "error"),
+    ("keygen", lambda w: [w["d"] / "no" / "such" / "dir" / "k"], "folder does not exist"),
+    ("sign", lambda w: [w["good"], "--key", w["d"] / "bad.key"], "not an Ed25519 private key"),
+    ("verify", lambda w: [w["good"], "--key", w["d"] / "bad.key"], "error"),
+]
+
+
+def test_every_command_is_covered():
+    assert {c for c, _, _ in CASES} == set(COMMANDS)
+
+
+@pytest.mark.parametrize("command,build_args,expect", CASES, ids=[f"{c}-{i}" for i, (c, _, _) in enumerate(CASES)])
+def test_hostile_input_gives_one_clear_line_and_no_traceback(w, command, build_args, expect):
+    args = build_args(w)
+    if command == "sign" or command == "verify":
+        pytest.importorskip("cryptography")
+    r = _vforest([command, *args], cwd=w["d"])
+    err = r.stderr.strip()
+    assert r.returncode != 0, (r.stdout[-1000:], err[-1000:])
+    assert "Traceback" not in r.stderr and "Traceback" not in r.stdout
+    lines = err.splitlines()
+    assert len(lines) == 1, err[-2000:]
+    assert expect in lines[0], lines[0]
+    assert ESC not in r.stderr and BEL not in r.stderr
+
+
+def test_bundle_strings_are_printed_escaped(w):
+    r = _vforest(["query", w["evil"], w["img"], "--clusters", "2"], cwd=w["d"])
+    assert r.returncode == 0, r.stderr
+    assert ESC not in r.stdout and BEL not in r.stdout and "\u202e" not in r.stdout
+    assert "\\x1b]0;pwned\\x07\\x1b[2J\\u202eroom" in r.stdout and "\\x1b[31m" in r.stdout
+    r = _vforest(["inspect", w["evil"]], cwd=w["d"])
+    assert r.returncode == 0, r.stderr
+    assert ESC not in r.stdout and BEL not in r.stdout
+    assert "evil\\x1b[5m\\x07" in r.stdout
+    r = _vforest(["query", w["evil"], w["img"], "--json"], cwd=w["d"])
+    assert ESC not in r.stdout and json.loads(r.stdout)["results"][0]["place"] == HOSTILE_TEXT
+
+
+def test_a_1mb_csv_field_is_a_bad_row_or_a_metadata_error(tmp_path):
+    from vforest.builder.datasets import DatasetError, load_csv_dataset
+    from vforest.builder.errors import MetadataError
+    from vforest.builder.extract import read_metadata
+
+    rows = tmp_path / "rows.csv"
+    rows.write_text("image,place\na.jpg," + "x" * (1 << 20) + "\nb.jpg,p\n")
+    entries, issues, _ = read_metadata(rows)
+    assert [e.source for _, e in entries] == ["b.jpg"]  # the other rows are still read
+    assert issues[0].kind == "bad_row" and issues[0].line == 2 and "field limit" in issues[0].message
+    head = tmp_path / "head.csv"
+    head.write_text("image,place" + "y" * (1 << 20) + "\n")
+    with pytest.raises(MetadataError, match="header row"):
+        read_metadata(head)
+    with pytest.raises(DatasetError, match="field limit"):
+        load_csv_dataset(rows)
+
+
+def test_a_library_exception_that_escapes_is_one_line_exit_70(monkeypatch, capsys):
+    """The console script's last line of defence: a foreign exception type still prints one line."""
+    import vforest.format.inspect as inspect_mod
+    from vforest.sdk.cli import main
+
+    def boom(argv):
+        raise cv2.error("OpenCV(5.1.0) somewhere.cpp:1: error: (-215:Assertion failed)\n> detail")
+
+    monkeypatch.setattr(inspect_mod, "main", boom)
+    assert main(["inspect", "x.vfb"]) == 70
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("vforest inspect: error: cv2.error:") and "Assertion failed" in err[0]
+    monkeypatch.setattr(inspect_mod, "main", lambda argv: (_ for _ in ()).throw(MemoryError()))
+    assert main(["inspect", "x.vfb"]) == 2
+    assert capsys.readouterr().err.strip() == "vforest inspect: error: out of memory"
