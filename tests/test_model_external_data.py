@@ -146,3 +146,41 @@ def test_export_refuses_to_write_an_external_data_model(external, tmp_path):
     src.write_bytes(H.tiny_onnx_model())
     out = _finalise(str(src), str(dst), md, {})
     assert dst.read_bytes() == out and hashlib.sha256(out).hexdigest()
+
+
+def _dynamic_output_model() -> bytes:
+    """The tiny test CNN with a (1, D) output computed at run time: onnxruntime cannot know D before running."""
+    import onnx
+    from onnx import helper, numpy_helper
+
+    m = onnx.load_from_string(H.tiny_onnx_model())
+    g = m.graph
+    g.node[-1].output[0] = "flat"
+    g.node.extend([
+        helper.make_node("Shape", ["flat"], ["shape"]),
+        helper.make_node("ReduceProd", ["shape"], ["total"], keepdims=1),
+        helper.make_node("Concat", ["one", "total"], ["new_shape"], axis=0),
+        helper.make_node("Reshape", ["flat", "new_shape"], ["descriptor"]),
+    ])
+    g.initializer.append(numpy_helper.from_array(np.array([1], np.int64), "one"))
+    g.output[0].type.tensor_type.shape.dim[1].dim_param = "D"
+    return m.SerializeToString()
+
+
+def test_descriptor_values_are_bounded_before_they_size_anything():
+    from vforest.format.model import GlobalDescriptorConfig
+    from vforest.sdk.cnn import ModelMismatchError
+
+    data = _dynamic_output_model()
+    md = H.model_descriptor(data)
+    for field, value, msg in [("input_size", 10**6, "input_size"), ("output_dim", 0, "output_dim"),
+                              ("mean", (1.0, 2.0), "3 values"), ("std", (1.0, 0.0, 1.0), "std positive"),
+                              ("mean", (float("nan"), 0.0, 0.0), "finite")]:
+        with pytest.raises(ModelMismatchError, match=msg):
+            GlobalDescriber(data, dataclasses.replace(md, **{field: value}))
+    # output_dim 64 for a graph that really returns 128: refused at the first run, not broadcast
+    md64 = dataclasses.replace(md, output_dim=64)
+    cfg = GlobalDescriptorConfig("compact", "l2", True, 8, np.zeros(64, np.float32), np.eye(8, 64, dtype=np.float32))
+    g = GlobalDescriber(data, md64, cfg)
+    with pytest.raises(ModelMismatchError, match="output_dim=64"):
+        g.describe(np.zeros((40, 40, 3), np.uint8))
