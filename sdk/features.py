@@ -156,7 +156,7 @@ class FeatureConfigError(ValueError):
 
 
 def check_local_config(config: LocalFeatureConfig) -> None:
-    """Refuse a LocalFeatureConfig whose sizes are outside what the builder can write (no cv2.error later)."""
+    """Refuse a LocalFeatureConfig whose sizes OpenCV cannot take or that would make extraction unbounded."""
     n, side = int(config.max_features), int(config.max_side)
     if not 1 <= n <= MAX_FEATURES_LIMIT:
         raise FeatureConfigError(f"local features: max_features {n} outside 1..{MAX_FEATURES_LIMIT}")
