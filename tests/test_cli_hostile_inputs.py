@@ -122,7 +122,7 @@ def test_hostile_input_gives_one_clear_line_and_no_traceback(w, command, build_a
 
 
 def test_bundle_strings_are_printed_escaped(w):
-    r = _vforest(["query", w["evil"], w["img"], "--clusters", "2"], cwd=w["d"])
+    r = _vforest(["query", w["evil"], w["img"], "--visit", "2"], cwd=w["d"])
     assert r.returncode == 0, r.stderr
     assert ESC not in r.stdout and BEL not in r.stdout and "\u202e" not in r.stdout
     assert "\\x1b]0;pwned\\x07\\x1b[2J\\u202eroom" in r.stdout and "\\x1b[31m" in r.stdout
