@@ -34,6 +34,7 @@ from typing import Iterable, Optional
 
 import numpy as np
 
+from vforest.format.atomic import atomic_output, remove_stale_temporaries_in
 from vforest.format.model import LocalFeatureConfig, ModelDescriptor
 from vforest.sdk.features import ImageError, ImageTooLargeError, SiftExtractor, cnn_input, load_image
 
@@ -433,6 +434,7 @@ class FeatureCache:
             self.folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise BuildError(f"cannot create the feature cache folder {self.folder}: {exc}") from None
+        remove_stale_temporaries_in(self.folder)  # entries of builds that were killed mid-write
         salt = json.dumps([model.onnx_sha256, asdict(local_config), bool(sift)], sort_keys=True, default=str)
         self._salt = hashlib.sha256(salt.encode()).hexdigest()
 
@@ -461,9 +463,8 @@ class FeatureCache:
             return
         arrays = {k: (v if v is not None else np.zeros(0, np.bool_))
                   for k, v in vars(result).items() if k not in ("index", "issue")}
-        tmp = f.with_name(f"{f.stem}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, **arrays)
-        os.replace(tmp, f)
+        with atomic_output(f, clean_stale=False) as fh:  # the folder is cleaned once, in __init__
+            np.savez(fh, **arrays)
 
 
 def extract_all(

@@ -28,12 +28,17 @@ def temp_name(target: Path, pid: int | None = None) -> str:
     return f".{target.name}.{os.getpid() if pid is None else int(pid)}-{secrets.token_hex(4)}{_SUFFIX}"
 
 
-def _pid_of(name: str, target_name: str) -> int | None:
-    """The writer's pid encoded in a temporary file name of ``target_name``, or None if it is not one."""
-    prefix = f".{target_name}."
-    if not (name.startswith(prefix) and name.endswith(_SUFFIX)):
+def _pid_of(name: str, target_name: str | None) -> int | None:
+    """The writer's pid encoded in a temporary file name of ``target_name`` (any target when None), or None."""
+    if not (name.startswith(".") and name.endswith(_SUFFIX)):
         return None
-    middle = name[len(prefix) : -len(_SUFFIX)]
+    if target_name is not None:
+        prefix = f".{target_name}."
+        if not name.startswith(prefix):
+            return None
+        middle = name[len(prefix) : -len(_SUFFIX)]
+    else:
+        middle = name[:-len(_SUFFIX)].rpartition(".")[2]
     pid, dash, tag = middle.partition("-")
     if not dash or not pid.isdigit() or len(tag) != 8:
         return None
@@ -55,17 +60,26 @@ def remove_stale_temporaries(target: PathLike) -> list[Path]:
 
     Returns the removed paths.  Does nothing on Windows, where a pid cannot be probed safely.
     """
+    target = Path(target)
+    return _remove_stale(target.parent if str(target.parent) else Path("."), target.name)
+
+
+def remove_stale_temporaries_in(folder: PathLike) -> list[Path]:
+    """Remove the temporary files of every target in ``folder`` whose writers are no longer running
+    (for a folder of many small files written with ``atomic_output(..., clean_stale=False)``)."""
+    return _remove_stale(Path(folder), None)
+
+
+def _remove_stale(parent: Path, target_name: str | None) -> list[Path]:
     if os.name == "nt":
         return []
-    target = Path(target)
-    parent = target.parent if str(target.parent) else Path(".")
     removed: list[Path] = []
     try:
         entries = list(os.scandir(parent))
     except OSError:
         return removed
     for entry in entries:
-        pid = _pid_of(entry.name, target.name)
+        pid = _pid_of(entry.name, target_name)
         if pid is None or pid == os.getpid() or _alive(pid):
             continue
         try:
@@ -78,16 +92,18 @@ def remove_stale_temporaries(target: PathLike) -> list[Path]:
 
 
 @contextlib.contextmanager
-def atomic_output(target: PathLike) -> Iterator[BinaryIO]:
+def atomic_output(target: PathLike, *, clean_stale: bool = True) -> Iterator[BinaryIO]:
     """Yield a binary file; when the block ends normally it replaces ``target`` atomically.
 
     The data is fsynced before the rename and the folder after it (best effort).  If the block
     raises (or is interrupted), the temporary file is removed and ``target`` is left untouched.
-    Stale temporary files of ``target`` from dead writers are removed first.
+    Stale temporary files of ``target`` from dead writers are removed first (``clean_stale``; a
+    writer of many files in one folder cleans it once with :func:`remove_stale_temporaries_in`).
     """
     target = Path(target)
     parent = target.parent if str(target.parent) else Path(".")
-    remove_stale_temporaries(target)
+    if clean_stale:
+        remove_stale_temporaries(target)
     tmp = parent / temp_name(target)
     try:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)  # umask applies

@@ -121,3 +121,30 @@ def test_every_writer_goes_through_the_one_helper():
             if re.search(r"os\.replace\(|os\.rename\(|mkstemp\(|\.tmp-", text):
                 offenders.append(str(path.relative_to(ROOT)))
     assert offenders == []
+
+
+def test_the_feature_cache_writes_through_the_helper_and_cleans_its_folder_once(tmp_path):
+    """A folder of many entries: each write skips the per-target scan, the cache cleans the folder at start."""
+    import numpy as np
+
+    from vforest.builder.extract import Extracted, FeatureCache
+    from vforest.format.model import LocalFeatureConfig, ModelDescriptor
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    folder = tmp_path / "cache"
+    folder.mkdir()
+    orphan = folder / f".0123abcd.npz.{dead.pid}-0123abcd.tmp"
+    orphan.write_bytes(b"x" * 100)
+    mine = folder / f".0123abcd.npz.{os.getpid()}-0123abcd.tmp"
+    mine.write_bytes(b"y")
+    md = ModelDescriptor(architecture="t", weights="w", input_size=64, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0),
+                         pooling="gem", output_dim=4, quantization="fp32", onnx_sha256="0" * 64)
+    cache = FeatureCache(folder, md, LocalFeatureConfig(), sift=True)
+    assert not orphan.exists() and mine.exists()
+    image = tmp_path / "a.png"
+    image.write_bytes(b"not read")
+    cache.put(image, Extracted(0, descriptors=np.ones((3, 128), np.float32), global_raw=np.arange(4, dtype=np.float32)))
+    got = cache.get(7, image)
+    assert got.index == 7 and got.descriptors.shape == (3, 128) and got.global_raw.tolist() == [0, 1, 2, 3]
+    assert sorted(p.name for p in folder.iterdir() if p.suffix == ".tmp") == [mine.name]
