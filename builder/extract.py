@@ -322,6 +322,8 @@ def load_model(model_path: Path) -> tuple[bytes, ModelDescriptor]:
         check_self_contained(data)  # a sidecar descriptor does not make an external-data model acceptable
     except ModelExternalDataError as exc:
         raise ModelFileError(f"{model_path}: {exc}") from None
+    except CnnError:
+        pass  # not parseable as ONNX: reported below, with the sidecar's say
     sha = sha256_bytes(data)
     sidecar = next((p for p in sidecar_candidates(model_path) if p.is_file()), None)
     try:

@@ -27,7 +27,7 @@ def bombs(tmp_path_factory):
 
 
 def _load_in_child(path: Path, limit_bytes: int = 3 << 30) -> dict:
-    """load_image in a fresh interpreter under an address-space limit; its outcome and peak RSS."""
+    """load_image in a fresh interpreter under an address-space limit; its outcome and peak RSS (VmHWM)."""
     code = textwrap.dedent(f"""
         import json, resource, sys
         resource.setrlimit(resource.RLIMIT_AS, ({limit_bytes}, {limit_bytes}))
@@ -37,7 +37,9 @@ def _load_in_child(path: Path, limit_bytes: int = 3 << 30) -> dict:
             out = {{"error": None}}
         except BaseException as exc:
             out = {{"error": type(exc).__name__, "message": str(exc)}}
-        out["maxrss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        # VmHWM: this process image's peak RSS (ru_maxrss would carry the forking parent's over exec)
+        hwm = next(l for l in open("/proc/self/status") if l.startswith("VmHWM:"))
+        out["maxrss_mb"] = int(hwm.split()[1]) / 1024
         print(json.dumps(out))
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
