@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import hmac
+import mmap
 import os
 import struct
 import sys
@@ -210,10 +211,8 @@ def _bundle_view(bundle) -> tuple[memoryview, str, Any]:
     """(the bundle's bytes, its path, something to close) for a path or an open reader Bundle."""
     if hasattr(bundle, "_mmap") and hasattr(bundle, "path"):
         # the bytes this Bundle serves: no window between verifying them and using them
-        return memoryview(bundle._mmap()), str(bundle.path), None
+        return memoryview(bundle._mmap()), str(bundle.path), bundle
     path = os.fspath(bundle)
-    import mmap
-
     try:
         with open(path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
@@ -227,10 +226,15 @@ def _bundle_view(bundle) -> tuple[memoryview, str, Any]:
     return memoryview(mm), path, mm
 
 
-def _digest(view: memoryview) -> bytes:
+def _digest(view: memoryview, owner: Any = None) -> bytes:
+    """SHA-256 of the view; the mapped pages of each hashed chunk are dropped again, so hashing a
+    large bundle does not leave it resident in the process (the reader's ``_release_pages``)."""
     h = hashlib.sha256()
+    release = getattr(owner, "_release_pages", None)
     for i in range(0, len(view), _HASH_CHUNK):
         h.update(view[i : i + _HASH_CHUNK])
+        if release is not None:
+            release(i, min(_HASH_CHUNK, len(view) - i))
     return h.digest()
 
 
@@ -244,10 +248,10 @@ def sign_bundle(bundle_path: Union[str, "os.PathLike[str]"], key: KeySource) -> 
 
     priv = load_private_key(key)
     with open_bundle(bundle_path) as b:  # refuse to sign what is not a readable bundle
-        view, path, _ = _bundle_view(b)
+        view, path, owner = _bundle_view(b)
         try:
             header = bytes(view[: L.HEADER_SIZE])
-            digest = _digest(view)
+            digest = _digest(view, owner)
             size = len(view)
         finally:
             view.release()
@@ -315,12 +319,12 @@ def verify_bundle(bundle, trusted_keys: Iterable[KeySource]) -> SignatureInfo:
                 f"{path}: the signature of {info.fingerprint} does not verify: the bundle's header or the "
                 f"signature file changed since it was signed"
             ) from None
-        if len(view) != info.bundle_size or not hmac.compare_digest(_digest(view), bytes.fromhex(info.bundle_sha256)):
+        if len(view) != info.bundle_size or not hmac.compare_digest(_digest(view, owned), bytes.fromhex(info.bundle_sha256)):
             raise BadSignatureError(f"{path}: the bundle's bytes changed since it was signed by {info.fingerprint}")
         return info
     finally:
         view.release()
-        if owned is not None:
+        if isinstance(owned, mmap.mmap):  # mapped here for a path (a reader Bundle stays open)
             owned.close()
 
 
