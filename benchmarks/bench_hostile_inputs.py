@@ -3,7 +3,8 @@
 Measured, each in fresh subprocesses where memory matters:
 
 * ``load_image`` of a 2.6 MB PNG declaring 30000x30000 and of a JPEG declaring 60000x60000:
-  outcome, wall time of the call and the child's peak RSS (``ru_maxrss``);
+  outcome, wall time of the call and the child's peak RSS (``VmHWM``; ``ru_maxrss`` would carry the
+  parent's peak over exec);
 * the same two files through bare ``cv2.imdecode`` with ``OPENCV_IO_MAX_IMAGE_PIXELS`` unset and set
   to 80,000,000 (is OpenCV's own limit enforced before it allocates?);
 * ``verify_bundle`` (SHA-256 of the whole file + Ed25519) on synthetic bundles of 1,200 and 12,000
@@ -50,7 +51,8 @@ except BaseException as exc:
     outcome = f"{{type(exc).__module__}}.{{type(exc).__name__}}: {{str(exc).splitlines()[0][:160]}}"
 dt = time.perf_counter() - t
 print(json.dumps({{"outcome": outcome, "seconds": round(dt, 4),
-                  "maxrss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)}}))
+                  "peak_rss_mb": round(int(next(l for l in open("/proc/self/status")
+                                                 if l.startswith("VmHWM:")).split()[1]) / 1024, 1)}}))
 """
 
 
