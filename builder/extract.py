@@ -34,15 +34,19 @@ from typing import Iterable, Optional
 
 import numpy as np
 
+from vforest.format.atomic import atomic_output, remove_stale_temporaries_in
 from vforest.format.model import LocalFeatureConfig, ModelDescriptor
-from vforest.sdk.features import ImageError, SiftExtractor, cnn_input, load_image
+from vforest.sdk.features import ImageError, ImageTooLargeError, SiftExtractor, cnn_input, load_image
 
 from .errors import BuildError, MetadataError, ModelFileError
 
 IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm", ".pbm"})
 
+# a metadata CSV larger than this is refused before it is read into memory
+MAX_METADATA_CSV_BYTES = 256 << 20
+
 # issue kinds that remove an image from the build (errors) vs. keep it (warnings)
-SKIP_KINDS = ("unreadable", "empty_file", "missing_file", "duplicate_id", "bad_row", "cnn_failed")
+SKIP_KINDS = ("unreadable", "too_large", "empty_file", "missing_file", "duplicate_id", "bad_row", "cnn_failed")
 WARN_KINDS = ("no_keypoints",)
 
 
@@ -139,6 +143,9 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
     name = csv_path.name
     if not csv_path.is_file():
         raise MetadataError(f"metadata CSV not found: {csv_path}")
+    size = csv_path.stat().st_size
+    if size > MAX_METADATA_CSV_BYTES:
+        raise MetadataError(f"metadata CSV {csv_path} is {size} bytes, over the {MAX_METADATA_CSV_BYTES}-byte limit")
     try:
         text = csv_path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as exc:
@@ -152,6 +159,8 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
         header = next(reader)
     except StopIteration:
         raise MetadataError(f"metadata CSV {csv_path} is empty; expected a header row 'image,place[,x,y,z][,heading]'") from None
+    except csv.Error as exc:
+        raise MetadataError(f"metadata CSV {csv_path}: unreadable header row: {exc}") from None
     cols = {h.strip().lower(): i for i, h in enumerate(header)}
     missing = [c for c in ("image", "place") if c not in cols]
     if missing:
@@ -165,7 +174,10 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
     rows: list[tuple[int, ImageEntry]] = []
     issues: list[Issue] = []
     held_back: list[str] = []
-    for lineno, rec in enumerate(reader, start=2):
+    for lineno, rec in enumerate(_records(reader, name), start=2):
+        if isinstance(rec, MetadataError):  # a row the csv module cannot parse (e.g. a field over its size limit)
+            issues.append(Issue("bad_row", name, f"{name} line {lineno}: {rec}", line=lineno))
+            continue
         if not rec or all(not c.strip() for c in rec):
             continue
         try:
@@ -202,6 +214,17 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
         except MetadataError as exc:
             issues.append(Issue("bad_row", name, str(exc), line=lineno))
     return rows, issues, held_back
+
+
+def _records(reader, name: str):
+    """The reader's rows; a row that csv cannot parse is yielded as a MetadataError (and reading goes on)."""
+    while True:
+        try:
+            yield next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            yield MetadataError(str(exc))
 
 
 def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None) -> InputSet:
@@ -284,7 +307,7 @@ def load_model(model_path: Path) -> tuple[bytes, ModelDescriptor]:
     elsewhere may instead carry a sidecar JSON (``model.onnx.json`` or ``model.json``) holding the
     ModelDescriptor fields; its ``onnx_sha256``, when given, must match the file.
     """
-    from vforest.sdk.cnn import CnnError, read_model_descriptor
+    from vforest.sdk.cnn import CnnError, ModelExternalDataError, check_self_contained, read_model_descriptor
 
     model_path = Path(model_path)
     if not model_path.is_file():
@@ -295,6 +318,12 @@ def load_model(model_path: Path) -> tuple[bytes, ModelDescriptor]:
         raise ModelFileError(f"cannot read ONNX model {model_path}: {exc.strerror or exc}") from None
     if not data:
         raise ModelFileError(f"ONNX model {model_path} is empty (0 bytes)")
+    try:
+        check_self_contained(data)  # a sidecar descriptor does not make an external-data model acceptable
+    except ModelExternalDataError as exc:
+        raise ModelFileError(f"{model_path}: {exc}") from None
+    except CnnError:
+        pass  # not parseable as ONNX: reported below, with the sidecar's say
     sha = sha256_bytes(data)
     sidecar = next((p for p in sidecar_candidates(model_path) if p.is_file()), None)
     try:
@@ -356,6 +385,8 @@ class Extractor:
         path = self.images_dir / source
         try:
             bgr = load_image(path)
+        except ImageTooLargeError as exc:  # refused from its header, before decoding
+            return Extracted(index, issue=Issue("too_large", source, str(exc).replace(str(path), "file")))
         except ImageError as exc:
             kind = "empty_file" if "empty" in str(exc) else ("missing_file" if "not found" in str(exc) else "unreadable")
             return Extracted(index, issue=Issue(kind, source, str(exc).replace(str(path), "file")))
@@ -405,6 +436,7 @@ class FeatureCache:
             self.folder.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise BuildError(f"cannot create the feature cache folder {self.folder}: {exc}") from None
+        remove_stale_temporaries_in(self.folder)  # entries of builds that were killed mid-write
         salt = json.dumps([model.onnx_sha256, asdict(local_config), bool(sift)], sort_keys=True, default=str)
         self._salt = hashlib.sha256(salt.encode()).hexdigest()
 
@@ -433,9 +465,8 @@ class FeatureCache:
             return
         arrays = {k: (v if v is not None else np.zeros(0, np.bool_))
                   for k, v in vars(result).items() if k not in ("index", "issue")}
-        tmp = f.with_name(f"{f.stem}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, **arrays)
-        os.replace(tmp, f)
+        with atomic_output(f, clean_stale=False) as fh:  # the folder is cleaned once, in __init__
+            np.savez(fh, **arrays)
 
 
 def extract_all(

@@ -8,6 +8,7 @@ runtime subcommands work on a device without the builder's dependencies.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 # subcommand -> (module, one-line help, needs extra)
@@ -20,7 +21,12 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "eval": ("vforest.builder.evaluation", "evaluate a bundle on a dataset (Recall@k, mAP, latency)", "build"),
     "trace": ("vforest.viewer.cli", "write a Rerun trace of queries against a bundle", "viewer"),
     "view": ("vforest.viewer.cli", "open a .rrd recording in the Rerun viewer", "viewer"),
+    "keygen": ("vforest.format.signing", "make an Ed25519 key pair for signing bundles", "sign"),
+    "sign": ("vforest.format.signing", "sign a bundle with an Ed25519 key (writes BUNDLE.sig)", "sign"),
+    "verify": ("vforest.format.signing", "check that a bundle is signed by a trusted key", "sign"),
 }
+# subcommands whose module serves several commands: it gets the command name as argv[0]
+_NAMED = {"trace", "view", "keygen", "sign", "verify"}
 
 
 def _usage() -> str:
@@ -48,9 +54,7 @@ def _dispatch(argv: list[str]) -> int:
         print(f"vforest: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module_name, _, extra = COMMANDS[name]
-    args = argv[1:] if name != "view" else ["view", *argv[1:]]
-    if name == "trace":
-        args = ["trace", *argv[1:]]
+    args = [name, *argv[1:]] if name in _NAMED else argv[1:]
     try:
         try:
             module = importlib.import_module(module_name)
@@ -69,16 +73,42 @@ def _dispatch(argv: list[str]) -> int:
                 raise KeyboardInterrupt from None
             # Our own errors (BundleError, ImageError, BuildError, ...) subclass these;
             # the message says what is wrong, so no traceback.
-            print(f"vforest {name}: error: {exc}", file=sys.stderr)
+            print(_one_line(f"vforest {name}: error: {exc}"), file=sys.stderr)
             return 2
+        except MemoryError:
+            if _SIGINT_SEEN.is_set():
+                raise KeyboardInterrupt from None
+            print(f"vforest {name}: error: out of memory", file=sys.stderr)
+            return 2
+        except Exception as exc:  # a library's own exception type (cv2.error, csv.Error, ...) that escaped
+            if _SIGINT_SEEN.is_set():
+                raise KeyboardInterrupt from None
+            if os.environ.get("VFOREST_TRACEBACK"):
+                raise
+            print(_one_line(f"vforest {name}: error: {type(exc).__module__}.{type(exc).__name__}: {exc} "
+                            f"(an unexpected error; VFOREST_TRACEBACK=1 shows where)"), file=sys.stderr)
+            return 70
     except KeyboardInterrupt:
         print(f"vforest {name}: interrupted", file=sys.stderr)
         raise
 
 
+def _one_line(text: str) -> str:
+    """An error message as one line with control characters escaped (it may quote bundle strings)."""
+    from vforest.format.text import printable
+
+    return printable(" ".join(str(text).split("\n")).strip())
+
+
+def _quiet_libraries() -> None:
+    """OpenCV logs decoder complaints on stderr; the CLI reports errors itself, one line each."""
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "SILENT")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``vforest ARGS...`` in this process and return its exit status (130 when interrupted)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    _quiet_libraries()
     try:
         return _dispatch(argv)
     except KeyboardInterrupt:
@@ -125,6 +155,7 @@ def run() -> None:
     import signal
 
     signal.signal(signal.SIGINT, _on_sigint)
+    _quiet_libraries()
     try:
         code = _dispatch(list(sys.argv[1:]))
     except KeyboardInterrupt:

@@ -212,8 +212,13 @@ class Index:
         model_path: str | os.PathLike | None = None,
         threads: int = 2,
         cache_bytes: int = 64 << 20,
+        trusted_keys=None,
     ) -> "Index":
         """Open a bundle (memory-mapped, O(1) in its size) and load its CNN.
+
+        ``trusted_keys`` (Ed25519 public keys: paths, PEM/raw bytes or key objects; needs
+        ``vforest[sign]``): refuse the bundle unless ``<path>.sig`` signs it with one of them
+        (:mod:`vforest.format.signing`; hashes the whole file once).
 
         The ONNX model is the one embedded in the bundle, or ``model_path`` when given
         (for bundles built without ``--embed-model``).  Its sha256 must equal the
@@ -232,6 +237,10 @@ class Index:
         # The index's cluster cache is the only one: the reader keeps no decoded arrays of its own.
         bundle = open_bundle(path, cache_bytes=0)
         try:
+            if trusted_keys is not None:
+                from vforest.format.signing import verify_bundle
+
+                verify_bundle(bundle, trusted_keys)
             onnx_bytes, source = cls._model_bytes(bundle, model_path, path)
             try:  # the describer checks the model's sha256 against the bundle's (once)
                 describer = GlobalDescriber(onnx_bytes, bundle.model, bundle.global_config, threads=threads)

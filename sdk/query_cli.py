@@ -16,8 +16,9 @@ import json
 import sys
 from typing import Optional
 
+from vforest.format.text import printable
 from vforest.sdk.features import ImageError
-from vforest.sdk.index import Index, QueryError
+from vforest.sdk.index import Index
 from vforest.sdk.result import QueryResult
 
 
@@ -41,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--model", default=None, metavar="PATH",
                     help="ONNX model, for bundles without an embedded one (must be the bundle's model)")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default 2)")
+    ap.add_argument("--trusted-key", action="append", default=None, metavar="PUB",
+                    help="refuse the bundle unless BUNDLE.sig signs it with this Ed25519 public key (repeatable; "
+                         "needs vforest[sign])")
     ap.add_argument("--json", action="store_true", help="print one JSON document instead of text")
     ap.add_argument("--trace", default=None, metavar="FILE.rrd", help="write a Rerun recording of the queries")
     ap.add_argument("--image-root", default=None, metavar="DIR",
@@ -81,7 +85,8 @@ def format_result(name: str, res: QueryResult) -> str:
     lines.append(
         "  timings ms: " + ", ".join(f"{k} {v:.1f}" for k, v in t.as_dict().items())
     )
-    return "\n".join(lines)
+    # bundle strings (places, image ids) may hold terminal escapes: every line is printed escaped
+    return "\n".join(printable(line) for line in lines)
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -96,7 +101,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     failures = 0
     out_json = []
     try:
-        with Index.open(args.bundle, model_path=args.model, threads=args.threads) as index:
+        with Index.open(args.bundle, model_path=args.model, threads=args.threads,
+                        trusted_keys=args.trusted_key) as index:
             if args.trace:
                 tracer = _open_tracer(args.trace, args.image_root)
             for img in args.images:
@@ -108,17 +114,14 @@ def main(argv: Optional[list[str]] = None) -> int:
                     if args.json:
                         out_json.append({"image": img, "error": str(exc)})
                     else:
-                        print(f"{img}: error: {exc}", file=sys.stderr)
+                        print(printable(f"{img}: error: {exc}"), file=sys.stderr)
                     continue
                 if args.json:
                     out_json.append({"image": img, **res.to_dict()})
                 else:
                     print(format_result(img, res))
-    except QueryError as exc:
-        print(f"vforest query: error: {exc}", file=sys.stderr)
-        return 2
-    except (ValueError, OSError) as exc:
-        print(f"vforest query: error: {exc}", file=sys.stderr)
+    except (ValueError, OSError) as exc:  # QueryError, BundleError, ModelMismatchError, SignatureError, ...
+        print(printable(f"vforest query: error: {exc}"), file=sys.stderr)
         return 2
     finally:
         if tracer is not None:
