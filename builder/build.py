@@ -52,6 +52,7 @@ from vforest.format.model import (
 )
 
 from .decompose import ALGORITHMS, run_decomposition
+from .extract import DEFAULT_FEATURES, FEATURE_KINDS, local_feature_config
 from .errors import BuildError
 from .extract import SKIP_KINDS, Issue, collect_inputs, extract_all, load_model
 from .globaldesc import apply_global_config, learn_global_config
@@ -78,9 +79,14 @@ class BuildConfig:
     algorithm: str = "kmeans++"  # "kmeans" (random init) | "kmeans++" | "minibatch"
     branching: int = 10  # vocabulary tree branching factor
     depth: int = 4  # vocabulary tree depth (<= branching**depth words per tree)
-    max_features: int = 1000  # SIFT keypoints per image
-    max_side: int = 640  # images downscaled so the longer side is <= this before SIFT
-    rootsift: bool = True
+    # local features; None = the kind's default (vforest.builder.extract.FEATURE_DEFAULTS)
+    features: str = DEFAULT_FEATURES  # "rootsift" (SIFT, float vocabulary tree) | "orb" (binary vocabulary tree)
+    max_features: Optional[int] = None  # keypoints per image
+    max_side: Optional[int] = None  # images downscaled so the longer side is <= this before local features
+    rootsift: Optional[bool] = None  # SIFT only: False = plain SIFT descriptors
+    orb_scale_factor: Optional[float] = None  # ORB only
+    orb_n_levels: Optional[int] = None
+    orb_fast_threshold: Optional[int] = None
     whiten: bool = True  # compact only: PCA-whitening learned from the database
     whiten_dim: Optional[int] = None  # compact only: kept dimensions (None: max(32, n_images // 8), see globaldesc)
     whiten_shrink: float = 0.1
@@ -130,20 +136,31 @@ class BuildConfig:
         need(isinstance(self.branching, int) and self.branching >= 2, f"branching must be an integer >= 2, got {self.branching!r}")
         need(isinstance(self.depth, int) and 1 <= self.depth <= 12, f"depth must be an integer in 1..12, got {self.depth!r}")
         need(self.branching ** self.depth <= 4_000_000, f"branching**depth = {self.branching ** self.depth} words per tree is too many (max 4,000,000)")
-        need(isinstance(self.max_features, int) and 1 <= self.max_features <= 100_000, f"max_features must be in 1..100000, got {self.max_features!r}")
-        need(isinstance(self.max_side, int) and 16 <= self.max_side <= 16384, f"max_side must be in 16..16384 pixels, got {self.max_side!r}")
+        need(self.max_features is None or (isinstance(self.max_features, int) and 1 <= self.max_features <= 100_000), f"max_features must be in 1..100000, got {self.max_features!r}")
+        need(self.max_side is None or (isinstance(self.max_side, int) and 16 <= self.max_side <= 16384), f"max_side must be in 16..16384 pixels, got {self.max_side!r}")
         need(isinstance(self.workers, int) and 1 <= self.workers <= 256, f"workers must be in 1..256, got {self.workers!r}")
         need(self.max_train_descriptors >= 1, "max_train_descriptors must be >= 1")
         need(1 <= self.k_min <= self.k_max and self.k_step >= 1, f"bad auto-k range k_min={self.k_min} k_max={self.k_max} k_step={self.k_step}")
         need(0.0 <= self.balance_floor <= 1.0, f"balance_floor must be in [0, 1], got {self.balance_floor}")
         need(self.whiten_dim is None or self.whiten_dim >= 1, f"whiten_dim must be >= 1, got {self.whiten_dim}")
         need(1 <= self.zstd_level <= 22, f"zstd_level must be in 1..22, got {self.zstd_level}")
+        self.local_config()
 
     def local_config(self) -> LocalFeatureConfig:
-        return LocalFeatureConfig(kind="sift", max_features=int(self.max_features), max_side=int(self.max_side), rootsift=bool(self.rootsift))
+        """The bundle's local-feature config; refuses settings of another kind (BuildError)."""
+        return local_feature_config(self)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The config with the local-feature settings resolved to what the bundle uses."""
+        d = dataclasses.asdict(self)
+        lc = self.local_config()
+        d.update(max_features=lc.max_features, max_side=lc.max_side)
+        if lc.kind == "sift":
+            d["rootsift"] = lc.rootsift
+        else:
+            d.update(rootsift=None, orb_scale_factor=lc.orb_scale_factor, orb_n_levels=lc.orb_n_levels,
+                     orb_fast_threshold=lc.orb_fast_threshold)
+        return d
 
 
 @dataclass
@@ -268,14 +285,16 @@ def _created_unix(images_dir: Path, sources: list[str], extra: list[Optional[Pat
     return best
 
 
-def _leaf_tree(branching: int, depth: int, dim: int = 128) -> VocabularyTree:
+def _leaf_tree(branching: int, depth: int, lcfg: LocalFeatureConfig) -> VocabularyTree:
     """A one-word tree (root is the only leaf) for a cluster whose images have no local descriptors."""
+    binary = lcfg.descriptor_layout == "bits-u8"
     return VocabularyTree(
         branching=int(branching),
         depth=int(depth),
-        centres=np.zeros((1, dim), np.float16),
+        centres=np.zeros((1, int(lcfg.descriptor_dim)), np.uint8 if binary else np.float16),
         children=np.full((1, branching), -1, np.int32),
         node_word=np.zeros(1, np.int32),
+        kind="binary" if binary else "float",
     )
 
 
@@ -315,10 +334,12 @@ def build_bundle(
     ``features_out`` (for benchmarks): a dict that receives ``local`` (per-image local descriptors in
     bundle order), ``global`` (final descriptors, bundle order, float32) and ``starts`` (cluster image ranges).
     """
-    from .vocabulary import build_cluster_index, train_vocabulary_tree
+    from .vocabulary import build_cluster_index, tree_trainer
 
     config = config or BuildConfig()
     config.validate()
+    lcfg = config.local_config()
+    train_tree = tree_trainer(lcfg)
     images_dir = Path(images_dir)
     out_path = Path(out_path)
     csv_path = Path(metadata_csv) if metadata_csv is not None else None
@@ -358,7 +379,7 @@ def build_bundle(
             results = extract_all(
                 images_dir,
                 [e.source for e in entries],
-                config.local_config(),
+                lcfg,
                 onnx_bytes,
                 model_path,
                 model,
@@ -444,10 +465,10 @@ def build_bundle(
                 ndesc.append(total)
                 tree_seed = int(np.random.SeedSequence([int(config.seed), c]).generate_state(1)[0])
                 if total == 0:
-                    tree = _leaf_tree(config.branching, config.depth)
+                    tree = _leaf_tree(config.branching, config.depth, lcfg)
                     notes.append(f"cluster {c}: no local descriptors at all; its images are found by the global descriptor only")
                 else:
-                    tree = train_vocabulary_tree(
+                    tree = train_tree(
                         np.concatenate(nonempty),
                         config.branching,
                         config.depth,
@@ -512,7 +533,7 @@ def build_bundle(
         created_unix=int(created),
         model=model,
         global_config=gcfg,
-        local_config=config.local_config(),
+        local_config=lcfg,
         decomposition=dec,
         clusters=clusters,
         images=records,
@@ -575,9 +596,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--algorithm", choices=ALGORITHMS, default=None, help="decomposition (compact: kmeans++, paper: kmeans = random init)")
     p.add_argument("--branching", type=int, default=None, metavar="B", help="vocabulary tree branching (default 10)")
     p.add_argument("--depth", type=int, default=None, metavar="L", help="vocabulary tree depth (default 4: <= B^L words per tree)")
-    p.add_argument("--max-features", type=int, default=None, metavar="N", help="SIFT keypoints per image (default 1000)")
-    p.add_argument("--max-side", type=int, default=None, metavar="PX", help="longer image side for SIFT (default 640)")
-    p.add_argument("--no-rootsift", action="store_true", help="plain SIFT descriptors")
+    p.add_argument("--features", choices=FEATURE_KINDS, default=None,
+                   help=f"local features: rootsift (float vocabulary tree) or orb (binary tree; default {DEFAULT_FEATURES})")
+    p.add_argument("--max-features", type=int, default=None, metavar="N", help="local features per image (default: the kind's)")
+    p.add_argument("--max-side", type=int, default=None, metavar="PX", help="longer image side for local features (default: the kind's)")
+    p.add_argument("--no-rootsift", action="store_true", help="rootsift only: plain SIFT descriptors")
+    p.add_argument("--orb-scale-factor", type=float, default=None, metavar="F", help="orb only: pyramid scale factor")
+    p.add_argument("--orb-levels", type=int, default=None, metavar="N", help="orb only: pyramid levels")
+    p.add_argument("--orb-fast-threshold", type=int, default=None, metavar="T", help="orb only: FAST threshold")
     p.add_argument("--no-whiten", action="store_true", help="compact preset without PCA-whitening")
     p.add_argument("--whiten-dim", type=int, default=None, metavar="D")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="processes for feature extraction (default 1)")
@@ -604,6 +630,10 @@ def config_from_args(args) -> BuildConfig:
         ("workers", "workers"),
         ("seed", "seed"),
         ("zstd_level", "zstd_level"),
+        ("features", "features"),
+        ("orb_scale_factor", "orb_scale_factor"),
+        ("orb_levels", "orb_n_levels"),
+        ("orb_fast_threshold", "orb_fast_threshold"),
     ):
         v = getattr(args, name, None)
         if v is not None:

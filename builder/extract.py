@@ -35,7 +35,7 @@ from typing import Iterable, Optional
 import numpy as np
 
 from vforest.format.model import LocalFeatureConfig, ModelDescriptor
-from vforest.sdk.features import ImageError, SiftExtractor, cnn_input, load_image
+from vforest.sdk.features import ImageError, cnn_input, load_image, make_extractor
 
 from .errors import BuildError, MetadataError, ModelFileError
 
@@ -251,6 +251,54 @@ def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None) -> Inp
 
 
 # --------------------------------------------------------------------------------------------
+# local-feature kinds
+
+#: ``vforest build --features`` -> what it extracts.  The kind is recorded in the bundle.
+FEATURE_KINDS = ("rootsift", "orb")
+DEFAULT_FEATURES = "rootsift"
+#: per-kind defaults of the settings a build leaves unset (chosen by benchmarks/sweep_features.py)
+FEATURE_DEFAULTS = {
+    "rootsift": {"max_features": 1000, "max_side": 640},
+    "orb": {"max_features": 1000, "max_side": 640, "orb_scale_factor": 1.2, "orb_n_levels": 8, "orb_fast_threshold": 20},
+}
+_ORB_ONLY = ("orb_scale_factor", "orb_n_levels", "orb_fast_threshold")
+
+
+def local_feature_config(cfg) -> LocalFeatureConfig:
+    """The bundle's :class:`LocalFeatureConfig` from a build config's ``features`` and settings.
+
+    Settings of another kind are refused, not ignored: ``rootsift`` with ``orb``, ``orb_*`` with ``rootsift``.
+    """
+    kind = cfg.features
+    if kind not in FEATURE_KINDS:
+        raise BuildError(f"unknown local features {kind!r}; use one of {', '.join(FEATURE_KINDS)}")
+    dflt = FEATURE_DEFAULTS[kind]
+    common = {
+        "max_features": int(cfg.max_features if cfg.max_features is not None else dflt["max_features"]),
+        "max_side": int(cfg.max_side if cfg.max_side is not None else dflt["max_side"]),
+    }
+    if kind == "rootsift":
+        given = [f for f in _ORB_ONLY if getattr(cfg, f) is not None]
+        if given:
+            raise BuildError(f"{', '.join(given)}: ORB settings, but the features are rootsift (use --features orb)")
+        lc = LocalFeatureConfig(kind="sift", rootsift=True if cfg.rootsift is None else bool(cfg.rootsift),
+                                descriptor_dim=128, descriptor_layout="float32", **common)
+    else:
+        if cfg.rootsift is not None:
+            raise BuildError("rootsift / --no-rootsift is a SIFT setting; ORB descriptors are binary (drop it, or use --features rootsift)")
+        orb = {f: (getattr(cfg, f) if getattr(cfg, f) is not None else dflt[f]) for f in _ORB_ONLY}
+        lc = LocalFeatureConfig(kind="orb", rootsift=False, descriptor_dim=32, descriptor_layout="bits-u8",
+                                orb_scale_factor=float(orb["orb_scale_factor"]), orb_n_levels=int(orb["orb_n_levels"]),
+                                orb_fast_threshold=int(orb["orb_fast_threshold"]), **common)
+    from vforest.format.validate import check_local_config
+
+    problem = check_local_config(lc)
+    if problem:
+        raise BuildError(f"local features: {problem}")
+    return lc
+
+
+# --------------------------------------------------------------------------------------------
 # model + sidecar
 
 
@@ -341,7 +389,7 @@ class RawCNN:
 @dataclass
 class Extracted:
     index: int
-    descriptors: Optional[np.ndarray] = None  # (n, 128) float32 local descriptors
+    descriptors: Optional[np.ndarray] = None  # (n, 128) float32 (SIFT) or (n, 32) uint8 packed bits (ORB)
     global_raw: Optional[np.ndarray] = None  # (output_dim,) float32
     issue: Optional[Issue] = None
 
@@ -349,7 +397,7 @@ class Extracted:
 class Extractor:
     def __init__(self, images_dir: Path, local_config: LocalFeatureConfig, onnx_bytes: bytes, model: ModelDescriptor, *, threads: int = 1, sift: bool = True):
         self.images_dir = Path(images_dir)
-        self.sift = SiftExtractor(local_config) if sift else None
+        self.sift = make_extractor(local_config) if sift else None
         self.cnn = RawCNN(onnx_bytes, model, threads=threads)
 
     def __call__(self, index: int, source: str) -> Extracted:
@@ -372,8 +420,12 @@ class Extractor:
         feats = self.sift.extract(bgr)
         issue = None
         if feats.descriptors.shape[0] == 0:
-            issue = Issue("no_keypoints", source, "no SIFT keypoints: kept with an empty bag of words (findable by its global descriptor only)")
+            issue = Issue("no_keypoints", source, f"no {local_config_kind(self.sift)} keypoints: kept with an empty bag of words (findable by its global descriptor only)")
         return Extracted(index, descriptors=feats.descriptors, global_raw=raw, issue=issue)
+
+
+def local_config_kind(extractor) -> str:
+    return "ORB" if extractor.config.kind == "orb" else "SIFT"
 
 
 _WORKER: Optional[Extractor] = None

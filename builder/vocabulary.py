@@ -150,6 +150,15 @@ def train_vocabulary_tree(
     )
 
 
+def tree_trainer(local_config):
+    """The tree trainer for a bundle's descriptor layout: float k-means, or binary k-majority (Hamming)."""
+    if local_config.descriptor_layout == "bits-u8":
+        from .binary_vocabulary import train_binary_tree
+
+        return train_binary_tree
+    return train_vocabulary_tree
+
+
 def index_from_words(tree: VocabularyTree, words: np.ndarray, counts: np.ndarray, image_start: int) -> ClusterIndex:
     """tf-idf vectors, CSR inverted file and norms of one cluster from quantised descriptors.
 
@@ -216,8 +225,9 @@ def build_cluster_index(
     counts = np.asarray([np.asarray(d).shape[0] if np.asarray(d).ndim == 2 else -1 for d in image_descriptors])
     if (counts < 0).any():
         raise VocabularyError("every image's descriptors must be a 2-D array (n_i, dim)")
-    nonempty = [np.asarray(d, np.float32) for d in image_descriptors if np.asarray(d).shape[0] > 0]
-    allx = np.concatenate(nonempty) if nonempty else np.zeros((0, tree.centres.shape[1]), np.float32)
+    dtype = np.uint8 if getattr(tree, "kind", "float") == "binary" else np.float32  # packed bits stay bits
+    nonempty = [np.asarray(d, dtype) for d in image_descriptors if np.asarray(d).shape[0] > 0]
+    allx = np.concatenate(nonempty) if nonempty else np.zeros((0, tree.centres.shape[1]), dtype)
     cluster = index_from_words(tree, quantize(tree, allx), counts, image_start)
     if calibrate:
         mean, std = calibrate_cluster(cluster, null_queries=null_descriptors)

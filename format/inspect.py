@@ -119,7 +119,12 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
     g = info["global_config"]
     p(f"global desc   preset={g['preset']} dim={g['dim']} distance={g['distance']} l2_normalize={g['l2_normalize']} whitening={g['whitening']}")
     lc = info["local_config"]
-    p(f"local feats   {lc['kind']} max_features={lc['max_features']} max_side={lc['max_side']} rootsift={lc['rootsift']}")
+    if lc["kind"] == "orb":
+        p(f"local feats   orb max_features={lc['max_features']} max_side={lc['max_side']} layout={lc['descriptor_layout']} "
+          f"({lc['descriptor_dim']} bytes, Hamming; binary trees) scale_factor={lc['orb_scale_factor']:g} "
+          f"levels={lc['orb_n_levels']} fast_threshold={lc['orb_fast_threshold']}")
+    else:
+        p(f"local feats   {lc['kind']} max_features={lc['max_features']} max_side={lc['max_side']} rootsift={lc['rootsift']}")
     d = info["decomposition"]
     p(f"decomposition {d['algorithm']} k={d['k']} distance={d['distance']} balance={d['balance']:.3f} distortion={d['distortion']:.4g} seed={d['seed']}")
     p(f"images        {info['n_images']}   clusters {info['n_clusters']}")

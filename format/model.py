@@ -67,13 +67,24 @@ class GlobalDescriptorConfig:
 
 @dataclass
 class LocalFeatureConfig:
-    """SIFT extraction settings; the SDK must extract exactly like the builder."""
+    """Local-feature extraction settings; the SDK must extract exactly like the builder.
+
+    ``kind`` "sift" (RootSIFT when ``rootsift``; float32 rows of ``descriptor_dim`` = 128) or
+    "orb" (``descriptor_layout`` "bits-u8": rows of ``descriptor_dim`` = 32 bytes, 256 packed bits,
+    OpenCV's byte order).  The ``orb_*`` fields are ORB's detector settings (ignored for SIFT).
+    """
 
     kind: str = "sift"
     max_features: int = 1000
     max_side: int = 640  # images are downscaled so the longer side is at most this
     rootsift: bool = True
-    descriptor_dim: int = 128
+    descriptor_dim: int = 128  # columns of a descriptor row: floats, or bytes of packed bits
+    descriptor_layout: str = "float32"  # "float32" | "bits-u8"
+    orb_scale_factor: float = 1.2
+    orb_n_levels: int = 8
+    orb_fast_threshold: int = 20
+    orb_edge_threshold: int = 31
+    orb_patch_size: int = 31
 
 
 @dataclass
@@ -92,9 +103,10 @@ class Decomposition:
 class VocabularyTree:
     branching: int
     depth: int
-    centres: np.ndarray  # (n_nodes, descriptor_dim) float16
+    centres: np.ndarray  # (n_nodes, descriptor_dim) float16; "binary": packed bits, uint8
     children: np.ndarray  # (n_nodes, branching) int32, -1 = no child
     node_word: np.ndarray  # (n_nodes,) int32, word id for leaves, -1 otherwise
+    kind: str = "float"  # "float" (squared L2 descent) | "binary" (Hamming descent on packed bits)
 
     @property
     def n_words(self) -> int:

@@ -47,7 +47,7 @@ from .model import (
     ModelDescriptor,
     VocabularyTree,
 )
-from .validate import check_cluster_arrays
+from .validate import TREE_OF_LAYOUT, check_cluster_arrays, check_local_config
 
 PathLike = Union[str, "os.PathLike[str]"]
 F = TypeVar("F", bound=Callable[..., Any])
@@ -634,13 +634,23 @@ class Bundle:
     @_guard("metadata: local_config")
     def _local(self) -> LocalFeatureConfig:
         c = self._table(self._fb.LocalConfig(), "local_config")
-        return LocalFeatureConfig(
-            kind=self._text(c.Kind(), "local_config.kind"),
+        lc = LocalFeatureConfig(
+            kind=self._text(c.Kind(), "local_config.kind") or "sift",  # absent (before 1.1): SIFT
             max_features=int(c.MaxFeatures()),
             max_side=int(c.MaxSide()),
             rootsift=bool(c.Rootsift()),
             descriptor_dim=int(c.DescriptorDim()),
+            descriptor_layout=self._text(c.DescriptorLayout(), "local_config.descriptor_layout") or "float32",
+            orb_scale_factor=float(c.OrbScaleFactor()),
+            orb_n_levels=int(c.OrbNLevels()),
+            orb_fast_threshold=int(c.OrbFastThreshold()),
+            orb_edge_threshold=int(c.OrbEdgeThreshold()),
+            orb_patch_size=int(c.OrbPatchSize()),
         )
+        problem = check_local_config(lc)
+        if problem:
+            raise CorruptBundleError(f"{self.path}: local_config: {problem}")
+        return lc
 
     @property
     def decomposition(self) -> Decomposition:
@@ -719,7 +729,8 @@ class Bundle:
         t, inv = c.Tree(), c.Inverted()
         w = f"cluster {i}"
         si = lambda v, name: self._sec_index(v, f"{w} {name}")  # noqa: E731
-        centres = self.array(si(t.CentresSection(), "tree.centres"), f"{w} tree.centres", dtype="<f2", ndim=2)
+        tree_kind, centres_dtype = TREE_OF_LAYOUT[self.local_config.descriptor_layout]
+        centres = self.array(si(t.CentresSection(), "tree.centres"), f"{w} tree.centres", dtype=centres_dtype, ndim=2)
         children = self.array(si(t.ChildrenSection(), "tree.children"), f"{w} tree.children", dtype="<i4", ndim=2)
         node_word = self.array(si(t.NodeWordSection(), "tree.node_word"), f"{w} tree.node_word", dtype="<i4", ndim=1)
         idf = self.array(si(c.IdfSection(), "idf"), f"{w} idf", dtype="<f4", ndim=1)
@@ -738,7 +749,7 @@ class Bundle:
             if problem:
                 raise CorruptBundleError(f"{self.path}: {w}: {problem}")
             self._memo[key] = True
-        tree = VocabularyTree(info.branching, info.depth, centres, children, node_word)
+        tree = VocabularyTree(info.branching, info.depth, centres, children, node_word, kind=tree_kind)
         return ClusterIndex(tree, idf, InvertedFile(offsets, images, weights), info.image_start, info.image_count, l1, l2,
                             info.score_mean, info.score_std)
 

@@ -62,3 +62,41 @@ def check_cluster_arrays(
         if not np.isfinite(arr).all():
             return f"{name}: contains NaN or infinity"
     return None
+
+
+#: local-feature kind -> (descriptor layout, descriptor_dim) it must have.
+LOCAL_FEATURE_KINDS = {"sift": ("float32", 128), "orb": ("bits-u8", 32)}
+#: descriptor layout -> vocabulary tree kind and the dtype of its node centres in a bundle.
+TREE_OF_LAYOUT = {"float32": ("float", "<f2"), "bits-u8": ("binary", "|u1")}
+
+
+def check_local_config(lc) -> Optional[str]:
+    """A :class:`~vforest.format.model.LocalFeatureConfig` that the SDK can extract exactly like the builder.
+
+    The kind fixes the descriptor layout and width; an ORB config with SIFT settings (RootSIFT, a
+    float layout, 128-D) is refused, and so is a SIFT config with a bit layout.
+    """
+    kind = lc.kind
+    if kind not in LOCAL_FEATURE_KINDS:
+        return f"local feature kind {kind!r} is not supported (known: {', '.join(LOCAL_FEATURE_KINDS)})"
+    layout, dim = LOCAL_FEATURE_KINDS[kind]
+    if lc.descriptor_layout != layout:
+        return f"local feature kind {kind!r} has descriptor layout {layout!r}, the config says {lc.descriptor_layout!r}"
+    if int(lc.descriptor_dim) != dim:
+        return f"local feature kind {kind!r} has {dim}-column descriptors, the config says descriptor_dim={lc.descriptor_dim}"
+    if kind == "orb" and lc.rootsift:
+        return "an ORB config with a SIFT setting: rootsift=True applies to SIFT only (ORB descriptors are binary)"
+    if not 1 <= int(lc.max_features) <= 100_000:
+        return f"max_features={lc.max_features} outside 1..100000"
+    if not 16 <= int(lc.max_side) <= 16384:
+        return f"max_side={lc.max_side} outside 16..16384 pixels"
+    if kind == "orb":
+        if not (1.0 < float(lc.orb_scale_factor) <= 4.0):
+            return f"orb_scale_factor={lc.orb_scale_factor} outside (1, 4]"
+        if not 1 <= int(lc.orb_n_levels) <= 32:
+            return f"orb_n_levels={lc.orb_n_levels} outside 1..32"
+        if not 1 <= int(lc.orb_fast_threshold) <= 255:
+            return f"orb_fast_threshold={lc.orb_fast_threshold} outside 1..255"
+        if not 2 <= int(lc.orb_patch_size) <= 255 or not 0 <= int(lc.orb_edge_threshold) <= 255:
+            return f"orb_patch_size={lc.orb_patch_size} / orb_edge_threshold={lc.orb_edge_threshold} outside 2..255 / 0..255"
+    return None

@@ -25,7 +25,7 @@ from .fb import LocalFeatureConfig as fbLocal
 from .fb import ModelDescriptor as fbModel
 from .fb import VocabularyTree as fbTree
 from .model import BundleContent, ClusterIndex
-from .validate import check_cluster_arrays
+from .validate import TREE_OF_LAYOUT, check_cluster_arrays, check_local_config
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -80,6 +80,9 @@ def _f32(x: object, what: str, shape: Optional[tuple[int, ...]] = None) -> np.nd
 
 def _check_content(c: BundleContent) -> None:
     d = c.decomposition
+    problem = check_local_config(c.local_config)
+    if problem:
+        raise InvalidContentError(f"local_config: {problem}")
     n = len(c.images)
     desc = np.asarray(c.image_descriptors)
     if desc.ndim != 2 or desc.shape[0] != n:
@@ -103,9 +106,17 @@ def _check_content(c: BundleContent) -> None:
         raise InvalidContentError("model.mean and model.std must have 3 values")
 
 
-def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zstd: bool) -> int:
+def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zstd: bool, layout: str) -> int:
     t, inv = cl.tree, cl.inverted
-    centres = np.asarray(t.centres, dtype=np.float16)
+    tree_kind, centres_dtype = TREE_OF_LAYOUT[layout]
+    if (getattr(t, "kind", "float") or "float") != tree_kind:
+        raise InvalidContentError(
+            f"cluster {i}: a {getattr(t, 'kind', 'float')!r} vocabulary tree in a bundle whose descriptor layout "
+            f"{layout!r} needs {tree_kind!r} trees"
+        )
+    if tree_kind == "binary" and np.asarray(t.centres).dtype != np.uint8:
+        raise InvalidContentError(f"cluster {i}: binary tree node descriptors must be packed uint8 bits")
+    centres = np.asarray(t.centres, dtype=np.dtype(centres_dtype))
     children = np.asarray(t.children, dtype=np.int32)
     node_word = np.asarray(t.node_word, dtype=np.int32)
     offsets = np.asarray(inv.offsets, dtype=np.int64)
@@ -122,7 +133,7 @@ def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zst
         raise InvalidContentError(f"cluster {i}: {problem}")
     p = f"cluster/{i}/"
     sec = {
-        "centres": s.add(p + "tree.centres", centres, "<f2", compress=zstd),
+        "centres": s.add(p + "tree.centres", centres, centres_dtype, compress=zstd),
         "children": s.add(p + "tree.children", children, "<i4", compress=zstd),
         "node_word": s.add(p + "tree.node_word", node_word, "<i4", compress=zstd),
         "idf": s.add(p + "idf", idf, "<f4"),
@@ -245,12 +256,20 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
 
     # --- local feature config
     kind = _str(b, lc.kind)
+    layout = _str(b, lc.descriptor_layout)
     fbLocal.Start(b)
     fbLocal.AddKind(b, kind)
     fbLocal.AddMaxFeatures(b, int(lc.max_features))
     fbLocal.AddMaxSide(b, int(lc.max_side))
     fbLocal.AddRootsift(b, bool(lc.rootsift))
     fbLocal.AddDescriptorDim(b, int(lc.descriptor_dim))
+    fbLocal.AddDescriptorLayout(b, layout)
+    if lc.kind == "orb":  # SIFT bundles keep the schema defaults (nothing written)
+        fbLocal.AddOrbScaleFactor(b, float(lc.orb_scale_factor))
+        fbLocal.AddOrbNLevels(b, int(lc.orb_n_levels))
+        fbLocal.AddOrbFastThreshold(b, int(lc.orb_fast_threshold))
+        fbLocal.AddOrbEdgeThreshold(b, int(lc.orb_edge_threshold))
+        fbLocal.AddOrbPatchSize(b, int(lc.orb_patch_size))
     local_off = fbLocal.End(b)
 
     # --- decomposition
@@ -269,7 +288,7 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
     dec_off = fbDecomposition.End(b)
 
     # --- clusters, images, descriptors
-    cluster_offs = [_cluster(b, s, i, cl, zstd=True) for i, cl in enumerate(c.clusters)]
+    cluster_offs = [_cluster(b, s, i, cl, zstd=True, layout=lc.descriptor_layout) for i, cl in enumerate(c.clusters)]
     fbBundle.StartClustersVector(b, len(cluster_offs))
     for off in reversed(cluster_offs):
         b.PrependUOffsetTRelative(off)

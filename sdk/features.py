@@ -29,7 +29,7 @@ class ImageError(ValueError):
 @dataclass
 class LocalFeatures:
     keypoints: np.ndarray  # (n, 4) float32: x, y, size, angle, in the *original* image's pixels
-    descriptors: np.ndarray  # (n, 128) float32 (RootSIFT when configured)
+    descriptors: np.ndarray  # (n, 128) float32 (RootSIFT when configured); ORB: (n, 32) uint8 packed bits
     scale: float  # factor applied to the original image before extraction
 
 
@@ -91,13 +91,74 @@ def resize_max_side(img: np.ndarray, max_side: int) -> tuple[np.ndarray, float]:
     return out, scale
 
 
+class FeatureConfigError(ValueError):
+    """A local-feature config the extractors cannot honour (unknown kind, settings of another kind)."""
+
+
+def _checked(config: LocalFeatureConfig, kind: str) -> LocalFeatureConfig:
+    from vforest.format.validate import check_local_config
+
+    problem = check_local_config(config)
+    if problem:
+        raise FeatureConfigError(f"local feature config refused: {problem}")
+    if config.kind != kind:
+        raise FeatureConfigError(f"a {kind!r} extractor cannot extract {config.kind!r} features")
+    return config
+
+
+def make_extractor(config: LocalFeatureConfig) -> "SiftExtractor | OrbExtractor":
+    """The extractor of a bundle's local-feature kind (checked: the kind's settings and descriptor layout)."""
+    kinds = {"sift": SiftExtractor, "orb": OrbExtractor}
+    if config.kind not in kinds:
+        raise FeatureConfigError(f"unsupported local feature kind {config.kind!r} (known: {', '.join(kinds)})")
+    return kinds[config.kind](config)
+
+
+def _keypoint_rows(kps, scale: float) -> np.ndarray:
+    inv = 1.0 / scale
+    return np.array([(k.pt[0] * inv, k.pt[1] * inv, k.size * inv, k.angle) for k in kps], np.float32).reshape(-1, 4)
+
+
+def _strongest(kps, desc, cap: int):
+    """Keep the ``cap`` keypoints of highest response (detectors may return a few more than asked on ties)."""
+    if len(kps) <= cap:
+        return kps, desc
+    order = np.argsort([-k.response for k in kps], kind="stable")[:cap]
+    return [kps[i] for i in order], desc[order]
+
+
+class OrbExtractor:
+    """OpenCV ORB (oriented FAST + rotated BRIEF, 256 bits packed in 32 bytes) with the config's settings."""
+
+    def __init__(self, config: LocalFeatureConfig):
+        self.config = _checked(config, "orb")
+        self._orb = cv2.ORB_create(
+            nfeatures=int(config.max_features),
+            scaleFactor=float(config.orb_scale_factor),
+            nlevels=int(config.orb_n_levels),
+            edgeThreshold=int(config.orb_edge_threshold),
+            firstLevel=0,
+            WTA_K=2,
+            scoreType=cv2.ORB_HARRIS_SCORE,
+            patchSize=int(config.orb_patch_size),
+            fastThreshold=int(config.orb_fast_threshold),
+        )
+
+    def extract(self, bgr: np.ndarray) -> LocalFeatures:
+        small, scale = resize_max_side(bgr, self.config.max_side)
+        grey = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
+        kps, desc = self._orb.detectAndCompute(grey, None)
+        if desc is None or len(kps) == 0:
+            return LocalFeatures(np.zeros((0, 4), np.float32), np.zeros((0, 32), np.uint8), scale)
+        kps, desc = _strongest(kps, desc, self.config.max_features)
+        return LocalFeatures(_keypoint_rows(kps, scale), np.ascontiguousarray(desc, dtype=np.uint8), scale)
+
+
 class SiftExtractor:
     """OpenCV SIFT with a feature cap, a maximum side and optional RootSIFT."""
 
     def __init__(self, config: LocalFeatureConfig):
-        if config.kind != "sift":
-            raise ValueError(f"unsupported local feature kind {config.kind!r}")
-        self.config = config
+        self.config = _checked(config, "sift")
         self._sift = cv2.SIFT_create(nfeatures=int(config.max_features))
 
     def extract(self, bgr: np.ndarray) -> LocalFeatures:
@@ -106,17 +167,11 @@ class SiftExtractor:
         kps, desc = self._sift.detectAndCompute(grey, None)
         if desc is None or len(kps) == 0:
             return LocalFeatures(np.zeros((0, 4), np.float32), np.zeros((0, 128), np.float32), scale)
-        # SIFT with nfeatures may return a few more than asked (ties); enforce the cap.
-        if len(kps) > self.config.max_features:
-            order = np.argsort([-k.response for k in kps], kind="stable")[: self.config.max_features]
-            kps = [kps[i] for i in order]
-            desc = desc[order]
+        kps, desc = _strongest(kps, desc, self.config.max_features)
         desc = desc.astype(np.float32, copy=False)
         if self.config.rootsift:
             desc = rootsift(desc)
-        inv = 1.0 / scale
-        pts = np.array([(k.pt[0] * inv, k.pt[1] * inv, k.size * inv, k.angle) for k in kps], np.float32)
-        return LocalFeatures(pts, np.ascontiguousarray(desc, dtype=np.float32), scale)
+        return LocalFeatures(_keypoint_rows(kps, scale), np.ascontiguousarray(desc, dtype=np.float32), scale)
 
 
 def rootsift(desc: np.ndarray) -> np.ndarray:

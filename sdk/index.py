@@ -39,7 +39,7 @@ from typing import Any, Iterable, Optional, Protocol, Sequence, runtime_checkabl
 
 import numpy as np
 
-from vforest.sdk.features import ImageError, ImageInput, SiftExtractor, load_image, resize_max_side
+from vforest.sdk.features import ImageError, ImageInput, load_image, make_extractor, resize_max_side
 from vforest.sdk.result import Hit, QueryResult, StageTimings
 
 from vforest.sdk.vocabulary import bow_vector, prepare_tree, quantize, score_cluster
@@ -395,10 +395,10 @@ class Index:
         return {"a_ms": a, "b_ms_per_posting": b}
 
     # ------------------------------------------------------------------ helpers
-    def _sift(self) -> SiftExtractor:
+    def _sift(self):
         ex = getattr(self._local, "sift", None)
         if ex is None:
-            ex = SiftExtractor(self._local_config)
+            ex = make_extractor(self._local_config)
             self._local.sift = ex
         return ex
 

@@ -81,7 +81,7 @@ def calibrate_cluster(
         total = total_sq = 0.0
         count = 0
         for d in null_queries:
-            d = np.asarray(d, np.float32)
+            d = np.asarray(d)  # float rows, or packed uint8 bits for a binary tree: quantize checks
             dense = np.zeros(n, np.float64)
             if d.shape[0]:
                 wid, wts = bow_vector(quantize(cluster.tree, d), cluster.idf)

@@ -4,7 +4,8 @@ numpy only.  The tree layout is the one of :class:`vforest.format.model.Vocabula
 (flat node arrays, node 0 = root, ``children[i, j] == -1`` for a missing child,
 ``node_word[i] >= 0`` for leaves, leaves may sit above ``depth``).
 
-* :func:`quantize` -- vectorised level-by-level descent of all descriptors at once.
+* :func:`quantize` -- vectorised level-by-level descent of all descriptors at once; a binary
+  tree (``kind == "binary"``, packed bits, Hamming) descends in :mod:`vforest.sdk.binary_tree`.
 * :func:`bow_vector` -- tf-idf bag of words of one image (tf = count / words in the image).
 * :func:`score_cluster` -- score a query BoW against one cluster through its inverted
   file only (cost proportional to the postings of the query's words, never a dense pass).
@@ -15,10 +16,13 @@ from __future__ import annotations
 import numpy as np
 
 from vforest.format.model import ClusterIndex, VocabularyTree
+from vforest.sdk.binary_tree import PreparedBinaryTree, prepare_binary_tree, quantize_binary
 
-__all__ = ["VocabularyError", "PreparedTree", "prepare_tree", "quantize", "bow_vector", "score_cluster", "METRICS"]
+__all__ = ["VocabularyError", "PreparedTree", "prepare_tree", "quantize", "bow_vector", "score_cluster", "METRICS",
+           "TREE_KINDS", "tree_kind"]
 
 METRICS = ("l1", "l2")
+TREE_KINDS = ("float", "binary")
 
 # Descriptors are descended in chunks so the per-level (chunk, branching, dim) gather stays small
 # (4096 x 10 x 128 x (2 + 4) B = 31 MB) whatever the number of descriptors.
@@ -170,14 +174,41 @@ class PreparedTree:
         self.compact = tables.compact
 
 
-def prepare_tree(tree: "VocabularyTree | PreparedTree", *, compact: bool = False) -> PreparedTree:
+def prepare_tree(tree: "VocabularyTree | PreparedTree | PreparedBinaryTree", *, compact: bool = False):
     """Validate a vocabulary tree and build its descent tables (see :func:`_build_tables`).
 
     ``compact=True`` keeps the centres at their stored precision (half the memory of the default
-    float32 blocks, a slightly slower descent, identical words)."""
-    if isinstance(tree, PreparedTree):
+    float32 blocks, a slightly slower descent, identical words).  A binary tree
+    (``tree.kind == "binary"``) gets :func:`vforest.sdk.binary_tree.prepare_binary_tree` (its packed
+    bits are already compact; ``compact`` does not apply)."""
+    if isinstance(tree, (PreparedTree, PreparedBinaryTree)):
         return tree
+    kind = tree_kind(tree)
+    if kind == "binary":
+        return prepare_binary_tree(tree)
     return PreparedTree(_build_tables(tree, compact=compact), tree.branching, tree.depth)
+
+
+def tree_kind(tree) -> str:
+    """``"float"`` (L2 on float centres) or ``"binary"`` (Hamming on packed bits) of a tree or prepared tree."""
+    if isinstance(tree, PreparedBinaryTree):
+        return "binary"
+    if isinstance(tree, PreparedTree):
+        return "float"
+    kind = getattr(tree, "kind", "float") or "float"
+    if kind not in TREE_KINDS:
+        raise VocabularyError(f"unknown vocabulary tree kind {kind!r}; expected one of {TREE_KINDS}")
+    return kind
+
+
+def _binary_cache(tree: VocabularyTree) -> PreparedBinaryTree:
+    key = (_CACHE_VERSION, "binary", id(tree.centres), id(tree.children), id(tree.node_word))
+    cached = tree.__dict__.get("_vforest_quantize_cache")
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    value = prepare_binary_tree(tree)
+    tree.__dict__["_vforest_quantize_cache"] = (key, value)
+    return value
 
 
 def quantize(tree: "VocabularyTree | PreparedTree", descriptors: np.ndarray) -> np.ndarray:
@@ -200,6 +231,8 @@ def quantize(tree: "VocabularyTree | PreparedTree", descriptors: np.ndarray) -> 
     Descriptors that reach a leaf above full depth stop there.  Ties go to the lowest
     child slot.
     """
+    if tree_kind(tree) == "binary":
+        return quantize_binary(tree if isinstance(tree, PreparedBinaryTree) else _binary_cache(tree), descriptors)
     tb = tree.tables if isinstance(tree, PreparedTree) else _tree_cache(tree)
     cn, ch_tab, row, node_word, is_leaf, dim = tb.cn, tb.ch, tb.row, tb.node_word, tb.is_leaf, tb.dim
     children_of = tb.children_of

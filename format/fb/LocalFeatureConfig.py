@@ -63,8 +63,50 @@ class LocalFeatureConfig(object):
             return self._tab.Get(flatbuffers.number_types.Uint32Flags, o + self._tab.Pos)
         return 0
 
+    # LocalFeatureConfig
+    def DescriptorLayout(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(14))
+        if o != 0:
+            return self._tab.String(o + self._tab.Pos)
+        return None
+
+    # LocalFeatureConfig
+    def OrbScaleFactor(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(16))
+        if o != 0:
+            return self._tab.Get(flatbuffers.number_types.Float64Flags, o + self._tab.Pos)
+        return 1.2
+
+    # LocalFeatureConfig
+    def OrbNLevels(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(18))
+        if o != 0:
+            return self._tab.Get(flatbuffers.number_types.Uint32Flags, o + self._tab.Pos)
+        return 8
+
+    # LocalFeatureConfig
+    def OrbFastThreshold(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(20))
+        if o != 0:
+            return self._tab.Get(flatbuffers.number_types.Uint32Flags, o + self._tab.Pos)
+        return 20
+
+    # LocalFeatureConfig
+    def OrbEdgeThreshold(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(22))
+        if o != 0:
+            return self._tab.Get(flatbuffers.number_types.Uint32Flags, o + self._tab.Pos)
+        return 31
+
+    # LocalFeatureConfig
+    def OrbPatchSize(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(24))
+        if o != 0:
+            return self._tab.Get(flatbuffers.number_types.Uint32Flags, o + self._tab.Pos)
+        return 31
+
 def LocalFeatureConfigStart(builder):
-    builder.StartObject(5)
+    builder.StartObject(11)
 
 def Start(builder):
     LocalFeatureConfigStart(builder)
@@ -98,6 +140,42 @@ def LocalFeatureConfigAddDescriptorDim(builder, descriptorDim):
 
 def AddDescriptorDim(builder, descriptorDim):
     LocalFeatureConfigAddDescriptorDim(builder, descriptorDim)
+
+def LocalFeatureConfigAddDescriptorLayout(builder, descriptorLayout):
+    builder.PrependUOffsetTRelativeSlot(5, flatbuffers.number_types.UOffsetTFlags.py_type(descriptorLayout), 0)
+
+def AddDescriptorLayout(builder, descriptorLayout):
+    LocalFeatureConfigAddDescriptorLayout(builder, descriptorLayout)
+
+def LocalFeatureConfigAddOrbScaleFactor(builder, orbScaleFactor):
+    builder.PrependFloat64Slot(6, orbScaleFactor, 1.2)
+
+def AddOrbScaleFactor(builder, orbScaleFactor):
+    LocalFeatureConfigAddOrbScaleFactor(builder, orbScaleFactor)
+
+def LocalFeatureConfigAddOrbNLevels(builder, orbNLevels):
+    builder.PrependUint32Slot(7, orbNLevels, 8)
+
+def AddOrbNLevels(builder, orbNLevels):
+    LocalFeatureConfigAddOrbNLevels(builder, orbNLevels)
+
+def LocalFeatureConfigAddOrbFastThreshold(builder, orbFastThreshold):
+    builder.PrependUint32Slot(8, orbFastThreshold, 20)
+
+def AddOrbFastThreshold(builder, orbFastThreshold):
+    LocalFeatureConfigAddOrbFastThreshold(builder, orbFastThreshold)
+
+def LocalFeatureConfigAddOrbEdgeThreshold(builder, orbEdgeThreshold):
+    builder.PrependUint32Slot(9, orbEdgeThreshold, 31)
+
+def AddOrbEdgeThreshold(builder, orbEdgeThreshold):
+    LocalFeatureConfigAddOrbEdgeThreshold(builder, orbEdgeThreshold)
+
+def LocalFeatureConfigAddOrbPatchSize(builder, orbPatchSize):
+    builder.PrependUint32Slot(10, orbPatchSize, 31)
+
+def AddOrbPatchSize(builder, orbPatchSize):
+    LocalFeatureConfigAddOrbPatchSize(builder, orbPatchSize)
 
 def LocalFeatureConfigEnd(builder):
     return builder.EndObject()
