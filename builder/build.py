@@ -98,6 +98,7 @@ class BuildConfig:
     min_cluster_images: int = 20  # auto-k: at least this many images per cluster on average
     balance_floor: float = 0.25  # auto-k: minimum balance n / (k * largest)
     workers: int = 1  # processes for SIFT + CNN extraction
+    feature_cache: Optional[str] = None  # folder caching per-image extraction across builds (not in the bundle)
     seed: int = 0
     strict: bool = False  # stop on the first bad input instead of skipping it
     embed_model: bool = True  # embed the ONNX bytes in the bundle
@@ -196,7 +197,7 @@ class BuildReport:
         return {
             "producer": _producer(),
             # the worker count cannot change the output, so it is left out: same bundle for any --workers
-            "config": {k: v for k, v in self.config.items() if k != "workers"},
+            "config": {k: v for k, v in self.config.items() if k not in ("workers", "feature_cache")},
             "model": self.model,
             "inputs": {
                 "candidates": self.n_candidates,
@@ -385,6 +386,7 @@ def build_bundle(
                 model,
                 workers=config.workers,
                 progress_bar=bar,
+                cache_dir=Path(config.feature_cache) if config.feature_cache else None,
                 stop_on=(lambda r: r.issue is not None and r.issue.kind in SKIP_KINDS) if config.strict else None,
             )
         finally:
@@ -608,6 +610,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--whiten-dim", type=int, default=None, metavar="D")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="processes for feature extraction (default 1)")
     p.add_argument("--seed", type=int, default=None, metavar="S", help="seed of k-means and tree training (default 0)")
+    p.add_argument("--feature-cache", default=None, metavar="DIR", help="cache per-image features here, reused by later builds of the same images")
     p.add_argument("--strict", action="store_true", help="stop at the first bad input instead of skipping it")
     p.add_argument("--no-embed-model", action="store_true", help="do not embed the ONNX model in the bundle")
     p.add_argument("--zstd-level", type=int, default=None, metavar="N", help="bundle compression level 1..22 (default 19)")
@@ -631,6 +634,7 @@ def config_from_args(args) -> BuildConfig:
         ("seed", "seed"),
         ("zstd_level", "zstd_level"),
         ("features", "features"),
+        ("feature_cache", "feature_cache"),
         ("orb_scale_factor", "orb_scale_factor"),
         ("orb_levels", "orb_n_levels"),
         ("orb_fast_threshold", "orb_fast_threshold"),

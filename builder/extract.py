@@ -394,14 +394,52 @@ class Extracted:
     issue: Optional[Issue] = None
 
 
+class FeatureCache:
+    """Per-image extraction results on disk, so rebuilding the same images (another k, another tree
+    size) skips extraction.  The key is the image file (path, size, mtime), the local-feature config and
+    the model's sha256; files are written atomically (safe with several worker processes)."""
+
+    def __init__(self, folder: Path, local_config: LocalFeatureConfig, model: ModelDescriptor, local: bool):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.salt = json.dumps([vars(local_config), model.onnx_sha256, bool(local)], sort_keys=True)
+
+    def _path(self, path: Path) -> Path:
+        st = path.stat()
+        key = hashlib.sha1(f"{self.salt}|{path.resolve()}|{st.st_size}|{st.st_mtime_ns}".encode()).hexdigest()
+        return self.folder / f"{key}.npz"
+
+    def get(self, path: Path):
+        try:
+            with np.load(self._path(path)) as z:
+                return (z["local"] if "local" in z else None), z["global_raw"]
+        except (OSError, ValueError, KeyError):
+            return None
+
+    def put(self, path: Path, local: Optional[np.ndarray], global_raw: np.ndarray) -> None:
+        try:
+            dest = self._path(path)
+            tmp = dest.with_name(f".{dest.stem}.{os.getpid()}.npz")
+            arrays = {"global_raw": global_raw} | ({"local": local} if local is not None else {})
+            np.savez(tmp, **arrays)
+            os.replace(tmp, dest)
+        except OSError:
+            pass  # a cache that cannot be written only costs time
+
+
 class Extractor:
-    def __init__(self, images_dir: Path, local_config: LocalFeatureConfig, onnx_bytes: bytes, model: ModelDescriptor, *, threads: int = 1, sift: bool = True):
+    def __init__(self, images_dir: Path, local_config: LocalFeatureConfig, onnx_bytes: bytes, model: ModelDescriptor, *, threads: int = 1, sift: bool = True,
+                 cache_dir: Optional[Path] = None):
         self.images_dir = Path(images_dir)
         self.sift = make_extractor(local_config) if sift else None
         self.cnn = RawCNN(onnx_bytes, model, threads=threads)
+        self.cache = FeatureCache(cache_dir, local_config, model, sift) if cache_dir is not None else None
 
     def __call__(self, index: int, source: str) -> Extracted:
         path = self.images_dir / source
+        hit = self.cache.get(path) if self.cache is not None else None
+        if hit is not None:
+            return self._result(index, source, hit[0], hit[1])
         try:
             bgr = load_image(path)
         except ImageError as exc:
@@ -415,13 +453,18 @@ class Extractor:
             return Extracted(index, issue=Issue("cnn_failed", source, f"CNN descriptor failed: {exc}"))
         if not np.isfinite(raw).all():
             return Extracted(index, issue=Issue("cnn_failed", source, "CNN descriptor contains NaN or inf"))
+        local = self.sift.extract(bgr).descriptors if self.sift is not None else None
+        if self.cache is not None:
+            self.cache.put(path, local, raw)
+        return self._result(index, source, local, raw)
+
+    def _result(self, index: int, source: str, local: Optional[np.ndarray], raw: np.ndarray) -> Extracted:
         if self.sift is None:
             return Extracted(index, descriptors=None, global_raw=raw)
-        feats = self.sift.extract(bgr)
         issue = None
-        if feats.descriptors.shape[0] == 0:
+        if local.shape[0] == 0:
             issue = Issue("no_keypoints", source, f"no {local_config_kind(self.sift)} keypoints: kept with an empty bag of words (findable by its global descriptor only)")
-        return Extracted(index, descriptors=feats.descriptors, global_raw=raw, issue=issue)
+        return Extracted(index, descriptors=local, global_raw=raw, issue=issue)
 
 
 def local_config_kind(extractor) -> str:
@@ -431,12 +474,13 @@ def local_config_kind(extractor) -> str:
 _WORKER: Optional[Extractor] = None
 
 
-def _init_worker(images_dir, local_config, model_path, model, sift):
+def _init_worker(images_dir, local_config, model_path, model, sift, cache_dir=None):
     global _WORKER
     import cv2
 
     cv2.setNumThreads(1)
-    _WORKER = Extractor(Path(images_dir), local_config, Path(model_path).read_bytes(), model, threads=1, sift=sift)
+    _WORKER = Extractor(Path(images_dir), local_config, Path(model_path).read_bytes(), model, threads=1, sift=sift,
+                        cache_dir=cache_dir)
 
 
 def _work(item):
@@ -455,6 +499,7 @@ def extract_all(
     sift: bool = True,
     progress_bar=None,
     stop_on=None,
+    cache_dir: Optional[Path] = None,
 ) -> list[Extracted]:
     """Extract every image (results in input order, whatever the worker count).
 
@@ -464,7 +509,7 @@ def extract_all(
     items = list(enumerate(sources))
     results: list[Extracted] = []
     if workers <= 1 or len(items) < 2:
-        ex = Extractor(images_dir, local_config, onnx_bytes, model, threads=1, sift=sift)
+        ex = Extractor(images_dir, local_config, onnx_bytes, model, threads=1, sift=sift, cache_dir=cache_dir)
         for it in items:
             r = ex(*it)
             results.append(r)
@@ -480,7 +525,7 @@ def extract_all(
     # (spawn rather than forkserver so the workers are our own children: their peak RSS is measurable)
     ctx = mp.get_context("spawn")
     pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(str(images_dir), local_config, str(model_path), model, sift)
+        max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(str(images_dir), local_config, str(model_path), model, sift, cache_dir)
     )
     from concurrent.futures.process import BrokenProcessPool
 
