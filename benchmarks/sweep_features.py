@@ -35,10 +35,10 @@ DEFAULT_DATA = Path(os.environ.get("VFOREST_DATA", ROOT.parent / "shared" / "dat
 BASE = {"rootsift": dict(max_side=640, max_features=1000),
         "orb": dict(max_side=640, max_features=1000, orb_scale_factor=1.2, orb_n_levels=8, orb_fast_threshold=20)}
 ROWS = [
-    ("orb", {}), ("orb", {"max_features": 500}), ("orb", {"max_features": 2000}), ("orb", {"max_side": 480}),
-    ("orb", {"max_side": 960}), ("orb", {"orb_fast_threshold": 10}), ("orb", {"orb_n_levels": 4}),
+    ("orb", {}), ("orb", {"max_features": 500}), ("orb", {"max_features": 2000}), ("rootsift", {}),
+    ("orb", {"max_side": 480}), ("rootsift", {"max_side": 480}), ("rootsift", {"max_features": 500}),
+    ("orb", {"orb_fast_threshold": 10}), ("orb", {"orb_n_levels": 4}), ("orb", {"max_side": 960}),
     ("orb", {"depth": 5}),
-    ("rootsift", {}), ("rootsift", {"max_features": 500}), ("rootsift", {"max_side": 480}),
 ]
 
 
@@ -113,6 +113,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only", choices=("rootsift", "orb"), default=None)
     ap.add_argument("--cache", type=Path, default=Path("/tmp/vforest_cache/i14/sweep"))
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "sweep_features")
+    ap.add_argument("--resume", type=Path, default=None, help="JSON lines of rows already measured (skipped)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     root, gallery, queries = read_split(args.data)
@@ -120,8 +121,13 @@ def main(argv=None) -> int:
     started = dt.datetime.now().isoformat(timespec="seconds")
     load0 = os.getloadavg()
     rows = []
+    if args.resume is not None:  # rows measured by an interrupted run (its printed JSON lines)
+        rows = [json.loads(line) for line in args.resume.read_text().splitlines() if line.startswith("{")]
+    done = {(r["kind"], json.dumps(r["changed"], sort_keys=True)) for r in rows}
     for kind, over in ROWS:
         if args.only and kind != args.only:
+            continue
+        if (kind, json.dumps(over or "base", sort_keys=True)) in done:
             continue
         lc = local_config(kind, over)
         depth = int(over.get("depth", 4))
@@ -137,17 +143,24 @@ def main(argv=None) -> int:
                "train_s": round(train_s, 1), "descent_bow_ms_median": round(desc_ms, 3), "loadavg": os.getloadavg()}
         rows.append(row)
         print(json.dumps(row), flush=True)
+        write(args, rows, started, load0, len(gallery), len(queries))
+    write(args, rows, started, load0, len(gallery), len(queries))
+    print(f"wrote {args.out}.json/.md")
+    return 0
+
+
+def write(args, rows, started, load0, n_gallery, n_queries) -> None:
     result = {"benchmark": "sweep_features", "started": started, "finished": dt.datetime.now().isoformat(timespec="seconds"),
               "loadavg_start": load0, "loadavg_end": os.getloadavg(), "cpus": os.cpu_count(),
-              "gallery": len(gallery), "queries": len(queries), "gallery_stride": args.gallery_stride,
+              "gallery": n_gallery, "queries": n_queries, "gallery_stride": args.gallery_stride,
               "query_stride": args.query_stride, "metric": "flat BoW R@1 (top gallery image's place), L1 score, B=10",
               "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
     lines = [f"# Local-feature settings vs R@1 (ie_tower given split, flat BoW)", "",
              f"Measured {started} .. {result['finished']}, load average {load0[0]:.1f} -> {result['loadavg_end'][0]:.1f} "
-             f"on {os.cpu_count()} shared cores; gallery every {args.gallery_stride}th image ({len(gallery)}), every "
-             f"{args.query_stride}th query ({len(queries)}).  Extraction ms are single-threaded medians under that load.", "",
+             f"on {os.cpu_count()} shared cores; gallery every {args.gallery_stride}th image ({n_gallery}), every "
+             f"{args.query_stride}th query ({n_queries}).  Extraction ms are single-threaded medians under that load.", "",
              "| kind | changed | side | features | words | R@1 | feats/img | extract ms | train s | descent+BoW ms |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
@@ -155,8 +168,6 @@ def main(argv=None) -> int:
         lines.append(f"| {r['kind']} | {ch} | {r['max_side']} | {r['max_features']} | {r['words']} | {r['recall_at_1']:.3f} | "
                      f"{r['features_per_image_median']:.0f} | {r['extract_ms_median']:.1f} | {r['train_s']:.1f} | {r['descent_bow_ms_median']:.2f} |")
     args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {args.out}.json/.md")
-    return 0
 
 
 if __name__ == "__main__":

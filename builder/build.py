@@ -5,14 +5,16 @@ Pipeline (each stage timed; progress bars on stderr when it is a TTY):
 1. **inputs**    -- scan IMAGES (recursive, sorted), read the metadata CSV
    (``image,place[,x,y,z][,heading]``, header required; see :mod:`vforest.builder.extract`).
 2. **extract**   -- per image: decode, CNN raw descriptor (onnxruntime, the SDK's GlobalDescriber),
-   SIFT / RootSIFT (:class:`vforest.sdk.features.SiftExtractor`); ``workers > 1`` uses a process pool.
+   local features of the configured kind, RootSIFT or ORB (:func:`vforest.sdk.features.make_extractor`);
+   ``workers > 1`` uses a process pool; ``feature_cache`` reuses earlier builds' extraction.
 3. **global**    -- final global descriptors (:mod:`vforest.builder.globaldesc`): ``paper`` = raw
    (pool5 flattened), L1; ``compact`` = GeM + PCA-whitening learned here + L2 normalisation.
    Rounded to float16 as stored in the bundle; everything downstream uses the rounded values.
 4. **decompose** -- k-means / k-means++ / mini-batch k-means, k fixed or ``auto``
    (:mod:`vforest.builder.decompose`).  ``k=1`` is the flat bag-of-words baseline.
 5. **vocabulary** -- per cluster: hierarchical k-means tree on that cluster's descriptors
-   (:func:`vforest.builder.vocabulary.train_vocabulary_tree`) and its tf-idf inverted file
+   (:func:`vforest.builder.vocabulary.train_vocabulary_tree`; for ORB a binary k-majority tree,
+   :func:`vforest.builder.binary_vocabulary.train_binary_tree`) and its tf-idf inverted file
    (:func:`~vforest.builder.vocabulary.build_cluster_index`).  Images are numbered in cluster
    order, so cluster c owns a contiguous image range.
 6. **write**     -- :func:`vforest.format.write_bundle` (atomic: an interrupted build never leaves a

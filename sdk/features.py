@@ -1,8 +1,8 @@
 """Image decoding and feature extraction shared by the builder and the runtime.
 
 Both sides must extract features the same way, so this module is the one place
-that decodes images, extracts SIFT and prepares CNN input.  Only numpy and
-OpenCV are used.
+that decodes images, extracts local features (RootSIFT or ORB: :func:`make_extractor`
+picks the bundle's kind) and prepares CNN input.  Only numpy and OpenCV are used.
 """
 
 from __future__ import annotations

@@ -266,3 +266,23 @@ def test_a_bundle_of_each_kind_answers_the_quickstart_queries(tmp_path, vgg16_ge
         right = sum(index.query(DATA / "queries" / q["image"], top_k=5).place == q["place"] for q in queries)
     # six places, chance 1/6: the local features alone must do far better
     assert right >= 10, f"{features}: {right}/16"
+
+
+def test_feature_cache_gives_the_same_bundle(tmp_path, vgg16_gem64):
+    from vforest.builder.build import BuildConfig, build_bundle
+
+    model, _ = vgg16_gem64
+    cache = tmp_path / "cache"
+    cfg = dict(features="orb", clusters=2, depth=2, max_side=240, max_features=200, zstd_level=3, embed_model=False)
+    build_bundle(DATA / "gallery", tmp_path / "a.vfb", metadata_csv=DATA / "gallery.csv", model_path=model,
+                 config=BuildConfig(**cfg), progress=False)
+    for name in ("b.vfb", "c.vfb"):  # fills the cache, then reads it
+        build_bundle(DATA / "gallery", tmp_path / name, metadata_csv=DATA / "gallery.csv", model_path=model,
+                     config=BuildConfig(**cfg, feature_cache=str(cache)), progress=False)
+    assert len(list(cache.glob("*.npz"))) == 81
+    a = (tmp_path / "a.vfb").read_bytes()
+    assert a == (tmp_path / "b.vfb").read_bytes() == (tmp_path / "c.vfb").read_bytes()
+    # another local-feature setting misses the cache instead of reusing the wrong features
+    build_bundle(DATA / "gallery", tmp_path / "d.vfb", metadata_csv=DATA / "gallery.csv", model_path=model,
+                 config=BuildConfig(**{**cfg, "max_features": 150}, feature_cache=str(cache)), progress=False)
+    assert len(list(cache.glob("*.npz"))) == 162
