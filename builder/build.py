@@ -6,7 +6,7 @@ Pipeline (each stage timed; progress bars on stderr when it is a TTY):
    (``image,place[,x,y,z][,heading]``, header required; see :mod:`vforest.builder.extract`).
 2. **extract**   -- per image: decode, CNN raw descriptor (onnxruntime, the SDK's GlobalDescriber),
    local features of the configured kind, RootSIFT or ORB (:func:`vforest.sdk.features.make_extractor`);
-   ``workers > 1`` uses a process pool; ``feature_cache`` reuses earlier builds' extraction.
+   ``workers > 1`` uses a process pool.
 3. **global**    -- final global descriptors (:mod:`vforest.builder.globaldesc`): ``paper`` = raw
    (pool5 flattened), L1; ``compact`` = GeM + PCA-whitening learned here + L2 normalisation.
    Rounded to float16 as stored in the bundle; everything downstream uses the rounded values.
@@ -54,9 +54,9 @@ from vforest.format.model import (
 )
 
 from .decompose import ALGORITHMS, run_decomposition
-from .extract import DEFAULT_FEATURES, FEATURE_KINDS, local_feature_config
 from .errors import BuildError
-from .extract import SKIP_KINDS, Issue, collect_inputs, extract_all, load_model
+from .extract import (DEFAULT_FEATURES, FEATURE_KINDS, SKIP_KINDS, Issue, collect_inputs, extract_all,
+                      load_model, local_feature_config)
 from .globaldesc import apply_global_config, learn_global_config
 from .report import StageTimes, env_source_date_epoch, human_bytes, make_bar, progress_enabled
 
@@ -93,14 +93,12 @@ class BuildConfig:
     whiten_dim: Optional[int] = None  # compact only: kept dimensions (None: max(32, n_images // 8), see globaldesc)
     whiten_shrink: float = 0.1
     max_train_descriptors: int = 200_000  # per tree, a seeded subset beyond this
-    calibration_null_images: int = 64  # per cluster: images from other clusters used as non-matching queries
     k_min: int = 2  # auto-k range
     k_max: int = 50
     k_step: int = 1
     min_cluster_images: int = 20  # auto-k: at least this many images per cluster on average
     balance_floor: float = 0.25  # auto-k: minimum balance n / (k * largest)
     workers: int = 1  # processes for SIFT + CNN extraction
-    feature_cache: Optional[str] = None  # folder caching per-image extraction across builds (not in the bundle)
     seed: int = 0
     strict: bool = False  # stop on the first bad input instead of skipping it
     embed_model: bool = True  # embed the ONNX bytes in the bundle
@@ -199,7 +197,7 @@ class BuildReport:
         return {
             "producer": _producer(),
             # the worker count cannot change the output, so it is left out: same bundle for any --workers
-            "config": {k: v for k, v in self.config.items() if k not in ("workers", "feature_cache")},
+            "config": {k: v for k, v in self.config.items() if k != "workers"},
             "model": self.model,
             "inputs": {
                 "candidates": self.n_candidates,
@@ -331,11 +329,14 @@ def build_bundle(
     progress: bool = True,
     tracer: Any = None,
     features_out: Optional[dict] = None,
+    feature_cache: Union[str, os.PathLike, None] = None,
 ) -> BuildReport:
     """Build a bundle at ``out_path``; returns the :class:`BuildReport` (also on skips; raises BuildError to stop).
 
     ``features_out`` (for benchmarks): a dict that receives ``local`` (per-image local descriptors in
     bundle order), ``global`` (final descriptors, bundle order, float32) and ``starts`` (cluster image ranges).
+    ``feature_cache``: a folder where extraction results are kept and reused by later builds
+    (:class:`~vforest.builder.extract.FeatureCache`).
     """
     from .vocabulary import build_cluster_index, tree_trainer
 
@@ -388,8 +389,8 @@ def build_bundle(
                 model,
                 workers=config.workers,
                 progress_bar=bar,
-                cache_dir=Path(config.feature_cache) if config.feature_cache else None,
                 stop_on=(lambda r: r.issue is not None and r.issue.kind in SKIP_KINDS) if config.strict else None,
+                cache_dir=feature_cache,
             )
         finally:
             bar.close()
@@ -479,15 +480,7 @@ def build_bundle(
                         seed=tree_seed,
                         max_train_descriptors=config.max_train_descriptors,
                     )
-                # calibration nulls: local descriptors of a seeded sample of images from the *other* clusters
-                others = np.concatenate([order[: starts[c]], order[starts[c + 1] :]])
-                others = others[[local[i].shape[0] > 0 for i in others]] if others.size else others
-                null = None
-                if others.size:
-                    rng = np.random.default_rng([int(config.seed), c, 1])
-                    pick = np.sort(rng.choice(others.size, size=min(config.calibration_null_images, others.size), replace=False))
-                    null = [local[i] for i in others[pick]]
-                clusters.append(build_cluster_index(tree, descs, int(starts[c]), null_descriptors=null))
+                clusters.append(build_cluster_index(tree, descs, int(starts[c])))
                 words.append(int(tree.n_words))
                 bar.update(1)
         finally:
@@ -612,11 +605,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--whiten-dim", type=int, default=None, metavar="D")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="processes for feature extraction (default 1)")
     p.add_argument("--seed", type=int, default=None, metavar="S", help="seed of k-means and tree training (default 0)")
-    p.add_argument("--feature-cache", default=None, metavar="DIR", help="cache per-image features here, reused by later builds of the same images")
     p.add_argument("--strict", action="store_true", help="stop at the first bad input instead of skipping it")
     p.add_argument("--no-embed-model", action="store_true", help="do not embed the ONNX model in the bundle")
     p.add_argument("--zstd-level", type=int, default=None, metavar="N", help="bundle compression level 1..22 (default 19)")
     p.add_argument("--report", metavar="REPORT.json", help="write the full build report (with timings) here")
+    p.add_argument("--feature-cache", metavar="DIR", default=None,
+                   help="keep extracted features here and reuse them in later builds (same images, model, settings)")
     p.add_argument("--trace", metavar="BUILD.rrd", help="write a Rerun recording of the build (needs vforest[viewer])")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no summary")
     return p
@@ -636,7 +630,6 @@ def config_from_args(args) -> BuildConfig:
         ("seed", "seed"),
         ("zstd_level", "zstd_level"),
         ("features", "features"),
-        ("feature_cache", "feature_cache"),
         ("orb_scale_factor", "orb_scale_factor"),
         ("orb_levels", "orb_n_levels"),
         ("orb_fast_threshold", "orb_fast_threshold"),
@@ -688,6 +681,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             config=config,
             progress=not args.quiet,
             tracer=tracer,
+            feature_cache=args.feature_cache,
         )
     finally:
         if tracer is not None:

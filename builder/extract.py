@@ -394,52 +394,14 @@ class Extracted:
     issue: Optional[Issue] = None
 
 
-class FeatureCache:
-    """Per-image extraction results on disk, so rebuilding the same images (another k, another tree
-    size) skips extraction.  The key is the image file (path, size, mtime), the local-feature config and
-    the model's sha256; files are written atomically (safe with several worker processes)."""
-
-    def __init__(self, folder: Path, local_config: LocalFeatureConfig, model: ModelDescriptor, local: bool):
-        self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
-        self.salt = json.dumps([vars(local_config), model.onnx_sha256, bool(local)], sort_keys=True)
-
-    def _path(self, path: Path) -> Path:
-        st = path.stat()
-        key = hashlib.sha1(f"{self.salt}|{path.resolve()}|{st.st_size}|{st.st_mtime_ns}".encode()).hexdigest()
-        return self.folder / f"{key}.npz"
-
-    def get(self, path: Path):
-        try:
-            with np.load(self._path(path)) as z:
-                return (z["local"] if "local" in z else None), z["global_raw"]
-        except (OSError, ValueError, KeyError):
-            return None
-
-    def put(self, path: Path, local: Optional[np.ndarray], global_raw: np.ndarray) -> None:
-        try:
-            dest = self._path(path)
-            tmp = dest.with_name(f".{dest.stem}.{os.getpid()}.npz")
-            arrays = {"global_raw": global_raw} | ({"local": local} if local is not None else {})
-            np.savez(tmp, **arrays)
-            os.replace(tmp, dest)
-        except OSError:
-            pass  # a cache that cannot be written only costs time
-
-
 class Extractor:
-    def __init__(self, images_dir: Path, local_config: LocalFeatureConfig, onnx_bytes: bytes, model: ModelDescriptor, *, threads: int = 1, sift: bool = True,
-                 cache_dir: Optional[Path] = None):
+    def __init__(self, images_dir: Path, local_config: LocalFeatureConfig, onnx_bytes: bytes, model: ModelDescriptor, *, threads: int = 1, sift: bool = True):
         self.images_dir = Path(images_dir)
         self.sift = make_extractor(local_config) if sift else None
         self.cnn = RawCNN(onnx_bytes, model, threads=threads)
-        self.cache = FeatureCache(cache_dir, local_config, model, sift) if cache_dir is not None else None
 
     def __call__(self, index: int, source: str) -> Extracted:
         path = self.images_dir / source
-        hit = self.cache.get(path) if self.cache is not None else None
-        if hit is not None:
-            return self._result(index, source, hit[0], hit[1])
         try:
             bgr = load_image(path)
         except ImageError as exc:
@@ -453,18 +415,13 @@ class Extractor:
             return Extracted(index, issue=Issue("cnn_failed", source, f"CNN descriptor failed: {exc}"))
         if not np.isfinite(raw).all():
             return Extracted(index, issue=Issue("cnn_failed", source, "CNN descriptor contains NaN or inf"))
-        local = self.sift.extract(bgr).descriptors if self.sift is not None else None
-        if self.cache is not None:
-            self.cache.put(path, local, raw)
-        return self._result(index, source, local, raw)
-
-    def _result(self, index: int, source: str, local: Optional[np.ndarray], raw: np.ndarray) -> Extracted:
         if self.sift is None:
             return Extracted(index, descriptors=None, global_raw=raw)
+        feats = self.sift.extract(bgr)
         issue = None
-        if local.shape[0] == 0:
+        if feats.descriptors.shape[0] == 0:
             issue = Issue("no_keypoints", source, f"no {local_config_kind(self.sift)} keypoints: kept with an empty bag of words (findable by its global descriptor only)")
-        return Extracted(index, descriptors=local, global_raw=raw, issue=issue)
+        return Extracted(index, descriptors=feats.descriptors, global_raw=raw, issue=issue)
 
 
 def local_config_kind(extractor) -> str:
@@ -474,17 +431,63 @@ def local_config_kind(extractor) -> str:
 _WORKER: Optional[Extractor] = None
 
 
-def _init_worker(images_dir, local_config, model_path, model, sift, cache_dir=None):
+def _init_worker(images_dir, local_config, model_path, model, sift):
     global _WORKER
     import cv2
 
     cv2.setNumThreads(1)
-    _WORKER = Extractor(Path(images_dir), local_config, Path(model_path).read_bytes(), model, threads=1, sift=sift,
-                        cache_dir=cache_dir)
+    _WORKER = Extractor(Path(images_dir), local_config, Path(model_path).read_bytes(), model, threads=1, sift=sift)
 
 
 def _work(item):
     return _WORKER(*item)
+
+
+class FeatureCache:
+    """Extraction results kept on disk between builds (``vforest build --feature-cache DIR``).
+
+    An entry is keyed by the image's path, size and modification time, the model's sha256 and the
+    local-feature config, so a rebuild with another k or vocabulary re-extracts nothing and a
+    changed image, model or feature setting is extracted anew.  Results with a problem are not kept.
+    """
+
+    def __init__(self, folder: str | os.PathLike, model: ModelDescriptor, local_config: LocalFeatureConfig, sift: bool):
+        self.folder = Path(folder)
+        try:
+            self.folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise BuildError(f"cannot create the feature cache folder {self.folder}: {exc}") from None
+        salt = json.dumps([model.onnx_sha256, asdict(local_config), bool(sift)], sort_keys=True, default=str)
+        self._salt = hashlib.sha256(salt.encode()).hexdigest()
+
+    def _file(self, image: Path) -> Optional[Path]:
+        try:
+            st = image.stat()
+        except OSError:
+            return None
+        key = f"{self._salt}|{image.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+        return self.folder / (hashlib.sha256(key.encode()).hexdigest()[:32] + ".npz")
+
+    def get(self, index: int, image: Path) -> Optional[Extracted]:
+        f = self._file(image)
+        if f is None or not f.is_file():
+            return None
+        try:
+            with np.load(f, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError):
+            return None  # a damaged entry is extracted anew
+        return Extracted(index, **{k: (v if v.dtype != np.bool_ else None) for k, v in arrays.items()})
+
+    def put(self, image: Path, result: Extracted) -> None:
+        f = self._file(image)
+        if f is None or result.issue is not None:
+            return
+        arrays = {k: (v if v is not None else np.zeros(0, np.bool_))
+                  for k, v in vars(result).items() if k not in ("index", "issue")}
+        tmp = f.with_name(f"{f.stem}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, **arrays)
+        os.replace(tmp, f)
 
 
 def extract_all(
@@ -499,17 +502,50 @@ def extract_all(
     sift: bool = True,
     progress_bar=None,
     stop_on=None,
-    cache_dir: Optional[Path] = None,
+    cache_dir: str | os.PathLike | None = None,
 ) -> list[Extracted]:
     """Extract every image (results in input order, whatever the worker count).
 
     ``stop_on(result) -> bool``: stop early (pending work is cancelled) and return what was done,
-    ending with that result -- used by ``--strict``.
+    ending with that result -- used by ``--strict``.  ``cache_dir``: a :class:`FeatureCache` folder.
     """
+    if cache_dir is None:
+        return _extract(images_dir, sources, local_config, onnx_bytes, model_path, model, workers=workers, sift=sift,
+                        progress_bar=progress_bar, stop_on=stop_on)
+    cache = FeatureCache(cache_dir, model, local_config, sift)
+    found = [cache.get(i, Path(images_dir) / s) for i, s in enumerate(sources)]
+    todo = [i for i, r in enumerate(found) if r is None]
+    if progress_bar is not None:
+        progress_bar.update(len(sources) - len(todo))
+    fresh = _extract(images_dir, [sources[i] for i in todo], local_config, onnx_bytes, model_path, model,
+                     workers=workers, sift=sift, progress_bar=progress_bar, stop_on=stop_on)
+    for r in fresh:
+        r.index = todo[r.index]
+        cache.put(Path(images_dir) / sources[r.index], r)
+        found[r.index] = r
+    if stop_on is not None and len(fresh) < len(todo):  # stopped early: what was done, up to the stop
+        last = fresh[-1].index if fresh else -1
+        return [r for r in found[: last + 1] if r is not None]
+    return [r for r in found if r is not None]
+
+
+def _extract(
+    images_dir: Path,
+    sources: list[str],
+    local_config: LocalFeatureConfig,
+    onnx_bytes: bytes,
+    model_path: Path,
+    model: ModelDescriptor,
+    *,
+    workers: int = 1,
+    sift: bool = True,
+    progress_bar=None,
+    stop_on=None,
+) -> list[Extracted]:
     items = list(enumerate(sources))
     results: list[Extracted] = []
     if workers <= 1 or len(items) < 2:
-        ex = Extractor(images_dir, local_config, onnx_bytes, model, threads=1, sift=sift, cache_dir=cache_dir)
+        ex = Extractor(images_dir, local_config, onnx_bytes, model, threads=1, sift=sift)
         for it in items:
             r = ex(*it)
             results.append(r)
@@ -525,7 +561,7 @@ def extract_all(
     # (spawn rather than forkserver so the workers are our own children: their peak RSS is measurable)
     ctx = mp.get_context("spawn")
     pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(str(images_dir), local_config, str(model_path), model, sift, cache_dir)
+        max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(str(images_dir), local_config, str(model_path), model, sift)
     )
     from concurrent.futures.process import BrokenProcessPool
 

@@ -139,7 +139,7 @@ def orb_content(seed: int = 0):
     for cl in content.clusters:
         descs = [clustered_bits(rng, 40) for _ in range(cl.image_count)]
         tree = train_binary_tree(np.concatenate(descs), 5, 3, seed=seed)
-        clusters.append(build_cluster_index(tree, descs, cl.image_start, calibrate=False))
+        clusters.append(build_cluster_index(tree, descs, cl.image_start))
     return dataclasses.replace(content, local_config=ORB, clusters=clusters)
 
 
@@ -278,11 +278,11 @@ def test_feature_cache_gives_the_same_bundle(tmp_path, vgg16_gem64):
                  config=BuildConfig(**cfg), progress=False)
     for name in ("b.vfb", "c.vfb"):  # fills the cache, then reads it
         build_bundle(DATA / "gallery", tmp_path / name, metadata_csv=DATA / "gallery.csv", model_path=model,
-                     config=BuildConfig(**cfg, feature_cache=str(cache)), progress=False)
+                     config=BuildConfig(**cfg), feature_cache=cache, progress=False)
     assert len(list(cache.glob("*.npz"))) == 81
     a = (tmp_path / "a.vfb").read_bytes()
     assert a == (tmp_path / "b.vfb").read_bytes() == (tmp_path / "c.vfb").read_bytes()
     # another local-feature setting misses the cache instead of reusing the wrong features
     build_bundle(DATA / "gallery", tmp_path / "d.vfb", metadata_csv=DATA / "gallery.csv", model_path=model,
-                 config=BuildConfig(**{**cfg, "max_features": 150}, feature_cache=str(cache)), progress=False)
+                 config=BuildConfig(**{**cfg, "max_features": 150}), feature_cache=cache, progress=False)
     assert len(list(cache.glob("*.npz"))) == 162
