@@ -594,7 +594,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--branching", type=int, default=None, metavar="B", help="vocabulary tree branching (default 10)")
     p.add_argument("--depth", type=int, default=None, metavar="L", help="vocabulary tree depth (default 4: <= B^L words per tree)")
     p.add_argument("--features", choices=FEATURE_KINDS, default=None,
-                   help=f"local features: rootsift (float vocabulary tree) or orb (binary tree; default {DEFAULT_FEATURES})")
+                   help=f"local features: rootsift (float vocabulary tree) or orb (binary vocabulary tree); default {DEFAULT_FEATURES}")
     p.add_argument("--max-features", type=int, default=None, metavar="N", help="local features per image (default: the kind's)")
     p.add_argument("--max-side", type=int, default=None, metavar="PX", help="longer image side for local features (default: the kind's)")
     p.add_argument("--no-rootsift", action="store_true", help="rootsift only: plain SIFT descriptors")

@@ -1,13 +1,15 @@
 """How an inspection app uses the SDK: frames of a walk arrive one by one.
 
-    python examples/handheld_app.py [--budget-ms 150] [--bundle out/quickstart/sample.vfb]
+    python examples/handheld_app.py [--budget-ms 150] [--bundle out/quickstart/sample.vfb] [--features orb]
 
 Each frame is queried with a latency budget (the search stops visiting clusters
 when the next one would not fit); the place estimate is smoothed over recent
 frames with an HMM (`vforest.sdk.PlaceFilter`) so that one bad frame does not
 make the "you are here" marker jump.  The walk is the sample's held-back frames
 in their place order, with one deliberately misleading frame (a frame of another
-place, flipped and darkened) inserted in the middle.
+place, flipped and darkened) inserted in the middle.  Without ``--bundle`` it builds the
+sample with ORB local features (binary vocabulary trees), the fast kind for phones, and it
+reports the frames per second it sustained.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import csv
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -40,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("out/quickstart"))
     ap.add_argument("--budget-ms", type=float, default=150.0)
     ap.add_argument("--visit", type=int, default=3, help="at most this many clusters per frame")
+    ap.add_argument("--features", choices=("orb", "rootsift"), default="orb",
+                    help="local features of the sample bundle built without --bundle (default orb: fast)")
     args = ap.parse_args(argv)
 
     from vforest.sdk import Index, PlaceFilter
@@ -49,14 +54,18 @@ def main(argv: list[str] | None = None) -> int:
         sys.path.insert(0, str(HERE))
         from quickstart import build_sample_index
 
-        bundle = build_sample_index(args.out, quiet=True)
+        bundle = build_sample_index(args.out, quiet=True, features=args.features)
 
     with Index.open(bundle, threads=2) as index:
         smoother = PlaceFilter({index.image(i).place for i in range(index.n_images)})
         raw_ok = smooth_ok = n = 0
+        busy = 0.0  # seconds spent answering frames (not reading them from disk)
+        print(f"bundle {Path(bundle).name}: {index.bundle.local_config.kind} local features")
         print(f"{'frame':<46} {'raw':<24} {'smoothed':<24} {'p':>5} {'ms':>6} {'clusters':>8}")
         for name, truth, frame in walk_frames():
+            t0 = time.perf_counter()
             res = index.query(frame, top_k=5, visit=args.visit, budget_ms=args.budget_ms)
+            busy += time.perf_counter() - t0
             est = smoother.update_from_result(res)
             n += 1
             raw_ok += res.place == truth
@@ -65,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:<46} {res.place:<24} {est.place:<24} {est.probability:5.2f} "
                   f"{res.timings['total']:6.1f} {len(res.clusters_visited):>7}{cut}")
         print(f"\nraw single-frame answers right: {raw_ok}/{n}; smoothed: {smooth_ok}/{n}  (* = budget cut the search)")
+        print(f"{n / busy:.1f} frames per second ({1000.0 * busy / n:.1f} ms per frame, query only, 2 threads)")
     return 0
 
 

@@ -22,14 +22,14 @@ DATA = HERE / "data"
 
 
 def build_sample_index(out: Path, arch: str = "efficientnet-lite0", clusters: int = 3, depth: int = 3,
-                       quiet: bool = False) -> Path:
+                       quiet: bool = False, features: str | None = None) -> Path:
     """Export the model and build the sample bundle; returns the bundle path (reused if present)."""
     from vforest.builder.build import BuildConfig, build_bundle
     from vforest.builder.export import export_model
 
     out.mkdir(parents=True, exist_ok=True)
     model_path = out / f"{arch}-int8.onnx"
-    bundle_path = out / "sample.vfb"
+    bundle_path = out / ("sample.vfb" if features is None else f"sample_{features}.vfb")  # None: the build default
     gallery = sorted((DATA / "gallery").glob("*.jpg"))
     if not model_path.exists():
         t0 = time.perf_counter()
@@ -42,7 +42,8 @@ def build_sample_index(out: Path, arch: str = "efficientnet-lite0", clusters: in
         t0 = time.perf_counter()
         # 81 frames in 3 clusters: about 27 images per cluster, so 10^3 words per tree
         # (branching 10, depth 3) is plenty; installations of thousands of frames use depth 4.
-        config = BuildConfig.preset("compact", clusters=clusters, depth=depth)
+        config = BuildConfig.preset("compact", clusters=clusters, depth=depth,
+                                    **({"features": features} if features is not None else {}))
         report = build_bundle(DATA / "gallery", bundle_path, metadata_csv=DATA / "gallery.csv", model_path=model_path,
                               config=config, progress=not quiet)
         if not quiet:

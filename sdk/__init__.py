@@ -12,7 +12,7 @@ Nothing here imports the builder (torch, scikit-learn) or the viewer (rerun).
 from __future__ import annotations
 
 from vforest.format.errors import BundleError
-from vforest.sdk.features import ImageError
+from vforest.sdk.features import FeatureConfigError, ImageError
 from vforest.sdk.index import (
     METRICS,
     Index,
@@ -44,6 +44,7 @@ __all__ = [
     # errors (all subclass ValueError)
     "IndexError_",
     "ImageError",
+    "FeatureConfigError",
     "BundleError",
     "ModelMismatchError",
     "MissingModelError",

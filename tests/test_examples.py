@@ -62,6 +62,17 @@ def test_handheld_app_smooths_a_walk(quickstart):
     m = re.search(r"raw single-frame answers right: (\d+)/17; smoothed: (\d+)/17", out)
     assert m, out
     assert int(m.group(2)) >= 6
+    fps = re.search(r"([\d.]+) frames per second", out)
+    assert fps and float(fps.group(1)) > 0, out
+
+
+def test_handheld_app_builds_the_fast_orb_sample_by_default(quickstart):
+    cwd, _ = quickstart  # reuses the quickstart's exported model; builds out/quickstart/sample_orb.vfb
+    out = run_example(str(EXAMPLES / "handheld_app.py"), "--budget-ms", "500", cwd=cwd)
+    assert "sample_orb.vfb: orb local features" in out, out
+    m = re.search(r"raw single-frame answers right: (\d+)/17; smoothed: (\d+)/17", out)
+    assert m and int(m.group(2)) >= 6, out
+    assert re.search(r"[\d.]+ frames per second", out), out
 
 
 def test_trace_debugging_writes_a_recording_that_explains_misses(quickstart):
