@@ -9,7 +9,8 @@
   down every cluster tree of an ORB forest bundle (prepared, as the SDK caches them), with the
   Hamming distance computed by ``np.bitwise_count`` on uint64 words and by a 256-entry lookup table
   on bytes.  Median over repeats per cluster, then the median and max over clusters.  The two
-  popcounts are interleaved cluster by cluster.
+  popcounts are interleaved cluster by cluster.  Wall and CPU (process) time: on a shared machine
+  the CPU time is the figure that does not count the time other jobs held the core.
 
 Writes ``benchmarks/results/binary_tree.json`` with the date and the load average.
 """
@@ -67,6 +68,7 @@ def main(argv=None) -> int:
     probe = allx[rng.choice(allx.shape[0], 1000, replace=False)]
     variants = {"bitwise_count": bt.hamming_bitwise_count, "lut256": bt.hamming_lut}
     per = {k: [] for k in variants}
+    cpu = {k: [] for k in variants}
     with open_bundle(args.bundle) as b:
         if b.local_config.kind != "orb":
             sys.exit(f"{args.bundle} is not an ORB bundle")
@@ -78,14 +80,18 @@ def main(argv=None) -> int:
                 words = quantize(pt, probe)
                 ref = words if ref is None else ref
                 assert np.array_equal(words, ref)
-                ts = []
+                ts, cs = [], []
                 for _ in range(args.repeats):
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     quantize(pt, probe)
                     ts.append((time.perf_counter() - t0) * 1000.0)
+                    cs.append((time.process_time() - c0) * 1000.0)
                 per[name].append(float(np.median(ts)))
+                cpu[name].append(float(np.median(cs)))
     bt._hamming = bt.hamming_bitwise_count if bt.POPCOUNT == "bitwise_count" else bt.hamming_lut
-    descent = {k: {"median_ms": round(float(np.median(v)), 3), "max_ms": round(float(np.max(v)), 3), "clusters": len(v)}
+    descent = {k: {"wall_median_ms": round(float(np.median(v)), 3), "wall_max_ms": round(float(np.max(v)), 3),
+                   "cpu_median_ms": round(float(np.median(cpu[k])), 3), "cpu_max_ms": round(float(np.max(cpu[k])), 3),
+                   "clusters": len(v)}
                for k, v in per.items()}
     result = {"benchmark": "bench_binary_tree", "started": started, "finished": dt.datetime.now().isoformat(timespec="seconds"),
               "loadavg_start": load0, "loadavg_end": os.getloadavg(), "cpus": os.cpu_count(), "numpy": np.__version__,

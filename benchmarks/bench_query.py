@@ -104,8 +104,11 @@ def _timings(r) -> dict:
     return out
 
 
-def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, warmup: int, model_path=None) -> dict:
-    """Every query through every configuration (rotating order); per configuration: stages, R@1."""
+def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, warmup: int, model_path=None,
+                    checkpoint=None) -> dict:
+    """Every query through every configuration (rotating order); per configuration: stages, R@1.
+
+    ``checkpoint(rows)`` is called every 50 queries with the rows so far (a run cut short keeps them)."""
     from vforest.sdk import Index
 
     names = list(configs)
@@ -131,8 +134,17 @@ def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, w
             correct[n] += bool(r.hits) and r.hits[0].place == place
             visited[n].append(len(r.clusters_visited))
         if (i + 1) % 50 == 0:
+            if checkpoint is not None:
+                checkpoint(_rows(names, indexes, configs, stages, correct, visited, i + 1))
             print(f"[bench] {i + 1}/{len(queries)} ({time.time() - t_start:.0f} s, load {os.getloadavg()[0]:.1f}) " + "  ".join(
                 f"{n}: R@1 {correct[n] / (i + 1):.3f} p50 {pct(stages[n]['total'], 50):.0f} ms" for n in names), flush=True)
+    out = _rows(names, indexes, configs, stages, correct, visited, len(queries))
+    for ix in indexes.values():
+        ix.close()
+    return out
+
+
+def _rows(names, indexes, configs, stages, correct, visited, n_done: int) -> dict:
     out = {}
     for n in names:
         ix = indexes[n]
@@ -144,11 +156,10 @@ def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, w
             "k": ix.n_clusters,
             "words_per_tree_median": float(np.median([ix.bundle.cluster_info(c).n_words for c in range(ix.n_clusters)])),
             "clusters_visited_mean": round(float(np.mean(visited[n])), 3),
-            "n_queries": len(queries),
-            "recall_at_1": round(correct[n] / max(len(queries), 1), 4),
+            "n_queries": n_done,
+            "recall_at_1": round(correct[n] / max(n_done, 1), 4),
             "latency_ms": {k: {"p50": round(pct(v, 50), 3), "p95": round(pct(v, 95), 3)} for k, v in stages[n].items()},
         }
-        ix.close()
     return out
 
 
@@ -218,8 +229,25 @@ def main(argv=None) -> int:
                                   name=f"{k}_{shape}_k{kk}_B{args.branching}L{args.depth}")
     started = dt.datetime.now().isoformat(timespec="seconds")
     load0 = os.getloadavg()
+
+    def write(rows, done: bool):
+        result = report(rows, args, started, load0, len(queries), done)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+        args.out.with_suffix(".md").write_text(markdown(result))
+        return result
+
     rows = run_interleaved(configs, queries, image_root, threads=args.threads, warmup=args.warmup,
-                           model_path=args.model if given else None)
+                           model_path=args.model if given else None, checkpoint=lambda r: write(r, False))
+    result = write(rows, True)
+    print(json.dumps(result["summary"], indent=2))
+    print(f"[bench] wrote {args.out} and {args.out.with_suffix('.md')}")
+    return 0
+
+
+def report(rows: dict, args, started: str, load0, n_planned: int, done: bool) -> dict:
+    import datetime as dt
+
     summary = {}
     if "orb:forest" in rows:
         p95 = rows["orb:forest"]["latency_ms"]["total"]["p95"]
@@ -234,7 +262,9 @@ def main(argv=None) -> int:
         "dataset": "ie_tower given split",
         "started": started,
         "finished": dt.datetime.now().isoformat(timespec="seconds"),
-        "n_queries": len(queries),
+        "n_queries": next(iter(rows.values()))["n_queries"] if rows else 0,
+        "n_queries_planned": n_planned,
+        "complete": bool(done),
         "threads": args.threads,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
                     "loadavg_start": load0, "loadavg_end": os.getloadavg()},
@@ -243,12 +273,7 @@ def main(argv=None) -> int:
         "configs": rows,
         "summary": summary,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    args.out.with_suffix(".md").write_text(markdown(result))
-    print(json.dumps(summary, indent=2))
-    print(f"[bench] wrote {args.out} and {args.out.with_suffix('.md')}")
-    return 0
+    return result
 
 
 if __name__ == "__main__":
