@@ -34,8 +34,8 @@ def load_cached_orb(folder: Path) -> list[np.ndarray]:
     out = []
     for p in sorted(folder.glob("*.npz")):
         with np.load(p) as z:
-            if "local" in z and z["local"].dtype == np.uint8:
-                out.append(z["local"])
+            if "descriptors" in z and z["descriptors"].dtype == np.uint8:  # builder.extract.FeatureCache entries
+                out.append(z["descriptors"])
     return out
 
 
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
 
     rng = np.random.default_rng(0)
     probe = allx[rng.choice(allx.shape[0], 1000, replace=False)]
-    variants = {"bitwise_count": bt.hamming_bitwise_count, "lut256": bt.hamming_lut}
+    variants = {"bitwise_count": bt.popcount_bitwise_count, "lut256": bt.popcount_lut}
     per = {k: [] for k in variants}
     cpu = {k: [] for k in variants}
     with open_bundle(args.bundle) as b:
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
             pt = prepare_tree(b.cluster(c).tree)
             ref = None
             for name, fn in variants.items():
-                bt._hamming = fn
+                bt._popcount = fn
                 words = quantize(pt, probe)
                 ref = words if ref is None else ref
                 assert np.array_equal(words, ref)
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
                     cs.append((time.process_time() - c0) * 1000.0)
                 per[name].append(float(np.median(ts)))
                 cpu[name].append(float(np.median(cs)))
-    bt._hamming = bt.hamming_bitwise_count if bt.POPCOUNT == "bitwise_count" else bt.hamming_lut
+    bt._popcount = bt.popcount_bitwise_count if bt.POPCOUNT == "bitwise_count" else bt.popcount_lut
     descent = {k: {"wall_median_ms": round(float(np.median(v)), 3), "wall_max_ms": round(float(np.max(v)), 3),
                    "cpu_median_ms": round(float(np.median(cpu[k])), 3), "cpu_max_ms": round(float(np.max(cpu[k])), 3),
                    "clusters": len(v)}

@@ -18,8 +18,6 @@ __all__ = ["PreparedBinaryTree", "prepare_binary_tree", "quantize_binary", "hamm
 
 # Descriptors descend in chunks so one level's gathered (chunk, branching, words) block stays small.
 _CHUNK = 8192
-# Added to the distance of a missing child: larger than any Hamming distance of a row we accept.
-_MISSING = np.uint32(1 << 30)
 MAX_BYTES = 1 << 16
 
 
@@ -36,19 +34,20 @@ def _row_sum(c: np.ndarray) -> np.ndarray:
     return out
 
 
-def hamming_lut(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """:func:`hamming` through a 256-entry popcount table on the bytes (the alternative we measured)."""
-    x = np.ascontiguousarray(np.bitwise_xor(a, b))
-    return _row_sum(_LUT[x.view(np.uint8)])
+def popcount_lut(x: np.ndarray) -> np.ndarray:
+    """Set bits of every element (any unsigned dtype) through a 256-entry table on its bytes: uint16."""
+    x = np.ascontiguousarray(x)
+    return _row_sum(_LUT[x.view(np.uint8).reshape(*x.shape, x.itemsize)]).astype(np.uint16)
 
 
-def hamming_bitwise_count(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return _row_sum(np.bitwise_count(np.bitwise_xor(a, b)))
+def popcount_bitwise_count(x: np.ndarray) -> np.ndarray:
+    return np.bitwise_count(x)
 
 
 # np.bitwise_count (numpy >= 2) counts a whole uint64 word with one popcount instruction; the table
 # needs a gather per byte, 8 per word (benchmarks/results/binary_tree.json has both measured).
 POPCOUNT = "bitwise_count" if hasattr(np, "bitwise_count") else "lut"
+_popcount = popcount_bitwise_count if POPCOUNT == "bitwise_count" else popcount_lut
 
 
 def as_words(bits: np.ndarray) -> np.ndarray:
@@ -64,10 +63,7 @@ def as_words(bits: np.ndarray) -> np.ndarray:
 
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamming distances between word rows (see :func:`as_words`), broadcast over leading axes: uint32."""
-    return _hamming(a, b)
-
-
-_hamming = hamming_bitwise_count if POPCOUNT == "bitwise_count" else hamming_lut
+    return _row_sum(_popcount(np.bitwise_xor(a, b)))
 
 
 class PreparedBinaryTree:
@@ -77,7 +73,7 @@ class PreparedBinaryTree:
     both alike.
     """
 
-    __slots__ = ("blocks", "penalty", "ch", "row", "node_word", "is_leaf", "n_bytes", "branching", "depth",
+    __slots__ = ("blocks", "ch", "row", "node_word", "is_leaf", "n_bytes", "branching", "depth",
                  "n_words", "nbytes", "compact")
 
     kind = "binary"
@@ -86,9 +82,11 @@ class PreparedBinaryTree:
 def prepare_binary_tree(tree) -> PreparedBinaryTree:
     """Validate a binary tree and build its descent tables.
 
-    ``blocks[r]`` (branching, words) packed centres of internal row r's children (zeros where
-    missing), ``penalty[r]`` 0 for a real child and a huge distance for a missing one, ``ch[r]``
-    the child node ids (missing -> 0, never chosen), ``row[node]`` a node's internal row (-1 for leaves).
+    ``blocks[r]`` (words, branching): the packed centres of internal row r's children, word-major so
+    that one word of all children is one contiguous row; ``ch[r]`` the child node ids; ``row[node]`` a
+    node's internal row (-1 for leaves).  A missing child slot holds a copy of the node's first real
+    child (centre and id): it can only win a tie with that child and then leads to the same node, so
+    the descent needs no mask.
     """
     from vforest.sdk.vocabulary import VocabularyError
 
@@ -117,17 +115,16 @@ def prepare_binary_tree(tree) -> PreparedBinaryTree:
         raise VocabularyError("corrupt binary vocabulary tree: an internal node has no children")
     row = np.full(n_nodes, -1, np.int64)
     row[internal] = np.arange(internal.size)
-    filled = np.where(valid, ch, 0)
+    first = np.argmax(valid, axis=1) if internal.size else np.zeros(0, np.int64)
+    filled = np.where(valid, ch, ch[np.arange(internal.size), first][:, None]) if internal.size else ch
     words = as_words(centres)
     t = PreparedBinaryTree()
-    t.blocks = np.ascontiguousarray(words[filled])
-    t.blocks[~valid] = 0
-    t.penalty = np.where(valid, np.uint32(0), _MISSING).astype(np.uint32)
+    t.blocks = np.ascontiguousarray(words[filled].transpose(0, 2, 1))  # (n_internal, words, branching)
     t.ch, t.row, t.node_word, t.is_leaf = filled, row, node_word.astype(np.int32), is_leaf
     t.n_bytes = int(centres.shape[1])
     t.branching, t.depth = int(tree.branching), int(tree.depth)
     t.n_words = int(is_leaf.sum())
-    t.nbytes = int(sum(a.nbytes for a in (t.blocks, t.penalty, t.ch, t.row, t.node_word, t.is_leaf)))
+    t.nbytes = int(sum(a.nbytes for a in (t.blocks, t.ch, t.row, t.node_word, t.is_leaf)))
     t.compact = False
     return t
 
@@ -151,6 +148,7 @@ def quantize_binary(tree: PreparedBinaryTree, descriptors: np.ndarray) -> np.nda
     if n == 0:
         return out
     xw = as_words(x)
+    n_words_row = tree.blocks.shape[1]
     for s in range(0, n, _CHUNK):
         q = xw[s:s + _CHUNK]
         node = np.zeros(q.shape[0], np.int64)
@@ -159,12 +157,16 @@ def quantize_binary(tree: PreparedBinaryTree, descriptors: np.ndarray) -> np.nda
             if not active.size:
                 break
             r = tree.row[node[active]]
-            if r[0] == r[-1] and (r == r[0]).all():  # all at one node (always at the root): no gather
-                d = hamming(tree.blocks[r[0]][None], q[active, None, :]) + tree.penalty[r[0]]
-                nxt = tree.ch[r[0]][np.argmin(d, axis=1)]
+            one = r[0] == r[-1] and (r == r[0]).all()  # all at one node (always at the root): no gather
+            blk = tree.blocks[r[:1]] if one else tree.blocks[r]  # (m or 1, words, branching)
+            qa = q[active]
+            if n_words_row <= 64:  # one word of every child at a time: contiguous (m, branching) rows
+                d = _popcount(blk[:, 0, :] ^ qa[:, 0:1]).astype(np.uint32)
+                for k in range(1, n_words_row):
+                    d += _popcount(blk[:, k, :] ^ qa[:, k:k + 1])
             else:
-                d = hamming(tree.blocks[r], q[active, None, :]) + tree.penalty[r]
-                nxt = tree.ch[r, np.argmin(d, axis=1)]
+                d = _popcount(blk ^ qa[:, :, None]).sum(axis=1, dtype=np.uint32)  # (m, branching)
+            nxt = tree.ch[r, np.argmin(d, axis=1)]
             node[active] = nxt
             active = active[~tree.is_leaf[nxt]]
         else:

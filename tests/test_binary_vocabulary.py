@@ -15,7 +15,8 @@ from vforest.format.errors import CorruptBundleError, InvalidContentError
 from vforest.format.model import LocalFeatureConfig, VocabularyTree
 from vforest.format.testing import make_synthetic_content
 from vforest.format.validate import check_cluster_arrays
-from vforest.sdk.binary_tree import as_words, hamming_bitwise_count, hamming_lut
+import vforest.sdk.binary_tree as bt
+from vforest.sdk.binary_tree import as_words, hamming, popcount_bitwise_count, popcount_lut
 from vforest.sdk.features import FeatureConfigError, OrbExtractor, make_extractor
 from vforest.sdk.vocabulary import VocabularyError, prepare_tree, quantize
 
@@ -85,9 +86,19 @@ def test_popcount_variants_agree_with_unpacked_bits():
     rng = np.random.default_rng(4)
     a, b = rng.integers(0, 256, (50, 32), dtype=np.uint8), rng.integers(0, 256, (50, 32), dtype=np.uint8)
     ref = np.array([hamming_ref(p, q) for p, q in zip(a, b)])
-    assert np.array_equal(hamming_bitwise_count(as_words(a), as_words(b)), ref)
-    assert np.array_equal(hamming_lut(as_words(a), as_words(b)), ref)
-    assert np.array_equal(hamming_lut(a, b), ref)  # uint8 rows (widths that are not a multiple of 8)
+    assert np.array_equal(hamming(as_words(a), as_words(b)), ref)
+    assert np.array_equal(hamming(a, b), ref)  # uint8 rows (widths that are not a multiple of 8)
+    for x in (as_words(a) ^ as_words(b), a ^ b):
+        assert np.array_equal(popcount_lut(x), popcount_bitwise_count(x))
+
+
+def test_descent_is_the_same_with_the_lookup_table_popcount(monkeypatch):
+    rng = np.random.default_rng(6)
+    tree = random_binary_tree(rng, 6, 3, 32)
+    x = rng.integers(0, 256, (200, 32), dtype=np.uint8)
+    want = descend_ref(tree, x)
+    monkeypatch.setattr(bt, "_popcount", popcount_lut)
+    assert np.array_equal(quantize(prepare_tree(tree), x), want)
 
 
 def test_training_is_deterministic_valid_and_descends_to_the_trained_words():
