@@ -50,6 +50,7 @@ from .model import (
     VocabularyTree,
 )
 from . import validate as V
+from .validate import TREE_OF_LAYOUT, check_local_config
 
 PathLike = Union[str, "os.PathLike[str]"]
 F = TypeVar("F", bound=Callable[..., Any])
@@ -237,11 +238,11 @@ class _LRU:
                 return old
             if n > self.cap:
                 return value
-            self._d[key] = value
-            self.size += n
-            while self.size > self.cap:
+            while self.size + n > self.cap:  # evict first: size never exceeds the cap, even for a moment
                 _, ev = self._d.popitem(last=False)
                 self.size -= ev.nbytes
+            self._d[key] = value
+            self.size += n
             return value
 
     def clear(self) -> None:
@@ -812,13 +813,19 @@ class Bundle:
     def _local(self) -> LocalFeatureConfig:
         c = self._table(self._fb.LocalConfig(), "local_config")
         lc = LocalFeatureConfig(
-            kind=self._text(c.Kind(), "local_config.kind"),
+            kind=self._text(c.Kind(), "local_config.kind") or "sift",  # absent (before 1.1): SIFT
             max_features=int(c.MaxFeatures()),
             max_side=int(c.MaxSide()),
             rootsift=bool(c.Rootsift()),
             descriptor_dim=int(c.DescriptorDim()),
+            descriptor_layout=self._text(c.DescriptorLayout(), "local_config.descriptor_layout") or "float32",
+            orb_scale_factor=float(c.OrbScaleFactor()),
+            orb_n_levels=int(c.OrbNLevels()),
+            orb_fast_threshold=int(c.OrbFastThreshold()),
+            orb_edge_threshold=int(c.OrbEdgeThreshold()),
+            orb_patch_size=int(c.OrbPatchSize()),
         )
-        self._fail("local_config", V.check_local_config(lc.kind, lc.descriptor_dim, lc.max_features, lc.max_side))
+        self._fail("local_config", check_local_config(lc))
         return lc
 
     @property
@@ -925,7 +932,8 @@ class Bundle:
         self._fail(w, V.check_cluster_counts(f["branching"], f["depth"], f["n_nodes"], f["n_words"], f["nnz"], count,
                                              f["score_mean"], f["score_std"]))
         dim = self.local_config.descriptor_dim
-        layout = V.cluster_layout(f["n_nodes"], f["n_words"], f["nnz"], f["branching"], count, dim)
+        layout = V.cluster_layout(f["n_nodes"], f["n_words"], f["nnz"], f["branching"], count, dim,
+                                  TREE_OF_LAYOUT[self.local_config.descriptor_layout][1])
         decoded = total = 0
         rows, shapes, nsec = self._layout_rows, self._shape_rows, len(self._layout_rows)
         for name in _CLUSTER_SECTIONS:
@@ -956,7 +964,9 @@ class Bundle:
     def _cluster(self, i: int) -> ClusterIndex:
         info = self.cluster_info(i)  # shapes and the per-cluster byte cap were checked from the metadata
         w = f"cluster {i}"
-        layout = V.cluster_layout(info.n_nodes, info.n_words, info.nnz, info.branching, info.image_count, self.local_config.descriptor_dim)
+        tree_kind, centres_dtype = TREE_OF_LAYOUT[self.local_config.descriptor_layout]
+        layout = V.cluster_layout(info.n_nodes, info.n_words, info.nnz, info.branching, info.image_count,
+                                  self.local_config.descriptor_dim, centres_dtype)
         arrays = {}
         for name, ref in self._cluster_refs(i).items():  # one section at a time
             dt, shape = layout[name]
@@ -969,7 +979,7 @@ class Bundle:
             self._fail(w, V.check_cluster_arrays(info.branching, centres, children, node_word, info.n_words, idf, offsets, images,
                                                  weights, l1, l2, info.image_count, depth=info.depth))
             self._memo[key] = True
-        tree = VocabularyTree(info.branching, info.depth, centres, children, node_word)
+        tree = VocabularyTree(info.branching, info.depth, centres, children, node_word, kind=tree_kind)
         return ClusterIndex(tree, idf, InvertedFile(offsets, images, weights), info.image_start, info.image_count, l1, l2,
                             info.score_mean, info.score_std)
 

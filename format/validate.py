@@ -21,7 +21,6 @@ MAX_BRANCHING = 64
 #: Deepest vocabulary tree (levels below the root).
 MAX_DEPTH = 32
 #: Local feature kinds the SDK extracts, with their descriptor dimension.
-LOCAL_FEATURE_KINDS: dict[str, int] = {"sift": 128}
 MAX_LOCAL_FEATURES = 1 << 20
 MAX_LOCAL_SIDE = 1 << 15
 MAX_CNN_INPUT = 4096
@@ -39,18 +38,6 @@ def _finite(x: float) -> bool:
 
 
 # ------------------------------------------------------------------ metadata (checked at open)
-def check_local_config(kind: str, descriptor_dim: int, max_features: int, max_side: int) -> Optional[str]:
-    if kind not in LOCAL_FEATURE_KINDS:
-        return f"unknown local feature kind {kind!r} (known: {', '.join(sorted(LOCAL_FEATURE_KINDS))})"
-    if descriptor_dim != LOCAL_FEATURE_KINDS[kind]:
-        return f"descriptor_dim {descriptor_dim}, but {kind} descriptors have {LOCAL_FEATURE_KINDS[kind]} dimensions"
-    if not 1 <= max_features <= MAX_LOCAL_FEATURES:
-        return f"max_features {max_features} outside 1..{MAX_LOCAL_FEATURES}"
-    if not 1 <= max_side <= MAX_LOCAL_SIDE:
-        return f"max_side {max_side} outside 1..{MAX_LOCAL_SIDE}"
-    return None
-
-
 def check_model_descriptor(input_size: int, output_dim: int, mean: Sequence[float], std: Sequence[float], gem_p: float) -> Optional[str]:
     if not 1 <= input_size <= MAX_CNN_INPUT:
         return f"input_size {input_size} outside 1..{MAX_CNN_INPUT}"
@@ -105,10 +92,12 @@ def check_cluster_counts(branching: int, depth: int, n_nodes: int, n_words: int,
     return None
 
 
-def cluster_layout(n_nodes: int, n_words: int, nnz: int, branching: int, image_count: int, descriptor_dim: int) -> dict[str, tuple[str, tuple[int, ...]]]:
-    """dtype and shape of each section of a cluster, from its declared counts (SPEC.md §3)."""
+def cluster_layout(n_nodes: int, n_words: int, nnz: int, branching: int, image_count: int, descriptor_dim: int,
+                   centres_dtype: str = "<f2") -> dict[str, tuple[str, tuple[int, ...]]]:
+    """dtype and shape of each section of a cluster, from its declared counts (SPEC.md §3); the centres'
+    dtype is the local-feature layout's (``TREE_OF_LAYOUT``: float16, or packed bits for binary trees)."""
     return {
-        "tree.centres": ("<f2", (n_nodes, descriptor_dim)),
+        "tree.centres": (centres_dtype, (n_nodes, descriptor_dim)),
         "tree.children": ("<i4", (n_nodes, branching)),
         "tree.node_word": ("<i4", (n_nodes,)),
         "idf": ("<f4", (n_words,)),
@@ -299,4 +288,42 @@ def check_cluster_arrays(
         if not np.allclose(stored, want, rtol=1e-3, atol=1e-6):
             i = int(np.flatnonzero(~np.isclose(stored, want, rtol=1e-3, atol=1e-6))[0])
             return f"{name}[{i}] = {float(stored[i]):.6g}, but the image's postings give {float(want[i]):.6g}"
+    return None
+
+
+#: local-feature kind -> (descriptor layout, descriptor_dim) it must have.
+LOCAL_FEATURE_KINDS = {"sift": ("float32", 128), "orb": ("bits-u8", 32)}
+#: descriptor layout -> vocabulary tree kind and the dtype of its node centres in a bundle.
+TREE_OF_LAYOUT = {"float32": ("float", "<f2"), "bits-u8": ("binary", "|u1")}
+
+
+def check_local_config(lc) -> Optional[str]:
+    """A :class:`~vforest.format.model.LocalFeatureConfig` that the SDK can extract exactly like the builder.
+
+    The kind fixes the descriptor layout and width; an ORB config with SIFT settings (RootSIFT, a
+    float layout, 128-D) is refused, and so is a SIFT config with a bit layout.
+    """
+    kind = lc.kind
+    if kind not in LOCAL_FEATURE_KINDS:
+        return f"local feature kind {kind!r} is not supported (known: {', '.join(LOCAL_FEATURE_KINDS)})"
+    layout, dim = LOCAL_FEATURE_KINDS[kind]
+    if lc.descriptor_layout != layout:
+        return f"local feature kind {kind!r} has descriptor layout {layout!r}, the config says {lc.descriptor_layout!r}"
+    if int(lc.descriptor_dim) != dim:
+        return f"local feature kind {kind!r} has {dim}-column descriptors, the config says descriptor_dim={lc.descriptor_dim}"
+    if kind == "orb" and lc.rootsift:
+        return "an ORB config with a SIFT setting: rootsift=True applies to SIFT only (ORB descriptors are binary)"
+    if not 1 <= int(lc.max_features) <= MAX_LOCAL_FEATURES:
+        return f"max_features={lc.max_features} outside 1..{MAX_LOCAL_FEATURES}"
+    if not 16 <= int(lc.max_side) <= MAX_LOCAL_SIDE:
+        return f"max_side={lc.max_side} outside 16..{MAX_LOCAL_SIDE} pixels"
+    if kind == "orb":
+        if not (1.0 < float(lc.orb_scale_factor) <= 4.0):
+            return f"orb_scale_factor={lc.orb_scale_factor} outside (1, 4]"
+        if not 1 <= int(lc.orb_n_levels) <= 32:
+            return f"orb_n_levels={lc.orb_n_levels} outside 1..32"
+        if not 1 <= int(lc.orb_fast_threshold) <= 255:
+            return f"orb_fast_threshold={lc.orb_fast_threshold} outside 1..255"
+        if not 2 <= int(lc.orb_patch_size) <= 255 or not 0 <= int(lc.orb_edge_threshold) <= 255:
+            return f"orb_patch_size={lc.orb_patch_size} / orb_edge_threshold={lc.orb_edge_threshold} outside 2..255 / 0..255"
     return None

@@ -33,7 +33,7 @@ import numpy as np
 
 from vforest.sdk.budget import Budget, CostModel
 from vforest.sdk.cnn import GlobalDescriber, ModelMismatchError
-from vforest.sdk.features import ImageError, ImageInput, SiftExtractor, load_image, resize_max_side
+from vforest.sdk.features import ImageError, ImageInput, load_image, make_extractor, resize_max_side
 from vforest.sdk.query import (
     Candidates,
     ClusterHits,
@@ -553,10 +553,10 @@ class Index:
             return list(pool.map(lambda im: self.query(im, **kw), images))
 
     # ------------------------------------------------------------------ helpers
-    def _extractor(self) -> SiftExtractor:
+    def _extractor(self):
         ex = getattr(self._local, "extractor", None)
         if ex is None:
-            ex = SiftExtractor(self._local_config)
+            ex = make_extractor(self._local_config)
             self._local.extractor = ex
         return ex
 
