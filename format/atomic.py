@@ -1,6 +1,7 @@
 """The one atomic file writer of the project: temporary file beside the target, fsync, rename.
 
-Every file vforest writes (bundles, signatures, models, reports, CSVs, plots) goes through
+Every file vforest writes itself (bundles, signatures, keys, models, reports, CSVs, plots, feature
+cache entries; not the Rerun recordings, which rerun-sdk writes) goes through
 :func:`atomic_output` or :func:`write_atomic`, so a reader of the target sees the old file or
 the new one, never a partial one.
 
