@@ -428,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
         keep_fp32=args.keep_fp32,
     )
     if args.report:
-        Path(args.report).write_text(result.to_json() + "\n")
+        write_atomic(args.report, result.to_json() + "\n")
     m, r = result.model, result.report
     print(f"wrote {result.path}: {m.architecture} {m.pooling} -> {m.output_dim}-D, {m.quantization}, weights {m.weights}")
     if m.is_random_init:
