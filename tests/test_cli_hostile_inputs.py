@@ -109,7 +109,7 @@ def test_every_command_is_covered():
 @pytest.mark.parametrize("command,build_args,expect", CASES, ids=[f"{c}-{i}" for i, (c, _, _) in enumerate(CASES)])
 def test_hostile_input_gives_one_clear_line_and_no_traceback(w, command, build_args, expect):
     args = build_args(w)
-    if command == "sign" or command == "verify":
+    if command in ("keygen", "sign", "verify"):
         pytest.importorskip("cryptography")
     r = _vforest([command, *args], cwd=w["d"])
     err = r.stderr.strip()
