@@ -53,7 +53,7 @@ from vforest.format.model import (
 
 from .decompose import ALGORITHMS, run_decomposition
 from .errors import BuildError
-from .extract import SKIP_KINDS, Issue, collect_inputs, extract_all, load_model
+from .extract import SKIP_KINDS, Issue, collect_inputs, extract_all_cached, load_model
 from .globaldesc import apply_global_config, learn_global_config
 from .report import StageTimes, env_source_date_epoch, human_bytes, make_bar, progress_enabled
 
@@ -309,11 +309,14 @@ def build_bundle(
     progress: bool = True,
     tracer: Any = None,
     features_out: Optional[dict] = None,
+    extraction_cache: Union[str, os.PathLike, None] = None,
 ) -> BuildReport:
     """Build a bundle at ``out_path``; returns the :class:`BuildReport` (also on skips; raises BuildError to stop).
 
     ``features_out`` (for benchmarks): a dict that receives ``local`` (per-image local descriptors in
     bundle order), ``global`` (final descriptors, bundle order, float32) and ``starts`` (cluster image ranges).
+    ``extraction_cache``: a folder where the per-image extraction is kept and reused by later builds of the
+    same files with the same model and SIFT settings (benchmarks; the bundle is the same either way).
     """
     from .vocabulary import build_cluster_index, train_vocabulary_tree
 
@@ -355,7 +358,8 @@ def build_bundle(
     with times.stage("extract"):
         bar = make_bar(len(entries), "extract", bars, unit="img")
         try:
-            results = extract_all(
+            results = extract_all_cached(
+                Path(extraction_cache) if extraction_cache is not None else None,
                 images_dir,
                 [e.source for e in entries],
                 config.local_config(),
@@ -381,6 +385,7 @@ def build_bundle(
             raise BuildError(f"none of the {len(entries)} images could be used; first problem: {issues[0] if issues else '?'}")
         kept_entries = [entries[r.index] for r in kept]
         local = [r.descriptors for r in kept]
+        keypoints = [r.keypoints for r in kept]
         raw = np.stack([r.global_raw for r in kept]).astype(np.float32)
         del results
 
@@ -431,6 +436,9 @@ def build_bundle(
         starts[1:] = np.cumsum(dec.cluster_sizes)
 
     with times.stage("vocabulary"):
+        from vforest.format.geometry import units_per_pixel_for
+
+        units = units_per_pixel_for(config.max_side)
         clusters: list[ClusterIndex] = []
         words: list[int] = []
         ndesc: list[int] = []
@@ -462,7 +470,8 @@ def build_bundle(
                     rng = np.random.default_rng([int(config.seed), c, 1])
                     pick = np.sort(rng.choice(others.size, size=min(config.calibration_null_images, others.size), replace=False))
                     null = [local[i] for i in others[pick]]
-                clusters.append(build_cluster_index(tree, descs, int(starts[c]), null_descriptors=null))
+                clusters.append(build_cluster_index(tree, descs, int(starts[c]), null_descriptors=null,
+                                                    keypoints=[keypoints[i] for i in members], units_per_pixel=units))
                 words.append(int(tree.n_words))
                 bar.update(1)
         finally:
@@ -587,6 +596,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--zstd-level", type=int, default=None, metavar="N", help="bundle compression level 1..22 (default 19)")
     p.add_argument("--report", metavar="REPORT.json", help="write the full build report (with timings) here")
     p.add_argument("--trace", metavar="BUILD.rrd", help="write a Rerun recording of the build (needs vforest[viewer])")
+    p.add_argument("--extraction-cache", metavar="DIR", default=None,
+                   help="keep the per-image extraction here and reuse it for later builds of the same files and model")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no summary")
     return p
 
@@ -652,6 +663,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             config=config,
             progress=not args.quiet,
             tracer=tracer,
+            extraction_cache=args.extraction_cache,
         )
     finally:
         if tracer is not None:

@@ -342,6 +342,7 @@ class RawCNN:
 class Extracted:
     index: int
     descriptors: Optional[np.ndarray] = None  # (n, 128) float32 local descriptors
+    keypoints: Optional[np.ndarray] = None  # (n, 4) float32 x, y, size, angle in the pixels SIFT ran on (downscaled image)
     global_raw: Optional[np.ndarray] = None  # (output_dim,) float32
     issue: Optional[Issue] = None
 
@@ -373,7 +374,9 @@ class Extractor:
         issue = None
         if feats.descriptors.shape[0] == 0:
             issue = Issue("no_keypoints", source, "no SIFT keypoints: kept with an empty bag of words (findable by its global descriptor only)")
-        return Extracted(index, descriptors=feats.descriptors, global_raw=raw, issue=issue)
+        kp = np.asarray(feats.keypoints, np.float32).copy()
+        kp[:, :3] *= np.float32(feats.scale)  # back to the downscaled image SIFT ran on (what the geometric record stores)
+        return Extracted(index, descriptors=feats.descriptors, keypoints=kp, global_raw=raw, issue=issue)
 
 
 _WORKER: Optional[Extractor] = None
@@ -448,3 +451,58 @@ def extract_all(
         pool.shutdown(wait=True, cancel_futures=True)
     results.sort(key=lambda r: r.index)
     return results
+
+
+def _cache_key(images_dir: Path, sources: list[str], local_config: LocalFeatureConfig, onnx_bytes: bytes, sift: bool) -> str:
+    h = hashlib.sha256()
+    h.update(json.dumps({"local": asdict(local_config), "sift": bool(sift), "model": sha256_bytes(onnx_bytes), "v": 1}, sort_keys=True).encode())
+    for s in sources:
+        try:
+            st = os.stat(Path(images_dir) / s)
+            h.update(f"{s}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+        except OSError:
+            h.update(f"{s}\0missing\n".encode())
+    return h.hexdigest()[:24]
+
+
+def extract_all_cached(cache_dir: Optional[Path], images_dir: Path, sources: list[str], local_config: LocalFeatureConfig,
+                       onnx_bytes: bytes, model_path: Path, model: ModelDescriptor, **kw) -> list[Extracted]:
+    """:func:`extract_all`, reusing an earlier extraction of exactly these files (same sizes and mtimes), settings
+    and model from ``cache_dir`` (for repeated benchmark builds; the cached arrays are the extracted ones, bit for bit).
+    ``cache_dir=None`` or an early stop (``stop_on``) extracts without caching."""
+    if cache_dir is None or kw.get("stop_on") is not None or not kw.get("sift", True):
+        return extract_all(images_dir, sources, local_config, onnx_bytes, model_path, model, **kw)
+    cache_dir = Path(cache_dir)
+    key = _cache_key(images_dir, sources, local_config, onnx_bytes, kw.get("sift", True))
+    path = cache_dir / f"extract_{key}.npz"
+    if path.is_file():
+        z = np.load(path, allow_pickle=False)
+        issues = json.loads(str(z["issues"]))
+        counts, has = z["counts"], z["has"]
+        offs = np.concatenate([[0], np.cumsum(counts)])
+        out = []
+        for i in range(len(sources)):
+            iss = issues[i]
+            issue = Issue(**iss) if iss else None
+            if not has[i]:
+                out.append(Extracted(i, issue=issue))
+                continue
+            a, b = int(offs[i]), int(offs[i + 1])
+            out.append(Extracted(i, descriptors=z["desc"][a:b], keypoints=z["kp"][a:b], global_raw=z["raw"][i], issue=issue))
+        bar = kw.get("progress_bar")
+        if bar is not None:
+            bar.update(len(sources))
+        return out
+    res = extract_all(images_dir, sources, local_config, onnx_bytes, model_path, model, **kw)
+    dim = max((r.global_raw.shape[0] for r in res if r.global_raw is not None), default=0)
+    has = np.array([r.global_raw is not None and r.descriptors is not None for r in res], bool)
+    counts = np.array([r.descriptors.shape[0] if h else 0 for r, h in zip(res, has)], np.int64)
+    desc = np.concatenate([r.descriptors for r, h in zip(res, has) if h] or [np.zeros((0, 128), np.float32)])
+    kp = np.concatenate([r.keypoints for r, h in zip(res, has) if h] or [np.zeros((0, 4), np.float32)])
+    raw = np.stack([r.global_raw if h else np.zeros(dim, np.float32) for r, h in zip(res, has)]) if res else np.zeros((0, dim), np.float32)
+    issues = json.dumps([asdict(r.issue) if r.issue is not None else None for r in res])
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    tmp = cache_dir / f".extract_{key}.{os.getpid()}.npz"
+    np.savez(tmp, desc=desc, kp=kp, raw=raw, counts=counts, has=has, issues=np.asarray(issues))
+    os.replace(tmp, path)
+    return res

@@ -12,6 +12,7 @@ from collections import deque
 
 import numpy as np
 
+from vforest.format.geometry import make_cluster_geometry
 from vforest.format.model import ClusterIndex, InvertedFile, VocabularyTree
 from vforest.sdk.scoring import calibrate_cluster
 from vforest.sdk.vocabulary import VocabularyError, quantize
@@ -197,6 +198,8 @@ def build_cluster_index(
     *,
     calibrate: bool = True,
     null_descriptors: list[np.ndarray] | None = None,
+    keypoints: list[np.ndarray] | None = None,
+    units_per_pixel: int = 8,
 ) -> ClusterIndex:
     """tf-idf index of one cluster's images.
 
@@ -207,7 +210,9 @@ def build_cluster_index(
     image.  Norms are of the full tf-idf vectors.  Calibration: see
     :func:`vforest.sdk.scoring.calibrate_cluster` (skipped when ``calibrate=False``);
     ``null_descriptors`` (descriptor arrays of sample images from *other* clusters) are
-    passed on as its ``null_queries``.
+    passed on as its ``null_queries``.  ``keypoints[i]`` ((n_i, >=2) x, y in the pixels SIFT ran on): also
+    attach the cluster's geometric record (:func:`vforest.format.geometry.make_cluster_geometry`), from the
+    same quantisation.
     """
     n_img = len(image_descriptors)
     n_words = tree.n_words
@@ -218,7 +223,15 @@ def build_cluster_index(
         raise VocabularyError("every image's descriptors must be a 2-D array (n_i, dim)")
     nonempty = [np.asarray(d, np.float32) for d in image_descriptors if np.asarray(d).shape[0] > 0]
     allx = np.concatenate(nonempty) if nonempty else np.zeros((0, tree.centres.shape[1]), np.float32)
-    cluster = index_from_words(tree, quantize(tree, allx), counts, image_start)
+    words = quantize(tree, allx)
+    cluster = index_from_words(tree, words, counts, image_start)
+    if keypoints is not None:
+        if len(keypoints) != n_img:
+            raise VocabularyError(f"{len(keypoints)} keypoint arrays for {n_img} images")
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        cluster.geometry = make_cluster_geometry(
+            keypoints, [words[bounds[i]:bounds[i + 1]] for i in range(n_img)], units_per_pixel=units_per_pixel
+        )
     if calibrate:
         mean, std = calibrate_cluster(cluster, null_queries=null_descriptors)
         cluster.score_mean, cluster.score_std = float(mean), float(std)

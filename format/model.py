@@ -111,6 +111,42 @@ class InvertedFile:
 
 
 @dataclass
+class ClusterGeometry:
+    """Geometric record of one cluster's images (format >= 1.1; see :mod:`vforest.format.geometry`).
+
+    Features of cluster-local image i are rows ``[off[i], off[i+1])`` with ``off`` the prefix sum of
+    ``counts``; inside an image they are sorted by (word, y, x).
+    """
+
+    units_per_pixel: int  # positions are uint16 in 1/units_per_pixel px of the image SIFT ran on
+    counts: np.ndarray  # (image_count,) uint32
+    points: np.ndarray  # (n_features, 2) uint16 x, y
+    words: np.ndarray  # (n_features,) int32 leaf words of the cluster's tree
+    block_images: int = 32  # images per stored block (a storage detail; any value reads the same)
+
+    def image(self, local: int) -> tuple[np.ndarray, np.ndarray]:
+        """(points (m, 2) float32 in pixels, words (m,) int32) of cluster-local image ``local``."""
+        counts = np.asarray(self.counts, np.int64)
+        a = int(counts[:local].sum())
+        b = a + int(counts[local])
+        return np.asarray(self.points[a:b], np.float32) / float(self.units_per_pixel), np.asarray(self.words[a:b], np.int32)
+
+
+@dataclass
+class VerificationModel:
+    """Verification, fusion and confidence parameters fitted at build time (format >= 1.1)."""
+
+    geometric_model: str  # "homography" | "fundamental"
+    threshold_px: float  # USAC inlier threshold in pixels of the SIFT image
+    top_n: int  # candidates verified per query
+    fusion_features: tuple[str, ...] = ()  # candidate features (logistic; coefficients[0] is the intercept)
+    fusion_coefficients: tuple[float, ...] = ()
+    confidence_features: tuple[str, ...] = ()  # answer features (logistic; coefficients[0] is the intercept)
+    confidence_coefficients: tuple[float, ...] = ()
+    report_json: str = "{}"  # provenance of the fit
+
+
+@dataclass
 class ClusterIndex:
     tree: VocabularyTree
     idf: np.ndarray  # (n_words,) float32, log(|cluster| / images containing the word)
@@ -124,6 +160,7 @@ class ClusterIndex:
     # scores of non-matching (image, image) pairs inside the cluster.
     score_mean: float = 0.0
     score_std: float = 1.0
+    geometry: Optional[ClusterGeometry] = None  # None: no geometric record (format 1.0 bundles)
 
 
 @dataclass
@@ -150,3 +187,4 @@ class BundleContent:
     onnx_model: Optional[bytes] = None  # embedded ONNX model (self-contained bundle)
     build_report_json: str = "{}"  # free-form provenance: parameters, skipped images, timings
     extra: dict = field(default_factory=dict)  # reserved; not serialised
+    verification: Optional[VerificationModel] = None  # fitted at build time (format >= 1.1)

@@ -45,9 +45,13 @@ from .model import (
     InvertedFile,
     LocalFeatureConfig,
     ModelDescriptor,
+    VerificationModel,
     VocabularyTree,
 )
 from .validate import check_cluster_arrays
+
+if False:  # typing only
+    from .geometry_reader import GeometryView  # noqa: F401
 
 PathLike = Union[str, "os.PathLike[str]"]
 F = TypeVar("F", bound=Callable[..., Any])
@@ -742,6 +746,44 @@ class Bundle:
         return ClusterIndex(tree, idf, InvertedFile(offsets, images, weights), info.image_start, info.image_count, l1, l2,
                             info.score_mean, info.score_std)
 
+    # ------------------------------------------------ geometry (format >= 1.1)
+    def cluster_geometry(self, i: int) -> Optional["GeometryView"]:
+        """Cluster ``i``'s geometric record (blocks decoded lazily), or None for a bundle without one (format 1.0)."""
+        i = self._cluster_index(i)
+        key = f"geo{i}"
+        if key not in self._memo:
+            self._memo[key] = self._read_geometry(i)
+        return self._memo[key]
+
+    @_guard("cluster geometry")
+    def _read_geometry(self, i: int) -> Optional["GeometryView"]:
+        from .geometry_reader import read_cluster_geometry
+
+        return read_cluster_geometry(self, i)
+
+    @property
+    def has_geometry(self) -> bool:
+        """Whether every cluster carries a geometric record (bundles written by format >= 1.1 builders)."""
+        return self._memoize("has_geo", self._has_geometry)
+
+    @_guard("metadata: cluster geometry")
+    def _has_geometry(self) -> bool:
+        return all(self._fb_cluster(c).Geometry() is not None for c in range(self.n_clusters))
+
+    @property
+    def verification(self) -> Optional[VerificationModel]:
+        """The verification / fusion / confidence parameters fitted at build time, or None."""
+        key = "verification"
+        if key not in self._memo:
+            self._memo[key] = self._read_verification()
+        return self._memo[key]
+
+    @_guard("metadata: verification")
+    def _read_verification(self) -> Optional[VerificationModel]:
+        from .geometry_reader import read_verification
+
+        return read_verification(self)
+
     # ---------------------------------------------------------------- images
     @property
     def n_images(self) -> int:
@@ -846,12 +888,16 @@ class Bundle:
             image_descriptors=self.image_descriptors,
             onnx_model=self.onnx_model_bytes(),
             build_report_json=self.build_report_json,
+            verification=self.verification,
         )
 
     def to_content(self) -> BundleContent:
         """The complete BundleContent (decodes every cluster); ``write_bundle`` of it reproduces the file."""
         c = self.content_header()
         c.clusters = [self.cluster(i) for i in range(self.n_clusters)]
+        for i, cl in enumerate(c.clusters):
+            g = self.cluster_geometry(i)
+            cl.geometry = g.materialize() if g is not None else None
         c.images = list(self.images())
         return c
 
@@ -880,3 +926,7 @@ class Bundle:
             for j in range(cl.image_start, cl.image_start + cl.image_count):
                 if recs[j].cluster != c:
                     raise CorruptBundleError(f"{self.path}: image {j} lies in cluster {c}'s range but records cluster {recs[j].cluster}")
+            g = self.cluster_geometry(c)
+            if g is not None:
+                g.materialize()  # decodes and checks every block
+        self.verification  # noqa: B018

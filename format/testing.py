@@ -15,6 +15,7 @@ from typing import Optional
 import numpy as np
 
 from .model import (
+    VerificationModel,
     BundleContent,
     ClusterIndex,
     Decomposition,
@@ -110,6 +111,7 @@ def make_synthetic_content(
     onnx_model: Optional[bytes] = b"\x08\x07synthetic-onnx-placeholder",
     whitening: bool = True,
     random_init: bool = True,
+    geometry: bool = True,
 ) -> BundleContent:
     """A valid, deterministic (given ``seed``) BundleContent.
 
@@ -133,6 +135,15 @@ def make_synthetic_content(
     clusters = [
         make_cluster(rng, make_tree(rng, branching, depth), int(bounds[c]), int(sizes[c]), words_per_image) for c in range(n_clusters)
     ]
+    if geometry:  # format >= 1.1: a geometric record per image (random positions, words of the cluster's tree)
+        from .geometry import make_cluster_geometry
+
+        for cl in clusters:
+            n_feat = rng.integers(0, 2 * words_per_image, size=cl.image_count)
+            n_feat[::7] = 0  # some images without features
+            kps = [rng.uniform(0, 640, size=(int(m), 2)).astype(np.float32) for m in n_feat]
+            wds = [rng.integers(0, cl.tree.n_words, size=int(m)) for m in n_feat]
+            cl.geometry = make_cluster_geometry(kps, wds, units_per_pixel=8, block_images=3)
     images = []
     for i in range(n_images):
         has_pos = i % 5 != 4
@@ -186,4 +197,9 @@ def make_synthetic_content(
         image_descriptors=desc.astype(np.float16),
         onnx_model=onnx_model,
         build_report_json=json.dumps({"synthetic": True, "seed": seed, "n_images": n_images}, sort_keys=True),
+        verification=VerificationModel(
+            geometric_model="homography", threshold_px=3.0, top_n=10,
+            fusion_features=("merged", "inliers"), fusion_coefficients=(-1.0, 0.5, 0.25),
+            confidence_features=("probability",), confidence_coefficients=(-2.0, 4.0), report_json='{"synthetic": true}',
+        ) if geometry else None,
     )

@@ -17,14 +17,17 @@ from . import layout as L
 from .errors import InvalidContentError
 from .fb import Bundle as fbBundle
 from .fb import Cluster as fbCluster
+from .fb import ClusterGeometry as fbGeometry
 from .fb import Decomposition as fbDecomposition
 from .fb import GlobalDescriptorConfig as fbGlobal
 from .fb import Images as fbImages
 from .fb import InvertedFile as fbInverted
 from .fb import LocalFeatureConfig as fbLocal
 from .fb import ModelDescriptor as fbModel
+from .fb import VerificationModel as fbVerification
 from .fb import VocabularyTree as fbTree
-from .model import BundleContent, ClusterIndex
+from .geometry import GEOMETRY_LAYOUT, check_geometry, encode_words, image_offsets
+from .model import BundleContent, ClusterGeometry, ClusterIndex, VerificationModel
 from .validate import check_cluster_arrays
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -147,6 +150,7 @@ def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zst
     fbInverted.AddImagesSection(b, sec["images"])
     fbInverted.AddWeightsSection(b, sec["weights"])
     inv_off = fbInverted.End(b)
+    geo_off = _geometry(b, s, i, cl.geometry, int(cl.image_count), n_words) if cl.geometry is not None else None
     fbCluster.Start(b)
     fbCluster.AddImageStart(b, int(cl.image_start))
     fbCluster.AddImageCount(b, int(cl.image_count))
@@ -157,7 +161,87 @@ def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zst
     fbCluster.AddNormsL2Section(b, sec["l2"])
     fbCluster.AddScoreMean(b, float(cl.score_mean))
     fbCluster.AddScoreStd(b, float(cl.score_std))
+    if geo_off is not None:
+        fbCluster.AddGeometry(b, geo_off)
     return fbCluster.End(b)
+
+
+def _int32_vector(b: flatbuffers.Builder, values: list[int]) -> int:
+    return b.CreateNumpyVector(np.asarray(values, dtype="<i4"))
+
+
+def _geometry(b: flatbuffers.Builder, s: _Sections, i: int, g: ClusterGeometry, image_count: int, n_words: int) -> int:
+    """Sections and table of one cluster's geometric record (SPEC.md section 3.2)."""
+    counts = np.asarray(g.counts)
+    if counts.shape != (image_count,) or (counts.size and counts.min() < 0) or counts.dtype.kind not in "iu":
+        raise InvalidContentError(f"cluster {i}: geometry counts must be ({image_count},) non-negative integers")
+    counts = counts.astype(np.uint32)
+    points = np.asarray(g.points)
+    words = np.asarray(g.words)
+    if points.dtype != np.uint16:
+        raise InvalidContentError(f"cluster {i}: geometry points must be uint16, got {points.dtype}")
+    problem = check_geometry(counts, points, words, n_words)
+    if problem:
+        raise InvalidContentError(f"cluster {i}: {problem}")
+    units, block = int(g.units_per_pixel), int(g.block_images)
+    if not 1 <= units <= 1024 or not 1 <= block <= 1 << 20:
+        raise InvalidContentError(f"cluster {i}: geometry units_per_pixel {units} / block_images {block} out of range")
+    wdtype = "<u2" if n_words <= 1 << 16 else "<u4"
+    off = image_offsets(counts.astype(np.int64))
+    p = f"geometry/{i}"
+    count_sec = s.add(p + ".counts", counts, "<u4", compress=True)
+    pts_secs, word_secs = [], []
+    for blk, lo in enumerate(range(0, image_count, block)):
+        hi = min(lo + block, image_count)
+        a, z = int(off[lo]), int(off[hi])
+        pts_secs.append(s.add(f"{p}/{blk}.points", points[a:z], "<u2", compress=True))
+        word_secs.append(s.add(f"{p}/{blk}.words", encode_words(words[a:z], counts[lo:hi]), wdtype, compress=True))
+    pv = _int32_vector(b, pts_secs)
+    wv = _int32_vector(b, word_secs)
+    fbGeometry.Start(b)
+    fbGeometry.AddLayout(b, GEOMETRY_LAYOUT)
+    fbGeometry.AddUnitsPerPixel(b, units)
+    fbGeometry.AddNFeatures(b, int(off[-1]))
+    fbGeometry.AddBlockImages(b, block)
+    fbGeometry.AddCountsSection(b, count_sec)
+    fbGeometry.AddPointsSections(b, pv)
+    fbGeometry.AddWordsSections(b, wv)
+    return fbGeometry.End(b)
+
+
+def _verification(b: flatbuffers.Builder, v: VerificationModel) -> int:
+    for name, feats, coef in (("fusion", v.fusion_features, v.fusion_coefficients),
+                              ("confidence", v.confidence_features, v.confidence_coefficients)):
+        if len(coef) not in (0, len(feats) + 1):
+            raise InvalidContentError(f"verification: {len(coef)} {name} coefficients for {len(feats)} features (need intercept + one each)")
+        if not all(np.isfinite(float(c)) for c in coef):
+            raise InvalidContentError(f"verification: {name} coefficients must be finite")
+    if v.geometric_model not in ("homography", "fundamental") or not (float(v.threshold_px) > 0) or int(v.top_n) < 0:
+        raise InvalidContentError(f"verification: bad model {v.geometric_model!r} / threshold {v.threshold_px} / top_n {v.top_n}")
+
+    def strings(items) -> int:
+        offs = [_str(b, x) for x in items]
+        b.StartVector(4, len(offs), 4)
+        for o in reversed(offs):
+            b.PrependUOffsetTRelative(o)
+        return b.EndVector()
+
+    gm = _str(b, v.geometric_model)
+    ff = strings(v.fusion_features)
+    fc = b.CreateNumpyVector(np.asarray([float(x) for x in v.fusion_coefficients], dtype="<f8"))
+    cf = strings(v.confidence_features)
+    cc = b.CreateNumpyVector(np.asarray([float(x) for x in v.confidence_coefficients], dtype="<f8"))
+    rep = _str(b, v.report_json)
+    fbVerification.Start(b)
+    fbVerification.AddGeometricModel(b, gm)
+    fbVerification.AddThresholdPx(b, float(v.threshold_px))
+    fbVerification.AddTopN(b, int(v.top_n))
+    fbVerification.AddFusionFeatures(b, ff)
+    fbVerification.AddFusionCoefficients(b, fc)
+    fbVerification.AddConfidenceFeatures(b, cf)
+    fbVerification.AddConfidenceCoefficients(b, cc)
+    fbVerification.AddReportJson(b, rep)
+    return fbVerification.End(b)
 
 
 def _images(b: flatbuffers.Builder, s: _Sections, c: BundleContent) -> int:
@@ -279,6 +363,7 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
 
     producer = _str(b, c.producer)
     report = _str(b, c.build_report_json)
+    verification = _verification(b, c.verification) if c.verification is not None else None
     fbBundle.Start(b)
     fbBundle.AddFormatMajor(b, L.FORMAT_VERSION[0])
     fbBundle.AddFormatMinor(b, L.FORMAT_VERSION[1])
@@ -292,6 +377,8 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
     fbBundle.AddImages(b, images_off)
     fbBundle.AddImageDescriptorsSection(b, desc)
     fbBundle.AddBuildReportJson(b, report)
+    if verification is not None:
+        fbBundle.AddVerification(b, verification)
     root = fbBundle.End(b)
     b.Finish(root, file_identifier=L.FILE_IDENTIFIER)
     return bytes(b.Output()), s.items

@@ -150,8 +150,19 @@ class Bundle(object):
             return self._tab.String(o + self._tab.Pos)
         return None
 
+    # Bundle
+    def Verification(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
+        if o != 0:
+            x = self._tab.Indirect(o + self._tab.Pos)
+            from vforest.format.fb.VerificationModel import VerificationModel
+            obj = VerificationModel()
+            obj.Init(self._tab.Bytes, x)
+            return obj
+        return None
+
 def BundleStart(builder):
-    builder.StartObject(12)
+    builder.StartObject(13)
 
 def Start(builder):
     BundleStart(builder)
@@ -233,6 +244,12 @@ def BundleAddBuildReportJson(builder, buildReportJson):
 
 def AddBuildReportJson(builder, buildReportJson):
     BundleAddBuildReportJson(builder, buildReportJson)
+
+def BundleAddVerification(builder, verification):
+    builder.PrependUOffsetTRelativeSlot(12, flatbuffers.number_types.UOffsetTFlags.py_type(verification), 0)
+
+def AddVerification(builder, verification):
+    BundleAddVerification(builder, verification)
 
 def BundleEnd(builder):
     return builder.EndObject()

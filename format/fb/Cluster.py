@@ -99,8 +99,19 @@ class Cluster(object):
             return self._tab.Get(flatbuffers.number_types.Float64Flags, o + self._tab.Pos)
         return 1.0
 
+    # Cluster
+    def Geometry(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(22))
+        if o != 0:
+            x = self._tab.Indirect(o + self._tab.Pos)
+            from vforest.format.fb.ClusterGeometry import ClusterGeometry
+            obj = ClusterGeometry()
+            obj.Init(self._tab.Bytes, x)
+            return obj
+        return None
+
 def ClusterStart(builder):
-    builder.StartObject(9)
+    builder.StartObject(10)
 
 def Start(builder):
     ClusterStart(builder)
@@ -158,6 +169,12 @@ def ClusterAddScoreStd(builder, scoreStd):
 
 def AddScoreStd(builder, scoreStd):
     ClusterAddScoreStd(builder, scoreStd)
+
+def ClusterAddGeometry(builder, geometry):
+    builder.PrependUOffsetTRelativeSlot(9, flatbuffers.number_types.UOffsetTFlags.py_type(geometry), 0)
+
+def AddGeometry(builder, geometry):
+    ClusterAddGeometry(builder, geometry)
 
 def ClusterEnd(builder):
     return builder.EndObject()

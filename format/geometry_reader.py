@@ -1,0 +1,166 @@
+"""Reading the format 1.1 sections: per-cluster geometric records and the fitted verification model.
+
+Kept apart from :mod:`vforest.format.reader` so the core reader stays small; these functions use the
+reader's checked accessors (``_table``, ``_sec_index``, ``array``) and so inherit its bounds checks, CRC
+checks and bomb-safe decoding.  Every count read here is bounded before anything is allocated from it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any, Optional
+
+import numpy as np
+
+from .errors import CorruptBundleError
+from .geometry import GEOMETRY_LAYOUT, check_geometry, decode_words, image_offsets
+from .model import ClusterGeometry, VerificationModel
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .reader import Bundle
+
+#: At most this many names / coefficients in the verification model (real bundles hold about ten).
+MAX_MODEL_TERMS = 256
+
+
+class GeometryView:
+    """Lazily decoded geometric record of one cluster: blocks are decoded on first use (LRU-cached by the bundle)."""
+
+    def __init__(self, bundle: "Bundle", cluster: int, units_per_pixel: int, block_images: int, counts: np.ndarray,
+                 points_sections: list[int], words_sections: list[int], n_words: int) -> None:
+        self._b = bundle
+        self.cluster = cluster
+        self.units_per_pixel = units_per_pixel
+        self.block_images = block_images
+        self.counts = counts
+        self._off = image_offsets(counts.astype(np.int64))
+        self._pts = points_sections
+        self._wds = words_sections
+        self._n_words = n_words
+
+    @property
+    def n_features(self) -> int:
+        return int(self._off[-1])
+
+    def _block(self, blk: int) -> tuple[np.ndarray, np.ndarray]:
+        b, c = self._b, self.cluster
+        key = -1 - self._wds[blk]  # decoded words live in the bundle's byte-capped cache, beside the raw sections
+        cached = b._cache.get(key)
+        if cached is not None:
+            return b.array(self._pts[blk], f"cluster {c} geometry block {blk} points", dtype="<u2", ndim=2), cached
+        where = f"cluster {c} geometry block {blk}"
+        pts = b.array(self._pts[blk], f"{where} points", dtype="<u2", ndim=2)
+        raw = b.array(self._wds[blk], f"{where} words", ndim=1)
+        if raw.dtype.str not in ("<u2", "<u4"):
+            raise CorruptBundleError(f"{b.path}: {where}: words have dtype {raw.dtype.str}, expected <u2 or <u4")
+        lo = blk * self.block_images
+        hi = min(lo + self.block_images, self.counts.shape[0])
+        counts = self.counts[lo:hi]
+        n = int(self._off[hi] - self._off[lo])
+        if pts.shape != (n, 2) or raw.shape != (n,):
+            raise CorruptBundleError(f"{b.path}: {where}: points {pts.shape} / words {raw.shape}, counts say {n} features")
+        words = decode_words(raw, counts)
+        problem = check_geometry(counts, pts, words, self._n_words)
+        if problem:
+            raise CorruptBundleError(f"{b.path}: {where}: {problem}")
+        words = words.astype(np.int32)
+        words.flags.writeable = False
+        return pts, b._cache.put(key, words)
+
+    def image(self, local: int) -> tuple[np.ndarray, np.ndarray]:
+        """(points (m, 2) float32 in pixels of the SIFT image, words (m,) int32) of cluster-local image ``local``."""
+        local = int(local)
+        if not 0 <= local < self.counts.shape[0]:
+            raise IndexError(f"image {local} outside cluster {self.cluster} (0..{self.counts.shape[0] - 1})")
+        blk = local // self.block_images
+        pts, words = self._block(blk)
+        base = int(self._off[blk * self.block_images])
+        a, z = int(self._off[local]) - base, int(self._off[local + 1]) - base
+        return pts[a:z].astype(np.float32) / np.float32(self.units_per_pixel), words[a:z]
+
+    def materialize(self) -> ClusterGeometry:
+        """The whole record as a :class:`ClusterGeometry` (decodes every block)."""
+        blocks = [self._block(k) for k in range(len(self._pts))]
+        pts = np.concatenate([p for p, _ in blocks]) if blocks else np.zeros((0, 2), np.uint16)
+        words = np.concatenate([w for _, w in blocks]) if blocks else np.zeros(0, np.int32)
+        return ClusterGeometry(self.units_per_pixel, np.asarray(self.counts, np.uint32), np.asarray(pts, np.uint16),
+                               words.astype(np.int32), self.block_images)
+
+
+def _int32_refs(b: "Bundle", fbg: Any, name: str, n_expected: int, where: str) -> list[int]:
+    length = int(getattr(fbg, f"{name}Length")())
+    if length != n_expected:
+        raise CorruptBundleError(f"{b.path}: {where}: {length} {name} entries, expected {n_expected} blocks")
+    if length * 4 > len(b._meta):
+        raise CorruptBundleError(f"{b.path}: {where}: {name} claims {length} entries, more than the metadata holds")
+    get = getattr(fbg, name)
+    return [b._sec_index(int(get(j)), f"{where} {name}[{j}]") for j in range(length)]
+
+
+def read_cluster_geometry(b: "Bundle", i: int) -> Optional[GeometryView]:
+    """Cluster ``i``'s geometric record, or None when the bundle has none (format 1.0)."""
+    c = b._fb_cluster(i)
+    g = c.Geometry()
+    if g is None:
+        return None
+    where = f"cluster {i} geometry"
+    info = b.cluster_info(i)
+    layout = int(g.Layout())
+    if layout != GEOMETRY_LAYOUT:
+        raise CorruptBundleError(f"{b.path}: {where}: layout {layout} is not supported (reader knows {GEOMETRY_LAYOUT}); upgrade vforest")
+    units, block = int(g.UnitsPerPixel()), int(g.BlockImages())
+    if not 1 <= units <= 1024 or not 1 <= block <= 1 << 20:
+        raise CorruptBundleError(f"{b.path}: {where}: units_per_pixel {units} / block_images {block} out of range")
+    n_blocks = math.ceil(info.image_count / block)
+    counts = b.array(b._sec_index(g.CountsSection(), f"{where} counts_section"), f"{where} counts", dtype="<u4", ndim=1)
+    if counts.shape != (info.image_count,):
+        raise CorruptBundleError(f"{b.path}: {where}: counts for {counts.shape[0]} images, cluster has {info.image_count}")
+    total = int(counts.astype(np.int64).sum())
+    if total != int(g.NFeatures()):
+        raise CorruptBundleError(f"{b.path}: {where}: counts add up to {total} features, n_features says {int(g.NFeatures())}")
+    pts = _int32_refs(b, g, "PointsSections", n_blocks, where)
+    wds = _int32_refs(b, g, "WordsSections", n_blocks, where)
+    return GeometryView(b, i, units, block, counts, pts, wds, info.n_words)
+
+
+def _strings(b: "Bundle", obj: Any, name: str, where: str) -> tuple[str, ...]:
+    n = int(getattr(obj, f"{name}Length")())
+    if n > MAX_MODEL_TERMS:
+        raise CorruptBundleError(f"{b.path}: {where}: {n} {name}, more than {MAX_MODEL_TERMS}")
+    get = getattr(obj, name)
+    return tuple(b._text(get(j), f"{where} {name}[{j}]") for j in range(n))
+
+
+def _doubles(b: "Bundle", obj: Any, name: str, where: str) -> tuple[float, ...]:
+    n = int(getattr(obj, f"{name}Length")())
+    if n > MAX_MODEL_TERMS + 1:
+        raise CorruptBundleError(f"{b.path}: {where}: {n} {name}, more than {MAX_MODEL_TERMS + 1}")
+    get = getattr(obj, name)
+    vals = tuple(float(get(j)) for j in range(n))
+    if not all(math.isfinite(v) for v in vals):
+        raise CorruptBundleError(f"{b.path}: {where}: {name} not finite")
+    return vals
+
+
+def read_verification(b: "Bundle") -> Optional[VerificationModel]:
+    v = b._fb.Verification()
+    if v is None:
+        return None
+    where = "metadata: verification"
+    m = VerificationModel(
+        geometric_model=b._text(v.GeometricModel(), f"{where} geometric_model"),
+        threshold_px=float(v.ThresholdPx()),
+        top_n=int(v.TopN()),
+        fusion_features=_strings(b, v, "FusionFeatures", where),
+        fusion_coefficients=_doubles(b, v, "FusionCoefficients", where),
+        confidence_features=_strings(b, v, "ConfidenceFeatures", where),
+        confidence_coefficients=_doubles(b, v, "ConfidenceCoefficients", where),
+        report_json=b._text(v.ReportJson(), f"{where} report_json"),
+    )
+    if m.geometric_model not in ("homography", "fundamental") or not (0 < m.threshold_px < 1e4) or m.top_n > 10_000:
+        raise CorruptBundleError(f"{b.path}: {where}: model {m.geometric_model!r} / threshold {m.threshold_px} / top_n {m.top_n} invalid")
+    for feats, coef, name in ((m.fusion_features, m.fusion_coefficients, "fusion"),
+                              (m.confidence_features, m.confidence_coefficients, "confidence")):
+        if len(coef) not in (0, len(feats) + 1):
+            raise CorruptBundleError(f"{b.path}: {where}: {len(coef)} {name} coefficients for {len(feats)} features")
+    return m
