@@ -76,6 +76,7 @@ class VerifyQuery:
 
     points: np.ndarray  # (n, 2) float32 x, y in pixels of the image SIFT ran on
     words: Mapping[int, np.ndarray]  # cluster -> (n,) leaf words of the query's descriptors in that cluster's tree
+    scale: float = 1.0  # the SIFT image's side / the original photo's side (for drawing)
 
 
 @dataclass(frozen=True)
@@ -99,6 +100,7 @@ class Verification:
     budget_exhausted: bool  # stopped before checking all of them
     ms: float
     model: str
+    query_scale: float = 1.0  # the query's SIFT image side / its original side
 
     @property
     def checked(self) -> int:
@@ -328,4 +330,4 @@ def verify(
             continue
         out.append(HitVerification(image_index, int(qi.size), int(mask.sum()), True,
                                    qpts[qi[mask]].copy(), np.asarray(dpts[di[mask]], np.float32)))
-    return Verification(tuple(out), len(todo), exhausted, (time.perf_counter() - t0) * 1000.0, config.model)
+    return Verification(tuple(out), len(todo), exhausted, (time.perf_counter() - t0) * 1000.0, config.model, float(query.scale))

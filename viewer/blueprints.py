@@ -20,6 +20,7 @@ Q_LOG = "log"  # TextLog, one line per query
 Q_TIMINGS = "timings_ms"  # Scalars, one series per stage (names: static SeriesLines)
 Q_METRICS = "metrics"  # metrics/<name>: Scalars (confidence, top_score, budget_exhausted, ...)
 Q_SUMMARY = "summary"  # TextDocument written at close()
+Q_MATCHES = "query/matches"  # matches/<rank>: query | hit side by side (EncodedImage) + inliers (LineStrips2D)
 
 QUERY_TIMELINE = "query"  # sequence: 0, 1, 2, ... per logged query
 WALL_TIMELINE = "wall_time"  # timestamp of the query
@@ -71,6 +72,8 @@ def query_blueprint(top_k: int = 5):
                     rrb.TextLogView(origin=Q_LOG, name="queries"),
                     rrb.TextDocumentView(origin=Q_SUMMARY, name="summary"),
                 ),
+                rrb.Tabs(*[rrb.Spatial2DView(origin=f"{Q_MATCHES}/{r}", name=f"inliers #{r + 1}") for r in range(top_k)],
+                         name="verified inliers"),
                 name="clusters and timings",
             ),
             row_shares=[3, 2],

@@ -276,6 +276,9 @@ class QueryTracer(RecordingFile):
             table = "_no hits_"
         items.append((bp.Q_HITS_TABLE, rr.TextDocument(table, media_type=rr.MediaType.MARKDOWN)))
 
+        # -- geometric verification: inlier correspondences between the query and each verified hit
+        items.extend(self._match_items(bgr, result, hits, index))
+
         # -- prediction
         predicted = first_attr(result, ("place", "predicted_place", "prediction"))
         confidence = _as_float(first_attr(result, ("confidence", "place_confidence")))
@@ -421,6 +424,51 @@ class QueryTracer(RecordingFile):
                     except Exception:
                         pass
         return None
+
+    def _match_items(self, bgr: Optional[np.ndarray], result: Any, hits: list, index: Any) -> list[tuple[str, Any]]:
+        """Per verified hit (by rank): the query and the hit side by side, inliers joined by lines."""
+        import rerun as rr
+
+        out: list[tuple[str, Any]] = [(bp.Q_MATCHES, rr.Clear(recursive=True))]
+        ver = first_attr(result, ("verification",))
+        if ver is None or bgr is None or not hits:
+            return out
+        by_image = {int(h.image_index): h for h in getattr(ver, "hits", ())}
+        q_scale = float(getattr(ver, "query_scale", 1.0) or 1.0)
+        bundle = first_attr(index, ("bundle",), index)
+        max_side = int(first_attr(first_attr(bundle, ("local_config",)), ("max_side",), 640) or 640)
+        for rank, hit in enumerate(hits):
+            img_idx = first_attr(hit, ("image_index", "index"))
+            hv = by_image.get(int(img_idx)) if img_idx is not None else None
+            if hv is None or not hv.inliers:
+                continue
+            source = first_attr(hit, ("source",)) or first_attr(self._record(index, int(img_idx)), ("source",))
+            db = None
+            if source and self.image_root is not None:
+                rel = os.path.normpath(str(source))
+                if not (os.path.isabs(rel) or rel.startswith("..")):
+                    db = to_bgr8(self.image_root / rel)
+            if db is None:
+                continue
+            h = self.thumb_side * 2
+            qf, df = h / bgr.shape[0], h / db.shape[0]
+            import cv2
+
+            q_small = cv2.resize(bgr, (max(1, round(bgr.shape[1] * qf)), h), interpolation=cv2.INTER_AREA)
+            d_small = cv2.resize(db, (max(1, round(db.shape[1] * df)), h), interpolation=cv2.INTER_AREA)
+            canvas = np.concatenate([q_small, d_small], axis=1)
+            d_scale = min(1.0, max_side / float(max(db.shape[:2])))  # the SIFT image of the database photo
+            qp = np.asarray(hv.query_inliers, np.float64) / q_scale * qf
+            dp = np.asarray(hv.db_inliers, np.float64) / d_scale * df + [q_small.shape[1], 0.0]
+            strips = np.stack([qp, dp], axis=1)[: self.max_keypoints]
+            img, _ = encoded_image(canvas, canvas.shape[1], self.thumb_quality)
+            base = f"{bp.Q_MATCHES}/{rank}"
+            out.append((base, img))
+            out.append((f"{base}/inliers", rr.LineStrips2D(strips, colors=(60, 230, 60), radii=0.6,
+                                                           labels=None)))
+            out.append((f"{base}/label", rr.TextDocument(f"#{rank + 1}: {hv.inliers} inliers of {hv.tentative} tentative "
+                                                         f"({getattr(ver, 'model', '')})")))
+        return out
 
     def _thumbnail(self, hit: Any, img_idx: Optional[int], index: Any) -> tuple[Any, Any, str]:
         """(EncodedImage or None, (width, height) or None, why there is none)."""
