@@ -94,6 +94,49 @@ def score_rankings(
     return out
 
 
+# ------------------------------------------------------------------------------------ confidence
+def precision_coverage(confidence: Sequence[float], correct: Sequence[bool], *, targets: Sequence[float] = (0.9, 0.95, 0.99),
+                       bins: int = 10) -> dict:
+    """Selective answering: answer only when confidence >= c.
+
+    ``curve``: per distinct threshold (high to low), coverage (answered / all) and precision (right /
+    answered).  ``coverage_at_precision[t]``: the largest coverage whose precision is >= t (0 when none).
+    ``reliability``: per confidence bin, mean confidence, accuracy and count; ``ece`` their weighted gap.
+    An unanswered query (confidence None) counts as confidence 0.
+    """
+    conf = np.array([0.0 if c is None else float(c) for c in confidence], np.float64)
+    ok = np.asarray(correct, bool)
+    n = conf.size
+    out: dict = {"n": int(n)}
+    if n == 0:
+        return out
+    order = np.argsort(-conf, kind="stable")
+    c_sorted, ok_sorted = conf[order], ok[order]
+    right = np.cumsum(ok_sorted)
+    answered = np.arange(1, n + 1)
+    last = np.r_[c_sorted[1:] != c_sorted[:-1], True]  # ties answered together
+    cov = answered[last] / n
+    prec = right[last] / answered[last]
+    thr = c_sorted[last]
+    out["curve"] = [{"threshold": float(t), "coverage": float(c), "precision": float(p)} for t, c, p in zip(thr, cov, prec)]
+    out["coverage_at_precision"] = {f"{t:g}": float(cov[prec >= t].max()) if (prec >= t).any() else 0.0 for t in targets}
+    out["threshold_at_precision"] = {f"{t:g}": float(thr[prec >= t][np.argmax(cov[prec >= t])]) if (prec >= t).any() else None
+                                     for t in targets}
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(conf, edges) - 1, 0, bins - 1)
+    rel, ece = [], 0.0
+    for b in range(bins):
+        m = which == b
+        if m.any():
+            rel.append({"lo": float(edges[b]), "hi": float(edges[b + 1]), "confidence": float(conf[m].mean()),
+                        "accuracy": float(ok[m].mean()), "n": int(m.sum())})
+            ece += m.mean() * abs(conf[m].mean() - ok[m].mean())
+    out["reliability"] = rel
+    out["ece"] = float(ece)
+    out["accuracy"] = float(ok.mean())
+    return out
+
+
 # ------------------------------------------------------------------------------------ bundle eval
 def _build_time_from_report(report_json: str) -> Optional[float]:
     try:
@@ -194,6 +237,8 @@ def evaluate_bundle(
                 label_votes.setdefault(r.place, Counter())[dataset.gallery[int(j)].place] += 1
         place_of_label = {lab: c.most_common(1)[0][0] for lab, c in label_votes.items()}
         rankings, votes, stage_ms, visited, global_only = [], [], {}, [], 0
+        confidences: list = []
+        n_verified = 0
         bundle_of_gallery = {int(g): i for i, g in enumerate(to_gallery) if g >= 0}
         for qi, q in enumerate(dataset.queries):
             excluded = [bundle_of_gallery[j] for j in dataset.excluded(q) if j in bundle_of_gallery]
@@ -203,6 +248,8 @@ def evaluate_bundle(
                               budget_ms=budget_ms, tracer=tracer, metric=metric, exclude=excluded or None)
             rankings.append([int(to_gallery[h.image_index]) for h in res.hits])
             votes.append(place_of_label.get(res.place) if res.place is not None else None)
+            confidences.append(res.confidence if res.place is not None else None)
+            n_verified += bool(getattr(res, "verified", None))
             for s, v in res.timings_ms.items():
                 stage_ms.setdefault(s, []).append(v)
             stage_ms.setdefault("search", []).append(res.timings.search)
@@ -211,6 +258,8 @@ def evaluate_bundle(
             if progress and (qi + 1) % 50 == 0:
                 print(f"  {qi + 1}/{len(dataset.queries)} queries", file=sys.stderr, flush=True)
         out = score_rankings(dataset, rankings, top_k=top_k, d_max=d_max, place_predictions=votes)
+        out["precision_coverage"] = precision_coverage(confidences, [p == q.place for p, q in zip(votes, dataset.queries)])
+        out["verified_fraction"] = n_verified / max(1, len(dataset.queries))
         out.update({
             "dataset": dataset.summary(),
             "bundle": {
@@ -286,6 +335,11 @@ def format_table(res: dict) -> str:
         st = b.get("build_stages") or {}
         rows.append(("build time", f"{b['build_time_s']:.1f} s",
                      ", ".join(f"{k} {v:.0f}s" for k, v in st.items() if isinstance(v, (int, float)))))
+    pc = res.get("precision_coverage") or {}
+    if pc.get("coverage_at_precision"):
+        cap = pc["coverage_at_precision"]
+        rows.append(("coverage at precision", ", ".join(f">= {100 * float(t):g} %: {100 * v:.1f} %" for t, v in cap.items()),
+                     f"(answers with confidence >= c; ECE {pc['ece']:.3f})"))
     for stage, s in res.get("latency_ms", {}).items():
         rows.append((f"latency {stage}", f"p50 {s['p50']:.2f} ms", f"p95 {s['p95']:.2f} ms"))
     w = max(len(r[0]) for r in rows)

@@ -1,0 +1,158 @@
+"""Evidence-aware fusion of BoW, global similarity and geometry, and the calibrated answer confidence.
+
+Both are logistic models fitted at build time from the gallery itself (``vforest.builder.fit_verification``)
+and stored in the bundle (``VerificationModel``):
+
+* per verified candidate, ``P(same place) = sigmoid(b + w . f)`` with ``f`` = :data:`FUSION_FEATURES`.  The
+  interaction terms with the query's *evidence* ``e`` (how many keypoints it has, on a log scale, 0..1) let
+  the weights depend on it: with few keypoints inliers are noise and the global descriptor should count
+  more; with many, geometry decides;
+* places are scored by a noisy-or of their candidates' probabilities; the answer's confidence is
+  ``sigmoid(c + v . a)`` with ``a`` = :data:`CONFIDENCE_FEATURES`, fitted on the correctness of held-out
+  gallery answers, so that among answers with confidence >= c about a fraction c are right (on data like
+  the gallery: see benchmarks/results for how it holds on queries).
+
+numpy only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+__all__ = [
+    "FUSION_FEATURES",
+    "CONFIDENCE_FEATURES",
+    "FusionModel",
+    "FusedAnswer",
+    "evidence_of",
+    "candidate_features",
+    "answer_features",
+    "fuse",
+]
+
+FUSION_FEATURES = ("merged", "global", "log_inliers", "log_inliers_x_evidence", "global_x_evidence", "merged_x_evidence")
+CONFIDENCE_FEATURES = ("place_logit", "margin_logit", "log_inliers", "evidence")
+_LOGIT_CLIP = 12.0
+
+
+def _sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-np.clip(x, -50.0, 50.0)))
+
+
+def _logit(p: float) -> float:
+    p = min(max(float(p), 1e-6), 1.0 - 1e-6)
+    return max(-_LOGIT_CLIP, min(_LOGIT_CLIP, math.log(p / (1.0 - p))))
+
+
+def evidence_of(n_keypoints: int, max_features: int) -> float:
+    """How much local evidence the query has: log(1 + n) / log(1 + max_features), in [0, 1]."""
+    return float(min(1.0, math.log1p(max(0, int(n_keypoints))) / math.log1p(max(1, int(max_features)))))
+
+
+def candidate_features(merged: np.ndarray, global_sim: np.ndarray, inliers: np.ndarray, evidence: float) -> np.ndarray:
+    """(m, len(FUSION_FEATURES)) float64 features of m verified candidates."""
+    m = np.asarray(merged, np.float64)
+    g = np.asarray(global_sim, np.float64)
+    li = np.log1p(np.maximum(np.asarray(inliers, np.float64), 0.0))
+    e = float(evidence)
+    return np.stack([m, g, li, li * e, g * e, m * e], axis=1)
+
+
+def answer_features(place_prob: float, runner_up_prob: float, inliers: int, evidence: float) -> np.ndarray:
+    """(len(CONFIDENCE_FEATURES),) features of an answer: its place's fused probability, the margin over the
+    runner-up place, the inliers of its best hit, the query's evidence."""
+    pl = _logit(place_prob)
+    return np.array([pl, pl - _logit(runner_up_prob), math.log1p(max(0, int(inliers))), float(evidence)], np.float64)
+
+
+@dataclass(frozen=True)
+class FusionModel:
+    """The fitted logistic coefficients (intercept first) read from a bundle's ``VerificationModel``."""
+
+    fusion_coefficients: np.ndarray  # (1 + len(FUSION_FEATURES),)
+    confidence_coefficients: Optional[np.ndarray]  # (1 + len(CONFIDENCE_FEATURES),) or None: no calibration
+
+    @classmethod
+    def from_verification(cls, vm) -> tuple[Optional["FusionModel"], Optional[str]]:
+        """(model, None), or (None, why not) when the bundle's model is absent or speaks other features."""
+        if vm is None:
+            return None, "the bundle has no fitted verification model"
+        if tuple(vm.fusion_features) != FUSION_FEATURES or len(vm.fusion_coefficients) != len(FUSION_FEATURES) + 1:
+            return None, f"the bundle's fusion model uses features {list(vm.fusion_features)}, this SDK knows {list(FUSION_FEATURES)}"
+        conf = None
+        if tuple(vm.confidence_features) == CONFIDENCE_FEATURES and len(vm.confidence_coefficients) == len(CONFIDENCE_FEATURES) + 1:
+            conf = np.asarray(vm.confidence_coefficients, np.float64)
+        return cls(np.asarray(vm.fusion_coefficients, np.float64), conf), None
+
+    def candidate_probability(self, features: np.ndarray) -> np.ndarray:
+        c = self.fusion_coefficients
+        return _sigmoid(c[0] + np.asarray(features, np.float64) @ c[1:])
+
+    def confidence(self, features: np.ndarray) -> Optional[float]:
+        if self.confidence_coefficients is None:
+            return None
+        c = self.confidence_coefficients
+        return float(_sigmoid(c[0] + float(np.asarray(features, np.float64) @ c[1:])))
+
+
+@dataclass(frozen=True)
+class FusedAnswer:
+    order: np.ndarray  # permutation of the candidate list: verified ones by fused probability, then the rest as they were
+    probability: np.ndarray  # (n_verified,) fused P(same place) of the verified candidates, in candidate-list order
+    place: Optional[str]
+    place_probability: float  # noisy-or of the place's verified candidates
+    runner_up_probability: float
+    best_inliers: int  # inliers of the answer place's best verified candidate
+    confidence: Optional[float]  # calibrated P(answer right); None without a confidence model
+    votes: dict  # place -> noisy-or probability, best first
+
+
+def fuse(
+    places: Sequence[str],
+    merged: np.ndarray,
+    global_sim: np.ndarray,
+    inliers: np.ndarray,
+    n_verified: int,
+    evidence: float,
+    model: FusionModel,
+) -> FusedAnswer:
+    """Fuse one query's candidates (rank order; the first ``n_verified`` were verified, ``inliers`` theirs)."""
+    n = len(places)
+    k = int(min(n_verified, n))
+    if k == 0:
+        return FusedAnswer(np.arange(n), np.zeros(0), None, 0.0, 0.0, 0, None, {})
+    x = candidate_features(np.asarray(merged)[:k], np.asarray(global_sim)[:k], np.asarray(inliers)[:k], evidence)
+    p = model.candidate_probability(x)
+    top = np.lexsort((np.arange(k), -p))
+    order = np.concatenate([top, np.arange(k, n)])
+    miss: dict[str, float] = {}
+    best_inl: dict[str, int] = {}
+    first: dict[str, int] = {}
+    for r, j in enumerate(top):
+        pl = places[j]
+        miss[pl] = miss.get(pl, 1.0) * (1.0 - float(p[j]))
+        best_inl[pl] = max(best_inl.get(pl, 0), int(inliers[j]))
+        first.setdefault(pl, r)
+    score = {pl: 1.0 - m for pl, m in miss.items()}
+    ranked = sorted(score.items(), key=lambda kv: (-kv[1], first[kv[0]]))
+    place, pp = ranked[0]
+    runner = ranked[1][1] if len(ranked) > 1 else 0.0
+    conf = model.confidence(answer_features(pp, runner, best_inl[place], evidence))
+    return FusedAnswer(order, p, place, float(pp), float(runner), best_inl[place], conf, dict(ranked))
+
+
+def global_similarity(query: np.ndarray, image_descriptors: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Cosine similarity of the query's global descriptor to database images ``idx`` (float64)."""
+    q = np.asarray(query, np.float32).ravel()
+    idx = np.asarray(idx, np.int64)
+    if idx.size == 0:
+        return np.zeros(0, np.float64)
+    cand = np.asarray(image_descriptors[idx], np.float32)
+    qn = float(np.linalg.norm(q)) or 1.0
+    cn = np.linalg.norm(cand, axis=1)
+    cn[cn == 0] = 1.0
+    return ((cand @ q) / (cn * qn)).astype(np.float64)
