@@ -96,6 +96,9 @@ class BuildConfig:
     strict: bool = False  # stop on the first bad input instead of skipping it
     embed_model: bool = True  # embed the ONNX bytes in the bundle
     zstd_level: int = 19
+    verify_top_n: int = 10  # candidates verified per query (stored in the bundle; the SDK's default)
+    verify_threshold_px: float = 4.0  # USAC inlier threshold, pixels of the SIFT image
+    self_test_queries: int = 300  # held-out gallery frames that fit fusion + confidence (0: do not fit)
 
     @classmethod
     def preset_names(cls) -> tuple[str, ...]:
@@ -138,6 +141,9 @@ class BuildConfig:
         need(0.0 <= self.balance_floor <= 1.0, f"balance_floor must be in [0, 1], got {self.balance_floor}")
         need(self.whiten_dim is None or self.whiten_dim >= 1, f"whiten_dim must be >= 1, got {self.whiten_dim}")
         need(1 <= self.zstd_level <= 22, f"zstd_level must be in 1..22, got {self.zstd_level}")
+        need(isinstance(self.verify_top_n, int) and 0 <= self.verify_top_n <= 1000, f"verify_top_n must be in 0..1000, got {self.verify_top_n!r}")
+        need(0 < float(self.verify_threshold_px) <= 100, f"verify_threshold_px must be in (0, 100], got {self.verify_threshold_px!r}")
+        need(isinstance(self.self_test_queries, int) and self.self_test_queries >= 0, f"self_test_queries must be >= 0, got {self.self_test_queries!r}")
 
     def local_config(self) -> LocalFeatureConfig:
         return LocalFeatureConfig(kind="sift", max_features=int(self.max_features), max_side=int(self.max_side), rootsift=bool(self.rootsift))
@@ -173,6 +179,8 @@ class BuildReport:
     stages: dict = field(default_factory=dict)
     sweep: list[dict] = field(default_factory=list)
     n_held_back: int = 0  # CSV rows with split = query: left out of the bundle on purpose
+    verification: dict = field(default_factory=dict)  # fit of fusion + confidence (fit_verification report)
+    geometry_bytes: int = 0  # stored bytes of the geometric records
 
     def deterministic_dict(self) -> dict:
         """What goes into the bundle: no timings, no output path, nothing from the wall clock."""
@@ -204,6 +212,7 @@ class BuildReport:
             "global_dim": self.global_dim,
             "words_per_tree": self.words_per_tree,
             "descriptors_per_cluster": self.descriptors_per_cluster,
+            "verification": self.verification,
         }
 
     def to_dict(self) -> dict:
@@ -212,6 +221,7 @@ class BuildReport:
         d["out_path"] = self.out_path
         d["bundle_bytes"] = self.bundle_bytes
         d["bytes_per_image"] = round(self.bundle_bytes / max(1, self.n_images), 1)
+        d["geometry_bytes_per_image"] = round(self.geometry_bytes / max(1, self.n_images), 1)
         d["created_unix"] = self.created_unix
         d["stages"] = self.stages
         d["decomposition"]["sweep"] = self.sweep
@@ -233,6 +243,19 @@ class BuildReport:
             f"clusters    k={self.k} ({self.algorithm}; {self.k_rule}), balance {self.balance:.3f}, sizes {min(self.cluster_sizes)}..{max(self.cluster_sizes)}",
             f"words/tree  {wtxt}  (B={self.config['branching']}, L={self.config['depth']})",
         ]
+        if self.geometry_bytes:
+            lines.append(f"geometry    {human_bytes(self.geometry_bytes / max(1, self.n_images))}/image (keypoints + words, zstd)")
+        v = self.verification
+        if v.get("fitted"):
+            fc = ", ".join(f"{k} {val:+.3g}" for k, val in v.get("fusion_coefficients", {}).items())
+            lines.append(f"verify      {v['geometric_model']}, top {v['top_n']}, {v['threshold_px']:g} px; self-test {v['self_test_queries']} "
+                         f"held-out frames: R@1 {100 * v['r1_merged']:.1f} merged -> {100 * v['models'][v['geometric_model']]['r1_fused_oof']:.1f} fused")
+            lines.append(f"fusion      {fc}")
+            if "confidence_coefficients" in v:
+                cc = ", ".join(f"{k} {val:+.3g}" for k, val in v["confidence_coefficients"].items())
+                lines.append(f"confidence  {cc}; out-of-fold ECE {v['confidence_ece_oof']:.3f} over {v['confidence_answers']} answers")
+        elif v:
+            lines.append(f"verify      not fitted: {v.get('reason', '?')}")
         if self.stages:
             lines.append("stages      " + ", ".join(f"{k} {v['seconds']:.2f}s" for k, v in self.stages.items()))
         for i in self.skipped[:10]:
@@ -297,6 +320,47 @@ def _write_bundle(path: Path, content: BundleContent, zstd_level: int) -> None:
     except ImportError:
         from vforest.format.writer import write_bundle
     write_bundle(path, content, zstd_level=zstd_level)
+
+
+def _geometry_bytes(path: Path) -> int:
+    from vforest.format import open_bundle
+
+    with open_bundle(path) as b:
+        return int(sum(s.length for s in b.sections if s.name.startswith("geometry/")))
+
+
+def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfig, final: np.ndarray,
+                      local: list, keypoints: list):
+    """Self-test on held-out gallery frames through the SDK's search (bundle written once more, fast, beside the
+    output), then the logistic fits of :mod:`vforest.builder.fit_verification`."""
+    import time
+
+    from vforest.sdk import Index
+    from vforest.sdk.query import QueryFeatures
+
+    from .fit_verification import fit_verification, run_self_test, sample_held_out
+
+    places = [r.place for r in content.images]
+    held = sample_held_out(places, config.self_test_queries, config.seed)
+    if held.size == 0:
+        return None, {"fitted": False, "reason": "no place has two gallery images (no positives to fit on)"}
+    tmp = out_path.with_name(f".{out_path.name}.selftest-{os.getpid()}")
+    empty = np.zeros((1, 1, 3), np.uint8)
+    try:
+        _write_bundle(tmp, content, 1)
+        with Index.open(tmp, threads=1) as index:
+            def features_of(i: int) -> QueryFeatures:
+                return QueryFeatures(image_bgr=empty, global_descriptor=np.asarray(final[i], np.float32),
+                                     keypoints=np.asarray(keypoints[i], np.float32), scale=1.0,
+                                     descriptors=np.asarray(local[i], np.float32), timings={}, started=time.perf_counter())
+
+            qs = run_self_test(index, features_of, held, places, top_n=config.verify_top_n, threshold_px=config.verify_threshold_px)
+    finally:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+    return fit_verification(qs, top_n=config.verify_top_n, threshold_px=config.verify_threshold_px)
 
 
 def build_bundle(
@@ -531,6 +595,16 @@ def build_bundle(
     )
     with times.stage("write"):
         _write_bundle(out_path, content, config.zstd_level)
+    if config.self_test_queries > 0 and config.verify_top_n > 0:
+        with times.stage("fit_verification"):
+            vm, vrep = _fit_verification(out_path, content, config, final[order], [local[i] for i in order],
+                                         [keypoints[i] for i in order])
+        report.verification = vrep
+        content.verification = vm
+        content.build_report_json = json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":"))
+        with times.stage("write"):
+            _write_bundle(out_path, content, config.zstd_level)
+    report.geometry_bytes = _geometry_bytes(out_path)
     if features_out is not None:
         features_out["local"] = [local[i] for i in order]
         features_out["global"] = final[order]
