@@ -2,8 +2,8 @@
 
 * :func:`train_vocabulary_tree` -- Nister-Stewenius hierarchical k-means (own vectorised
   numpy Lloyd iterations with k-means++ seeding; deterministic for a seed).
-* :func:`build_cluster_index` -- quantise a cluster's images, idf, inverted file (CSR),
-  norms and score calibration (:func:`vforest.sdk.scoring.calibrate_cluster`).
+* :func:`build_cluster_index` -- quantise a cluster's images, idf, inverted file (CSR) and
+  norms.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ import numpy as np
 
 from vforest.format.geometry import make_cluster_geometry
 from vforest.format.model import ClusterIndex, InvertedFile, VocabularyTree
-from vforest.sdk.scoring import calibrate_cluster
 from vforest.sdk.vocabulary import VocabularyError, quantize
 
 __all__ = ["train_vocabulary_tree", "build_cluster_index", "kmeans"]
@@ -196,8 +195,6 @@ def build_cluster_index(
     image_descriptors: list[np.ndarray],
     image_start: int,
     *,
-    calibrate: bool = True,
-    null_descriptors: list[np.ndarray] | None = None,
     keypoints: list[np.ndarray] | None = None,
     units_per_pixel: int = 8,
 ) -> ClusterIndex:
@@ -207,12 +204,10 @@ def build_cluster_index(
     idf[w] = log(N / N_w) with N_w the number of images containing word w (0 when N_w = 0).
     The inverted file holds, per word, the images with a positive weight tf*idf (postings
     of zero-weight words are omitted: they cannot contribute to any score), sorted by
-    image.  Norms are of the full tf-idf vectors.  Calibration: see
-    :func:`vforest.sdk.scoring.calibrate_cluster` (skipped when ``calibrate=False``);
-    ``null_descriptors`` (descriptor arrays of sample images from *other* clusters) are
-    passed on as its ``null_queries``.  ``keypoints[i]`` ((n_i, >=2) x, y in the pixels SIFT ran on): also
-    attach the cluster's geometric record (:func:`vforest.format.geometry.make_cluster_geometry`), from the
-    same quantisation.
+    image.  Norms are of the full tf-idf vectors.  ``score_mean``/``score_std`` keep their
+    neutral values 0 and 1: no query reads them (SPEC.md).  ``keypoints[i]`` ((n_i, >=2) x, y in the
+    pixels SIFT ran on): also attach the cluster's geometric record
+    (:func:`vforest.format.geometry.make_cluster_geometry`), from the same quantisation.
     """
     n_img = len(image_descriptors)
     n_words = tree.n_words
@@ -232,7 +227,4 @@ def build_cluster_index(
         cluster.geometry = make_cluster_geometry(
             keypoints, [words[bounds[i]:bounds[i + 1]] for i in range(n_img)], units_per_pixel=units_per_pixel
         )
-    if calibrate:
-        mean, std = calibrate_cluster(cluster, null_queries=null_descriptors)
-        cluster.score_mean, cluster.score_std = float(mean), float(std)
     return cluster

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
-from typing import Iterator, Optional
+from typing import Any, Iterator, Optional
 
-STAGES = ("decode_resize", "cnn", "sift", "routing", "descent", "scoring", "merge", "total")
+STAGES = ("decode_resize", "cnn", "local_features", "routing", "descent", "scoring", "merge", "verify", "total")
 
 
 @dataclass(frozen=True)
@@ -17,11 +17,13 @@ class Hit:
     image_index: int  # bundle order, 0..n_images-1
     image_id: str
     place: str
-    score: float  # merged score (higher is better); BoW scores are calibrated, global-only scores are similarities
+    score: float  # merged score, higher is better, comparable only within one result
     cluster: int  # the cluster that owns the image
     position: Optional[tuple[float, float, float]] = None
     heading: Optional[float] = None  # degrees
     source: str = ""  # source file name relative to the build's image folder
+    inliers: Optional[int] = None  # geometric inliers with the query; None: not verified (beyond top-N, old bundle, off)
+    probability: Optional[float] = None  # fused P(same place) of a verified hit (bundles with a fitted fusion)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -41,11 +43,12 @@ class StageTimings(Mapping):
 
     decode_resize: float = 0.0
     cnn: float = 0.0
-    sift: float = 0.0
+    local_features: float = 0.0
     routing: float = 0.0
     descent: float = 0.0
     scoring: float = 0.0
     merge: float = 0.0
+    verify: float = 0.0  # geometric verification of the top candidates
     total: float = 0.0
 
     @property
@@ -77,10 +80,17 @@ class QueryResult:
       the hits, and the winner's share of the vote in [0, 1] (``None`` / 0.0 when there
       are no hits).
     * ``clusters_visited`` — cluster ids in the order they were searched.
-    * ``budget_exhausted`` — budget mode stopped before visiting the requested clusters
-      (or the deadline had passed before the search started).
+    * ``budget_exhausted`` — the ``budget_ms`` deadline stopped the search before it visited
+      every cluster it would have (or had passed before the search started).
     * ``used_global_only`` / ``global_only_reason`` — the ranking comes from the CNN
       global descriptor alone (no keypoints, no shared visual word, or no time left).
+    * ``verified`` — None when geometric verification did not run (``verification_reason`` says
+      why: a format 1.0 bundle, ``verify=0``, no keypoints, no time); else whether the answer's
+      best hit is backed by a geometric model with enough inliers.  Each verified hit has
+      ``inliers``.
+    * ``calibrated`` — ``confidence`` is the bundle's fitted probability that the answer is right
+      (else, for bundles without a fitted model, the vote share).  With ``min_confidence`` an
+      answer below it becomes ``place=None`` ("not sure") and ``not_sure_reason`` says why.
     """
 
     hits: tuple[Hit, ...]
@@ -91,12 +101,16 @@ class QueryResult:
     used_global_only: bool
     global_only_reason: Optional[str]
     timings: StageTimings
-    strategy: str
     metric: str
     n_keypoints: int
     budget_ms: Optional[float] = None
     postings_touched: int = 0
     votes: dict = field(default_factory=dict, compare=False)  # place -> vote share, best first
+    verified: Optional[bool] = None  # the answer's best hit has a geometric model (None: verification did not run)
+    verification_reason: Optional[str] = None  # why verification did not run, when it did not
+    calibrated: bool = False  # confidence is the bundle's fitted probability (else the vote share)
+    not_sure_reason: Optional[str] = None  # set when place is None because confidence < min_confidence
+    verification: Any = field(default=None, compare=False, repr=False)  # vforest.sdk.verify.Verification, or None
 
     @property
     def top(self) -> Optional[Hit]:
@@ -113,7 +127,6 @@ class QueryResult:
             "votes": dict(self.votes),
             "hits": [h.to_dict() for h in self.hits],
             "clusters_visited": list(self.clusters_visited),
-            "strategy": self.strategy,
             "metric": self.metric,
             "budget_ms": self.budget_ms,
             "budget_exhausted": self.budget_exhausted,
@@ -122,4 +135,8 @@ class QueryResult:
             "n_keypoints": self.n_keypoints,
             "postings_touched": self.postings_touched,
             "timings_ms": self.timings.as_dict(),
+            "verified": self.verified,
+            "verification_reason": self.verification_reason,
+            "calibrated": self.calibrated,
+            "not_sure_reason": self.not_sure_reason,
         }

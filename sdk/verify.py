@@ -56,6 +56,7 @@ class VerifyConfig:
     max_pairs_per_word: int = 4  # skip a word shared by more (query x database) feature pairs than this
     coarse: bool = False  # also match still-unmatched features through their leaf's parent node (measured: no gain on ukbench)
     min_tentative: int = 8  # fewer tentative pairs: no model is fitted (0 inliers)
+    min_inliers: int = 15  # a result is "verified" when its answer's best hit has at least this many inliers
 
     def validate(self) -> None:
         if self.model not in GEOMETRIC_MODELS:
