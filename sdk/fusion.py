@@ -101,12 +101,12 @@ class FusionModel:
 
 @dataclass(frozen=True)
 class FusedAnswer:
-    order: np.ndarray  # permutation of the candidate list: verified ones by fused probability, then the rest as they were
-    probability: np.ndarray  # (n_verified,) fused P(same place) of the verified candidates, in candidate-list order
+    order: np.ndarray  # permutation of the candidates given, by fused probability (ties: earlier first)
+    probability: np.ndarray  # fused P(same place) of each candidate given, in the order given
     place: Optional[str]
-    place_probability: float  # noisy-or of the place's verified candidates
+    place_probability: float  # noisy-or of the place's candidates among the first n_verified of ``order``
     runner_up_probability: float
-    best_inliers: int  # inliers of the answer place's best verified candidate
+    best_inliers: int  # inliers of the answer place's best candidate
     confidence: Optional[float]  # calibrated P(answer right); None without a confidence model
     votes: dict  # place -> noisy-or probability, best first
 
@@ -120,22 +120,25 @@ def fuse(
     evidence: float,
     model: FusionModel,
 ) -> FusedAnswer:
-    """Fuse one query's candidates (rank order; the first ``n_verified`` were verified, ``inliers`` theirs)."""
+    """Fuse one query's candidates (merged rank order).  The first ``n_verified`` were verified (``inliers``
+    theirs); the others count as 0 inliers, like a verified candidate without a model.  The place vote is a
+    noisy-or over the best ``n_verified`` candidates of the fused order."""
     n = len(places)
     k = int(min(n_verified, n))
     if k == 0:
-        return FusedAnswer(np.arange(n), np.zeros(0), None, 0.0, 0.0, 0, None, {})
-    x = candidate_features(np.asarray(merged)[:k], np.asarray(global_sim)[:k], np.asarray(inliers)[:k], evidence)
+        return FusedAnswer(np.arange(n), np.zeros(n), None, 0.0, 0.0, 0, None, {})
+    inl = np.zeros(n, np.float64)
+    inl[:k] = np.asarray(inliers, np.float64)[:k]
+    x = candidate_features(np.asarray(merged)[:n], np.asarray(global_sim)[:n], inl, evidence)
     p = model.candidate_probability(x)
-    top = np.lexsort((np.arange(k), -p))
-    order = np.concatenate([top, np.arange(k, n)])
+    order = np.lexsort((np.arange(n), -p))
     miss: dict[str, float] = {}
     best_inl: dict[str, int] = {}
     first: dict[str, int] = {}
-    for r, j in enumerate(top):
+    for r, j in enumerate(order[:k]):
         pl = places[j]
         miss[pl] = miss.get(pl, 1.0) * (1.0 - float(p[j]))
-        best_inl[pl] = max(best_inl.get(pl, 0), int(inliers[j]))
+        best_inl[pl] = max(best_inl.get(pl, 0), int(inl[j]))
         first.setdefault(pl, r)
     score = {pl: 1.0 - m for pl, m in miss.items()}
     ranked = sorted(score.items(), key=lambda kv: (-kv[1], first[kv[0]]))

@@ -551,19 +551,22 @@ class Index:
                 k = verification.checked
                 inliers = np.array([h.inliers for h in verification.hits], np.int64)
                 if answer.fuse and self._fusion is not None and k:
-                    places = [self._bundle.image(int(i)).place for i in idx[:k]]
-                    gsim = global_similarity(features.global_descriptor, self._image_descriptors, idx[:k])
+                    m = max(k, min(options.top_k, len(idx)))  # candidates that can still become hits
+                    places = [self._bundle.image(int(i)).place for i in idx[:m]]
+                    gsim = global_similarity(features.global_descriptor, self._image_descriptors, idx[:m])
                     ev = evidence_of(features.n_keypoints, int(self._local_config.max_features))
-                    fused = fuse(places, scores[:k], gsim, inliers, k, ev, self._fusion)
-                    head = fused.order[:k]
-                    idx = np.concatenate([idx[head], idx[k:]])
-                    scores = np.concatenate([scores[head], scores[k:]])
-                    inliers, probability = inliers[head], fused.probability[head]
+                    fused = fuse(places, scores[:m], gsim, inliers, k, ev, self._fusion)
+                    head = fused.order
+                    padded = np.full(m, -1, np.int64)
+                    padded[:k] = inliers
+                    idx, scores = idx[:m][head], fused.probability[head]  # a fused result ranks by probability
+                    inliers, probability = padded[head], fused.probability[head]
             hits, place, confidence, votes = self._hits_and_vote(idx, scores, options.top_k, inliers, probability)
             if fused is not None and fused.place is not None:
-                place, votes = fused.place, fused.votes
+                total = sum(fused.votes.values()) or 1.0
+                place, votes = fused.place, {pl: v / total for pl, v in fused.votes.items()}
                 calibrated = fused.confidence is not None
-                confidence = fused.confidence if calibrated else fused.place_probability
+                confidence = fused.confidence if calibrated else votes[place]
             if verification is not None and place is not None:
                 best = [h.inliers or 0 for h in hits if h.place == place and h.inliers is not None]
                 verified = bool(best) and max(best) >= answer.config.min_inliers
@@ -600,7 +603,7 @@ class Index:
             i = int(idx[r])
             rec = self._bundle.image(i)
             pos = tuple(float(v) for v in rec.position) if rec.position is not None else None
-            inl = int(inliers[r]) if inliers is not None and r < len(inliers) else None
+            inl = int(inliers[r]) if inliers is not None and r < len(inliers) and inliers[r] >= 0 else None
             prob = float(probability[r]) if probability is not None and r < len(probability) else None
             hits.append(Hit(rank=r + 1, image_index=i, image_id=rec.image_id, place=rec.place,
                             score=float(scores[r]), cluster=int(rec.cluster), position=pos,

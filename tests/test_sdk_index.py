@@ -109,8 +109,11 @@ def test_hits_are_well_formed(index, data):
         assert h.cluster in res.clusters_visited
         assert h.position is not None and len(h.position) == 3 and h.heading is not None
     assert abs(sum(res.votes.values()) - 1.0) < 1e-6
-    assert res.confidence == pytest.approx(res.votes[res.place])
-    for stage in ("decode_resize", "cnn", "local_features", "routing", "descent", "scoring", "merge", "total"):
+    if res.calibrated:  # the bundle's fitted probability that the answer is right
+        assert 0.0 <= res.confidence <= 1.0 and res.verified is not None
+    else:
+        assert res.confidence == pytest.approx(res.votes[res.place])
+    for stage in ("decode_resize", "cnn", "local_features", "routing", "descent", "scoring", "merge", "verify", "total"):
         assert res.timings[stage] >= 0.0
     assert res.timings["total"] >= res.timings["local_features"] + res.timings["cnn"]
     d = res.to_dict()
