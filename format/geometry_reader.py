@@ -67,15 +67,24 @@ class GeometryView:
         words.flags.writeable = False
         return pts, b._cache.put(key, words)
 
-    def image(self, local: int) -> tuple[np.ndarray, np.ndarray]:
-        """(points (m, 2) float32 in pixels of the SIFT image, words (m,) int32) of cluster-local image ``local``."""
+    def locate(self, local: int) -> tuple[int, int, int]:
+        """(block, start, end): cluster-local image ``local``'s features are rows [start, end) of its block."""
         local = int(local)
         if not 0 <= local < self.counts.shape[0]:
             raise IndexError(f"image {local} outside cluster {self.cluster} (0..{self.counts.shape[0] - 1})")
         blk = local // self.block_images
-        pts, words = self._block(blk)
         base = int(self._off[blk * self.block_images])
-        a, z = int(self._off[local]) - base, int(self._off[local + 1]) - base
+        return blk, int(self._off[local]) - base, int(self._off[local + 1]) - base
+
+    def block(self, blk: int) -> tuple[np.ndarray, np.ndarray]:
+        """Block ``blk`` decoded and checked: (points (n, 2) float32 px, words (n,) int32)."""
+        pts, words = self._block(int(blk))
+        return pts.astype(np.float32) / np.float32(self.units_per_pixel), words
+
+    def image(self, local: int) -> tuple[np.ndarray, np.ndarray]:
+        """(points (m, 2) float32 in pixels of the SIFT image, words (m,) int32) of cluster-local image ``local``."""
+        blk, a, z = self.locate(local)
+        pts, words = self._block(blk)
         return pts[a:z].astype(np.float32) / np.float32(self.units_per_pixel), words[a:z]
 
     def materialize(self) -> ClusterGeometry:

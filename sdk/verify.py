@@ -19,7 +19,9 @@ forest.  numpy + OpenCV only.
 from __future__ import annotations
 
 import math
+import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Mapping, Optional, Protocol, Sequence
 
@@ -50,8 +52,8 @@ class VerifyConfig:
     top_n: int = 10  # candidates verified per query, in rank order
     model: str = "homography"  # "homography" | "fundamental"
     threshold_px: float = 4.0  # inlier threshold, pixels of the SIFT image (longer side <= max_side)
-    method: str = "magsac"  # OpenCV USAC flavour: magsac (MAGSAC++) | accurate | default | fast
-    max_iters: int = 500
+    method: str = "fast"  # OpenCV USAC flavour: fast | magsac (MAGSAC++) | accurate | default
+    max_iters: int = 300
     confidence: float = 0.999
     max_pairs_per_word: int = 4  # skip a word shared by more (query x database) feature pairs than this
     coarse: bool = False  # also match still-unmatched features through their leaf's parent node (measured: no gain on ukbench)
@@ -124,8 +126,12 @@ class GeometrySource(Protocol):
 class BundleGeometry:
     """:class:`GeometrySource` over an open :class:`vforest.format.Bundle` with geometric records."""
 
-    def __init__(self, bundle, tree_of=None) -> None:
+    def __init__(self, bundle, tree_of=None, cache_bytes: int = 32 << 20) -> None:
         self._b = bundle
+        self._cap = int(cache_bytes)
+        self._blocks: "OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray]]" = OrderedDict()
+        self._size = 0
+        self._lock = threading.Lock()
         k = bundle.n_clusters
         infos = [bundle.cluster_info(c) for c in range(k)]
         self._starts = np.array([i.image_start for i in infos], np.int64)
@@ -148,7 +154,23 @@ class BundleGeometry:
         g = self._b.cluster_geometry(cluster)
         if g is None:
             raise LookupError(f"cluster {cluster} has no geometric record")
-        return g.image(local)
+        blk, a, z = g.locate(local)
+        key = (int(cluster), blk)
+        with self._lock:
+            got = self._blocks.get(key)
+            if got is not None:
+                self._blocks.move_to_end(key)
+        if got is None:  # decoded blocks are kept (LRU, byte-capped): the reader keeps nothing for an Index
+            got = g.block(blk)
+            n = got[0].nbytes + got[1].nbytes
+            with self._lock:
+                if key not in self._blocks and n <= self._cap:
+                    self._blocks[key] = got
+                    self._size += n
+                    while self._size > self._cap:
+                        _, (p, w) = self._blocks.popitem(last=False)
+                        self._size -= p.nbytes + w.nbytes
+        return got[0][a:z], got[1][a:z]
 
     def parents(self, cluster: int) -> np.ndarray:
         p = self._parents.get(cluster)
