@@ -329,7 +329,7 @@ def _geometry_bytes(path: Path) -> int:
 
 
 def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfig, final: np.ndarray,
-                      local: list, keypoints: list):
+                      local: list, keypoints: list, model_path: Path):
     """Self-test on held-out gallery frames through the SDK's search (bundle written once more, fast, beside the
     output), then the logistic fits of :mod:`vforest.builder.fit_verification`."""
     import time
@@ -347,7 +347,7 @@ def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfi
     empty = np.zeros((1, 1, 3), np.uint8)
     try:
         _write_bundle(tmp, content, 1)
-        with Index.open(tmp, threads=1) as index:
+        with Index.open(tmp, model_path=model_path, threads=1) as index:
             def features_of(i: int) -> QueryFeatures:
                 return QueryFeatures(image_bgr=empty, global_descriptor=np.asarray(final[i], np.float32),
                                      keypoints=np.asarray(keypoints[i], np.float32), scale=1.0,
@@ -589,7 +589,7 @@ def build_bundle(
     if config.self_test_queries > 0 and config.verify_top_n > 0:
         with times.stage("fit_verification"):
             vm, vrep = _fit_verification(out_path, content, config, final[order], [local[i] for i in order],
-                                         [keypoints[i] for i in order])
+                                         [keypoints[i] for i in order], model_path)
         report.verification = vrep
         content.verification = vm
         content.build_report_json = json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":"))
