@@ -593,7 +593,7 @@ def build_bundle(
         report.verification = vrep
         content.verification = vm
         content.build_report_json = json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":"))
-        with times.stage("write"):
+        with times.stage("write_verified"):  # the same bundle again, now with the fitted model
             _write_bundle(out_path, content, config.zstd_level)
     report.geometry_bytes = _geometry_bytes(out_path)
     if features_out is not None:
