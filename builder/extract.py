@@ -419,6 +419,7 @@ class RawCNN:
 class Extracted:
     index: int
     descriptors: Optional[np.ndarray] = None  # (n, 128) float32 (SIFT) or (n, 32) uint8 packed bits (ORB)
+    keypoints: Optional[np.ndarray] = None  # (n, 4) float32 x, y, size, angle in the pixels the features ran on (downscaled image)
     global_raw: Optional[np.ndarray] = None  # (output_dim,) float32
     issue: Optional[Issue] = None
 
@@ -452,7 +453,9 @@ class Extractor:
         issue = None
         if feats.descriptors.shape[0] == 0:
             issue = Issue("no_keypoints", source, f"no {local_config_kind(self.sift)} keypoints: kept with an empty bag of words (findable by its global descriptor only)")
-        return Extracted(index, descriptors=feats.descriptors, global_raw=raw, issue=issue)
+        kp = np.asarray(feats.keypoints, np.float32).copy()
+        kp[:, :3] *= np.float32(feats.scale)  # back to the downscaled image the features ran on (what the geometric record stores)
+        return Extracted(index, descriptors=feats.descriptors, keypoints=kp, global_raw=raw, issue=issue)
 
 
 def local_config_kind(extractor) -> str:
@@ -509,6 +512,8 @@ class FeatureCache:
                 arrays = {k: z[k] for k in z.files}
         except (OSError, ValueError, EOFError):
             return None  # a damaged entry is extracted anew
+        if "descriptors" in arrays and arrays["descriptors"].dtype != np.bool_ and "keypoints" not in arrays:
+            return None  # written before keypoints were kept (geometric records need them): extracted anew
         return Extracted(index, **{k: (v if v.dtype != np.bool_ else None) for k, v in arrays.items()})
 
     def put(self, image: Path, result: Extracted) -> None:

@@ -12,6 +12,7 @@ from collections import deque
 
 import numpy as np
 
+from vforest.format.geometry import make_cluster_geometry
 from vforest.format.model import ClusterIndex, InvertedFile, VocabularyTree
 from vforest.sdk.vocabulary import VocabularyError, quantize
 
@@ -202,6 +203,9 @@ def build_cluster_index(
     tree: VocabularyTree,
     image_descriptors: list[np.ndarray],
     image_start: int,
+    *,
+    keypoints: list[np.ndarray] | None = None,
+    units_per_pixel: int = 8,
 ) -> ClusterIndex:
     """tf-idf index of one cluster's images.
 
@@ -210,7 +214,9 @@ def build_cluster_index(
     The inverted file holds, per word, the images with a positive weight tf*idf (postings
     of zero-weight words are omitted: they cannot contribute to any score), sorted by
     image.  Norms are of the full tf-idf vectors.  ``score_mean``/``score_std`` keep their
-    neutral values 0 and 1: no query reads them (SPEC.md).
+    neutral values 0 and 1: no query reads them (SPEC.md).  ``keypoints[i]`` ((n_i, >=2) x, y in the
+    pixels SIFT ran on): also attach the cluster's geometric record
+    (:func:`vforest.format.geometry.make_cluster_geometry`), from the same quantisation.
     """
     n_img = len(image_descriptors)
     n_words = tree.n_words
@@ -222,4 +228,13 @@ def build_cluster_index(
     dtype = np.uint8 if getattr(tree, "kind", "float") == "binary" else np.float32  # packed bits stay bits
     nonempty = [np.asarray(d, dtype) for d in image_descriptors if np.asarray(d).shape[0] > 0]
     allx = np.concatenate(nonempty) if nonempty else np.zeros((0, tree.centres.shape[1]), dtype)
-    return index_from_words(tree, quantize(tree, allx), counts, image_start)
+    words = quantize(tree, allx)
+    cluster = index_from_words(tree, words, counts, image_start)
+    if keypoints is not None:
+        if len(keypoints) != n_img:
+            raise VocabularyError(f"{len(keypoints)} keypoint arrays for {n_img} images")
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        cluster.geometry = make_cluster_geometry(
+            keypoints, [words[bounds[i]:bounds[i + 1]] for i in range(n_img)], units_per_pixel=units_per_pixel
+        )
+    return cluster

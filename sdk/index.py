@@ -44,7 +44,9 @@ from vforest.sdk.query import (
     SearchOptions,
     Stopwatch,
 )
+from vforest.sdk.fusion import FusionModel, evidence_of, fuse, global_similarity
 from vforest.sdk.result import Hit, QueryResult, StageTimings
+from vforest.sdk.verify import BundleGeometry, Verification, VerifyConfig, VerifyQuery, verify
 from vforest.sdk.routing import distances_to, nearest_first
 from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, hybrid_merge
 from vforest.sdk.vocabulary import bow_vector, prepare_tree, quantize, score_cluster
@@ -114,6 +116,15 @@ def _cluster_nbytes(cl) -> int:
     t, inv = cl.tree, cl.inverted
     arrays = (cl.idf, inv.offsets, inv.images, inv.weights, cl.image_norms_l1, cl.image_norms_l2)
     return int(sum(np.asarray(a).nbytes for a in arrays) + t.nbytes)
+
+
+@dataclasses.dataclass(frozen=True)
+class _AnswerOptions:
+    """How stages 5-6 run: the verification settings, whether to fuse, and the abstention threshold."""
+
+    config: VerifyConfig
+    fuse: bool
+    min_confidence: Optional[float]
 
 
 class _ClusterCache:
@@ -202,6 +213,12 @@ class Index:
         self._sizes = [(int(i.nnz), int(i.n_words)) for i in infos]  # postings, words: for the budget
         self._cost = CostModel()
         self._clusters = _ClusterCache(bundle, cache_bytes)
+        # Geometric verification and fitted fusion (format >= 1.1 bundles; older ones answer without them)
+        self._geometry = BundleGeometry(bundle) if bundle.has_geometry else None
+        vm = bundle.verification
+        self._verify_config = (VerifyConfig(top_n=int(vm.top_n), model=vm.geometric_model, threshold_px=float(vm.threshold_px))
+                               if vm is not None else VerifyConfig())
+        self._fusion, self._fusion_reason = FusionModel.from_verification(vm)
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -335,7 +352,8 @@ class Index:
     # ------------------------------------------------------------------ query
     def query(self, image: ImageInput, *, top_k: int = 5, visit: Optional[int] = None,
               budget_ms: Optional[float] = None, metric: str = "l1", exclude: Optional[Iterable[int]] = None,
-              global_weight: Optional[float] = None, tracer: Optional[QueryTracer] = None) -> QueryResult:
+              global_weight: Optional[float] = None, verify: Optional[int] = None,
+              min_confidence: Optional[float] = None, tracer: Optional[QueryTracer] = None) -> QueryResult:
         """Answer one query: ``search(describe(image), ...)``.
 
         ``image``: a path or a numpy array (grey, BGR, BGRA; uint8, uint16 or float in [0, 1]; any
@@ -345,14 +363,18 @@ class Index:
         score, ``"l1"`` (DBoW2-style normalised L1) or ``"l2"``.  ``exclude``: database image
         indices never to return; the place vote is taken over the remaining hits.
         ``global_weight``: weight of the global descriptor in the merge (default 0.75; 0 = BoW
-        alone).  ``tracer``: a :class:`QueryTracer` to record the query.
+        alone).  ``verify``: candidates verified geometrically, in rank order, within the budget
+        (default: the bundle's fitted top-N; 0 turns verification off).  ``min_confidence``: answer
+        ``place=None`` ("not sure", with ``not_sure_reason``) when the confidence is below it.
+        ``tracer``: a :class:`QueryTracer` to record the query.
 
         Raises :class:`~vforest.sdk.features.ImageError` (a ValueError) for empty, zero-size or
         undecodable input and :class:`QueryError` for bad arguments.
         """
         options = self._options(top_k=top_k, visit=visit, budget_ms=budget_ms, metric=metric, exclude=exclude,
                                 global_weight=global_weight)
-        return self._search(self.describe(image), options, tracer)
+        answer = self._answer_options(verify, min_confidence, None, True)
+        return self._search(self.describe(image), options, tracer, answer)
 
     def describe(self, image: ImageInput) -> QueryFeatures:
         """Stage 1: decode the image, its CNN global descriptor and its local features."""
@@ -371,8 +393,13 @@ class Index:
 
     def search(self, features: QueryFeatures, *, top_k: int = 5, visit: Optional[int] = None,
                budget_ms: Optional[float] = None, metric: str = "l1", exclude: Optional[Iterable[int]] = None,
-               global_weight: Optional[float] = None, tracer: Optional[QueryTracer] = None) -> QueryResult:
-        """Stages 2-5 for features from :meth:`describe` (same keywords as :meth:`query`).
+               global_weight: Optional[float] = None, verify: Optional[int] = None,
+               min_confidence: Optional[float] = None, tracer: Optional[QueryTracer] = None,
+               verify_config: Optional[VerifyConfig] = None, fuse: bool = True) -> QueryResult:
+        """Stages 2-6 for features from :meth:`describe` (same keywords as :meth:`query`).
+
+        ``verify_config`` replaces the bundle's verification settings (``verify`` still sets top-N);
+        ``fuse=False`` keeps the merged order and vote (the builder's self-test uses both).
 
         ``budget_ms`` counts from when :meth:`describe` began, so describing and searching are one
         budget.  The same features may be searched many times (e.g. with another ``visit``).
@@ -381,7 +408,22 @@ class Index:
             raise QueryError(f"search() takes the QueryFeatures of Index.describe(), got {type(features).__name__}")
         options = self._options(top_k=top_k, visit=visit, budget_ms=budget_ms, metric=metric, exclude=exclude,
                                 global_weight=global_weight)
-        return self._search(features, options, tracer)
+        return self._search(features, options, tracer, self._answer_options(verify, min_confidence, verify_config, fuse))
+
+    def _answer_options(self, verify_n, min_confidence, config: Optional[VerifyConfig], fuse_on: bool) -> "_AnswerOptions":
+        cfg = config if config is not None else self._verify_config
+        if verify_n is not None:
+            if isinstance(verify_n, bool) or not isinstance(verify_n, (int, np.integer)) or verify_n < 0:
+                raise QueryError(f"verify must be an integer >= 0 (candidates to verify), got {verify_n!r}")
+            cfg = dataclasses.replace(cfg, top_n=int(verify_n))
+        try:
+            cfg.validate()
+        except ValueError as exc:
+            raise QueryError(str(exc)) from None
+        if min_confidence is not None and (isinstance(min_confidence, bool) or not isinstance(min_confidence, (int, float))
+                                           or not 0.0 <= float(min_confidence) <= 1.0):
+            raise QueryError(f"min_confidence must be a number in [0, 1], got {min_confidence!r}")
+        return _AnswerOptions(cfg, bool(fuse_on), None if min_confidence is None else float(min_confidence))
 
     def _options(self, **kw) -> SearchOptions:
         try:
@@ -389,7 +431,7 @@ class Index:
         except OptionsError as exc:
             raise QueryError(str(exc)) from None
 
-    def _search(self, features: QueryFeatures, options: SearchOptions, tracer) -> QueryResult:
+    def _search(self, features: QueryFeatures, options: SearchOptions, tracer, answer: "_AnswerOptions") -> QueryResult:
         self._check_open()
         if features.global_descriptor.shape != (self._centroids.shape[1],):
             raise QueryError(f"the features' global descriptor has shape {features.global_descriptor.shape}; "
@@ -401,7 +443,9 @@ class Index:
         search = self._visit(features, route, options, budget, watch)
         with watch.stage("merge"):
             candidates = self._merge(features, search, options)
-        result = self._answer(features, search, candidates, options, watch)
+        with watch.stage("verify"):
+            verification, why_not = self._verify(features, search, candidates, answer.config, budget)
+        result = self._answer(features, search, candidates, options, watch, verification, why_not, answer)
         if tracer is not None and features.image_bgr is not None:
             tracer.log_query(features.image_bgr, result, keypoints=features.keypoints_in_original(),
                              centroid_similarity=(-route.distances).astype(np.float32), index=self)
@@ -482,12 +526,63 @@ class Index:
         order = np.lexsort((idx, -sc))
         return idx[order], sc[order]
 
+    def _verify(self, features: QueryFeatures, search: ClusterSearch, candidates: Candidates, config: VerifyConfig,
+                budget: Budget) -> tuple[Optional[Verification], Optional[str]]:
+        """Stage 5: geometric verification of the top candidates, in rank order, while the budget lasts."""
+        if self._geometry is None:
+            return None, ("this bundle has no geometric records (format 1.0): answers are not verified; "
+                          "rebuild it with vforest >= 0.2 (bundle format 1.1) to verify them")
+        if config.top_n == 0:
+            return None, "verification is off (verify=0)"
+        if features.n_keypoints == 0:
+            return None, "the query has no keypoints to verify with"
+        if not search.visited or not len(candidates.image_indices):
+            return None, candidates.global_only_reason or "no candidates to verify"
+        if budget.expired():
+            return None, f"the {budget.budget_ms:g} ms budget was spent before verification"
+        words = {h.cluster: h.query_words for h in search.visited}
+        q = VerifyQuery(np.asarray(features.keypoints[:, :2], np.float32), words, float(features.scale))
+        return verify(q, candidates.image_indices, self._geometry, config, deadline=budget.deadline), None
+
     def _answer(self, features: QueryFeatures, search: ClusterSearch, candidates: Candidates,
-                options: SearchOptions, watch: Stopwatch) -> QueryResult:
-        """Stage 5: the top hits and the place they vote for."""
+                options: SearchOptions, watch: Stopwatch, verification: Optional[Verification] = None,
+                why_not: Optional[str] = None, answer: Optional["_AnswerOptions"] = None) -> QueryResult:
+        """Stage 6: the top hits and the place they vote for (fused with the verification when fitted)."""
+        answer = answer or _AnswerOptions(self._verify_config, True, None)
+        calibrated = False
+        not_sure = None
+        verified = None
         with watch.stage("merge"):
-            hits, place, confidence, votes = self._hits_and_vote(candidates.image_indices, candidates.scores,
-                                                                 options.top_k)
+            idx, scores = candidates.image_indices, candidates.scores
+            inliers = probability = None
+            fused = None
+            if verification is not None:
+                k = verification.checked
+                inliers = np.array([h.inliers for h in verification.hits], np.int64)
+                if answer.fuse and self._fusion is not None and k:
+                    m = max(k, min(options.top_k, len(idx)))  # candidates that can still become hits
+                    places = [self._bundle.image(int(i)).place for i in idx[:m]]
+                    gsim = global_similarity(features.global_descriptor, self._image_descriptors, idx[:m])
+                    ev = evidence_of(features.n_keypoints, int(self._local_config.max_features))
+                    fused = fuse(places, scores[:m], gsim, inliers, k, ev, self._fusion)
+                    head = fused.order
+                    padded = np.full(m, -1, np.int64)
+                    padded[:k] = inliers
+                    idx, scores = idx[:m][head], fused.probability[head]  # a fused result ranks by probability
+                    inliers, probability = padded[head], fused.probability[head]
+            hits, place, confidence, votes = self._hits_and_vote(idx, scores, options.top_k, inliers, probability)
+            if fused is not None and fused.place is not None:
+                total = sum(fused.votes.values()) or 1.0
+                place, votes = fused.place, {pl: v / total for pl, v in fused.votes.items()}
+                calibrated = fused.confidence is not None
+                confidence = fused.confidence if calibrated else votes[place]
+            if verification is not None and place is not None:
+                best = [h.inliers or 0 for h in hits if h.place == place and h.inliers is not None]
+                verified = bool(best) and max(best) >= answer.config.min_inliers
+            if answer.min_confidence is not None and place is not None and confidence < answer.min_confidence:
+                not_sure = (f"not sure: confidence {confidence:.2f} is below min_confidence {answer.min_confidence:.2f}"
+                            + ("" if calibrated else " (an uncalibrated vote share: this bundle has no fitted confidence)"))
+                place = None
         timings = {**features.timings, **watch.ms, "total": sum(features.timings.values()) + watch.elapsed_ms()}
         return QueryResult(
             hits=hits,
@@ -503,18 +598,26 @@ class Index:
             budget_ms=options.budget_ms,
             postings_touched=sum(h.postings for h in search.visited),
             votes=votes,
+            verified=verified,
+            verification_reason=why_not,
+            calibrated=calibrated,
+            not_sure_reason=not_sure,
+            verification=verification,
         )
 
-    def _hits_and_vote(self, idx: np.ndarray, scores: np.ndarray, top_k: int):
+    def _hits_and_vote(self, idx: np.ndarray, scores: np.ndarray, top_k: int, inliers=None, probability=None):
         n = min(top_k, len(idx))
         hits = []
         for r in range(n):
             i = int(idx[r])
             rec = self._bundle.image(i)
             pos = tuple(float(v) for v in rec.position) if rec.position is not None else None
+            inl = int(inliers[r]) if inliers is not None and r < len(inliers) and inliers[r] >= 0 else None
+            prob = float(probability[r]) if probability is not None and r < len(probability) else None
             hits.append(Hit(rank=r + 1, image_index=i, image_id=rec.image_id, place=rec.place,
                             score=float(scores[r]), cluster=int(rec.cluster), position=pos,
-                            heading=None if rec.heading is None else float(rec.heading), source=rec.source))
+                            heading=None if rec.heading is None else float(rec.heading), source=rec.source,
+                            inliers=inl, probability=prob))
         if not hits:
             return (), None, 0.0, {}
         # Score-weighted vote: weights are the hits' margins over the first candidate that

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
-from typing import Iterator, Optional
+from typing import Any, Iterator, Optional
 
-STAGES = ("decode_resize", "cnn", "local_features", "routing", "descent", "scoring", "merge", "total")
+STAGES = ("decode_resize", "cnn", "local_features", "routing", "descent", "scoring", "merge", "verify", "total")
 
 
 @dataclass(frozen=True)
@@ -22,6 +22,8 @@ class Hit:
     position: Optional[tuple[float, float, float]] = None
     heading: Optional[float] = None  # degrees
     source: str = ""  # source file name relative to the build's image folder
+    inliers: Optional[int] = None  # geometric inliers with the query; None: not verified (beyond top-N, old bundle, off)
+    probability: Optional[float] = None  # fused P(same place) of a verified hit (bundles with a fitted fusion)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -46,6 +48,7 @@ class StageTimings(Mapping):
     descent: float = 0.0
     scoring: float = 0.0
     merge: float = 0.0
+    verify: float = 0.0  # geometric verification of the top candidates
     total: float = 0.0
 
     @property
@@ -81,6 +84,13 @@ class QueryResult:
       every cluster it would have (or had passed before the search started).
     * ``used_global_only`` / ``global_only_reason`` — the ranking comes from the CNN
       global descriptor alone (no keypoints, no shared visual word, or no time left).
+    * ``verified`` — None when geometric verification did not run (``verification_reason`` says
+      why: a format 1.0 bundle, ``verify=0``, no keypoints, no time); else whether the answer's
+      best hit is backed by a geometric model with enough inliers.  Each verified hit has
+      ``inliers``.
+    * ``calibrated`` — ``confidence`` is the bundle's fitted probability that the answer is right
+      (else, for bundles without a fitted model, the vote share).  With ``min_confidence`` an
+      answer below it becomes ``place=None`` ("not sure") and ``not_sure_reason`` says why.
     """
 
     hits: tuple[Hit, ...]
@@ -96,6 +106,11 @@ class QueryResult:
     budget_ms: Optional[float] = None
     postings_touched: int = 0
     votes: dict = field(default_factory=dict, compare=False)  # place -> vote share, best first
+    verified: Optional[bool] = None  # the answer's best hit has a geometric model (None: verification did not run)
+    verification_reason: Optional[str] = None  # why verification did not run, when it did not
+    calibrated: bool = False  # confidence is the bundle's fitted probability (else the vote share)
+    not_sure_reason: Optional[str] = None  # set when place is None because confidence < min_confidence
+    verification: Any = field(default=None, compare=False, repr=False)  # vforest.sdk.verify.Verification, or None
 
     @property
     def top(self) -> Optional[Hit]:
@@ -120,4 +135,8 @@ class QueryResult:
             "n_keypoints": self.n_keypoints,
             "postings_touched": self.postings_touched,
             "timings_ms": self.timings.as_dict(),
+            "verified": self.verified,
+            "verification_reason": self.verification_reason,
+            "calibrated": self.calibrated,
+            "not_sure_reason": self.not_sure_reason,
         }
