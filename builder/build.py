@@ -372,7 +372,7 @@ def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfi
             def features_of(i: int) -> QueryFeatures:
                 return QueryFeatures(image_bgr=empty, global_descriptor=np.asarray(final[i], np.float32),
                                      keypoints=np.asarray(keypoints[i], np.float32), scale=1.0,
-                                     descriptors=np.asarray(local[i], np.float32), timings={}, started=time.perf_counter())
+                                     descriptors=np.asarray(local[i]), timings={}, started=time.perf_counter())
 
             qs = run_self_test(index, features_of, held, places, top_n=config.verify_top_n, threshold_px=config.verify_threshold_px)
     finally:
@@ -524,7 +524,7 @@ def build_bundle(
     with times.stage("vocabulary"):
         from vforest.format.geometry import units_per_pixel_for
 
-        units = units_per_pixel_for(config.max_side)
+        units = units_per_pixel_for(config.local_config().max_side)
         clusters: list[ClusterIndex] = []
         words: list[int] = []
         ndesc: list[int] = []
