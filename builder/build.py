@@ -55,6 +55,7 @@ from .decompose import ALGORITHMS, run_decomposition
 from .errors import BuildError
 from .extract import SKIP_KINDS, Issue, collect_inputs, extract_all, load_model
 from .globaldesc import apply_global_config, learn_global_config
+from .hierarchy import DEFAULT_TRANSIT_PATTERN, calibrate_bundle, make_hierarchy, parse_level_names
 from .report import StageTimes, env_source_date_epoch, human_bytes, make_bar, progress_enabled
 
 PRESETS = ("compact", "paper")
@@ -96,6 +97,9 @@ class BuildConfig:
     strict: bool = False  # stop on the first bad input instead of skipping it
     embed_model: bool = True  # embed the ONNX bytes in the bundle
     zstd_level: int = 19
+    levels: tuple = ()  # place hierarchy level names, coarse to fine (e.g. ("site", "deck", "area")); () = flat places
+    transit_pattern: str = DEFAULT_TRANSIT_PATTERN  # finest-level values where coarser levels may change (no transit column)
+    level_calibration_queries: int = 120  # held-out gallery frames queried to calibrate the per-level probabilities
 
     @classmethod
     def preset_names(cls) -> tuple[str, ...]:
@@ -138,6 +142,8 @@ class BuildConfig:
         need(0.0 <= self.balance_floor <= 1.0, f"balance_floor must be in [0, 1], got {self.balance_floor}")
         need(self.whiten_dim is None or self.whiten_dim >= 1, f"whiten_dim must be >= 1, got {self.whiten_dim}")
         need(1 <= self.zstd_level <= 22, f"zstd_level must be in 1..22, got {self.zstd_level}")
+        need(isinstance(self.level_calibration_queries, int) and self.level_calibration_queries >= 0,
+             f"level_calibration_queries must be >= 0, got {self.level_calibration_queries!r}")
 
     def local_config(self) -> LocalFeatureConfig:
         return LocalFeatureConfig(kind="sift", max_features=int(self.max_features), max_side=int(self.max_side), rootsift=bool(self.rootsift))
@@ -173,6 +179,8 @@ class BuildReport:
     stages: dict = field(default_factory=dict)
     sweep: list[dict] = field(default_factory=list)
     n_held_back: int = 0  # CSV rows with split = query: left out of the bundle on purpose
+    hierarchy: dict = field(default_factory=dict)  # place levels: names, values per level, transit images, walks
+    level_calibration: dict = field(default_factory=dict)  # per-level reliability fitted on held-out gallery frames
 
     def deterministic_dict(self) -> dict:
         """What goes into the bundle: no timings, no output path, nothing from the wall clock."""
@@ -215,6 +223,8 @@ class BuildReport:
         d["created_unix"] = self.created_unix
         d["stages"] = self.stages
         d["decomposition"]["sweep"] = self.sweep
+        d["hierarchy"] = self.hierarchy
+        d["level_calibration"] = self.level_calibration
         return d
 
     def to_json(self) -> str:
@@ -233,6 +243,14 @@ class BuildReport:
             f"clusters    k={self.k} ({self.algorithm}; {self.k_rule}), balance {self.balance:.3f}, sizes {min(self.cluster_sizes)}..{max(self.cluster_sizes)}",
             f"words/tree  {wtxt}  (B={self.config['branching']}, L={self.config['depth']})",
         ]
+        if self.hierarchy:
+            h = self.hierarchy
+            lines.append(f"levels      {'/'.join(h['levels'])}: {', '.join(str(v) for v in h['values'])} values; "
+                         f"{h['transit_images']} transit images; {h['walks']} walks")
+        if self.level_calibration:
+            c = self.level_calibration
+            lines.append(f"calibration per-level reliability {c['reliability']} from {c['queries']} held-out gallery frames "
+                         f"(their walk excluded); held-out top-1 {c['held_out_top1']}")
         if self.stages:
             lines.append("stages      " + ", ".join(f"{k} {v['seconds']:.2f}s" for k, v in self.stages.items()))
         for i in self.skipped[:10]:
@@ -333,7 +351,10 @@ def build_bundle(
 
     with times.stage("inputs"):
         onnx_bytes, model = load_model(model_path)
-        inputs = collect_inputs(images_dir, csv_path)
+        levels = parse_level_names(config.levels)
+        if levels and csv_path is None:
+            raise BuildError("--levels needs --metadata: the place levels come from the metadata CSV")
+        inputs = collect_inputs(images_dir, csv_path, levels=levels, transit_pattern=config.transit_pattern)
         if config.strict:
             _strict_stop(inputs.issues)
         if not inputs.entries:
@@ -469,10 +490,16 @@ def build_bundle(
             bar.close()
 
     records = []
+    bundle_entries = []
     for c in range(dec.k):
         for i in order[starts[c] : starts[c + 1]]:
             e = kept_entries[i]
+            bundle_entries.append(e)
             records.append(ImageRecord(image_id=e.image_id, place=e.place, source=e.source, cluster=int(c), position=e.position, heading=e.heading))
+    hierarchy = None
+    if levels:
+        hierarchy = make_hierarchy(levels, [e.levels for e in bundle_entries], [e.transit for e in bundle_entries],
+                                   [e.walk for e in bundle_entries], [e.source for e in bundle_entries])
 
     created = _created_unix(images_dir, [e.source for e in kept_entries], [csv_path, model_path])
     skipped = [i for i in issues if i.kind in SKIP_KINDS]
@@ -519,9 +546,19 @@ def build_bundle(
         image_descriptors=np.ascontiguousarray(final16[order]),
         onnx_model=onnx_bytes if config.embed_model else None,
         build_report_json=json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":")),
+        hierarchy=hierarchy,
     )
+    if hierarchy is not None:
+        report.hierarchy = {"levels": list(hierarchy.level_names), "values": [len(v) for v in hierarchy.values],
+                            "transit_images": int((hierarchy.image_flags & 1).sum()), "walks": len(hierarchy.walk_names)}
     with times.stage("write"):
         _write_bundle(out_path, content, config.zstd_level)
+    if hierarchy is not None:
+        with times.stage("level_calibration"):
+            _, report.level_calibration = calibrate_bundle(
+                out_path, [str(images_dir / e.source) for e in bundle_entries],
+                max_queries=config.level_calibration_queries, seed=config.seed,
+                model_path=None if config.embed_model else model_path)
     if features_out is not None:
         features_out["local"] = [local[i] for i in order]
         features_out["global"] = final[order]
@@ -585,6 +622,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--strict", action="store_true", help="stop at the first bad input instead of skipping it")
     p.add_argument("--no-embed-model", action="store_true", help="do not embed the ONNX model in the bundle")
     p.add_argument("--zstd-level", type=int, default=None, metavar="N", help="bundle compression level 1..22 (default 19)")
+    p.add_argument("--levels", default=None, metavar="NAMES",
+                   help="place hierarchy, coarse to fine, e.g. site,deck,area: CSV columns of those names, or the place "
+                        "column as a path site/deck/area")
+    p.add_argument("--transit-pattern", default=None, metavar="REGEX",
+                   help="finest-level values where a walk may change the coarser levels (stairs, lifts) when the CSV has "
+                        f"no transit column (default {DEFAULT_TRANSIT_PATTERN!r})")
+    p.add_argument("--level-calibration-queries", type=int, default=None, metavar="N",
+                   help="held-out gallery frames queried to calibrate the per-level probabilities (default 120)")
     p.add_argument("--report", metavar="REPORT.json", help="write the full build report (with timings) here")
     p.add_argument("--trace", metavar="BUILD.rrd", help="write a Rerun recording of the build (needs vforest[viewer])")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no summary")
@@ -604,6 +649,8 @@ def config_from_args(args) -> BuildConfig:
         ("workers", "workers"),
         ("seed", "seed"),
         ("zstd_level", "zstd_level"),
+        ("transit_pattern", "transit_pattern"),
+        ("level_calibration_queries", "level_calibration_queries"),
     ):
         v = getattr(args, name, None)
         if v is not None:
@@ -614,6 +661,8 @@ def config_from_args(args) -> BuildConfig:
         over["whiten"] = False
     if getattr(args, "strict", False):
         over["strict"] = True
+    if getattr(args, "levels", None):
+        over["levels"] = parse_level_names(args.levels)
     if getattr(args, "no_embed_model", False):
         over["embed_model"] = False
     return BuildConfig.preset(args.preset, **over)

@@ -28,6 +28,7 @@ import json
 import math
 import os
 from concurrent.futures import ProcessPoolExecutor
+import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Iterable, Optional
@@ -38,6 +39,7 @@ from vforest.format.model import LocalFeatureConfig, ModelDescriptor
 from vforest.sdk.features import ImageError, SiftExtractor, cnn_input, load_image
 
 from .errors import BuildError, MetadataError, ModelFileError
+from .hierarchy import compile_transit_pattern, levels_of_row, transit_of_row, walk_of
 
 IMAGE_EXTENSIONS = frozenset({".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".pgm", ".ppm", ".pbm"})
 
@@ -71,6 +73,9 @@ class ImageEntry:
     place: str
     position: Optional[tuple[float, float, float]] = None
     heading: Optional[float] = None
+    levels: tuple[str, ...] = ()  # place hierarchy values, coarse to fine (builds with levels)
+    transit: bool = False  # a stairs/lift place: coarser levels may change here
+    walk: Optional[str] = None  # capture video (clip) id
 
 
 @dataclass
@@ -128,7 +133,8 @@ def _parse_float(text: str, name: str, line: int, csv_name: str) -> Optional[flo
     return v
 
 
-def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Issue], list[str]]:
+def read_metadata(csv_path: Path, levels: tuple[str, ...] = (), transit_pattern: Optional[str] = None
+                  ) -> tuple[list[tuple[int, ImageEntry]], list[Issue], list[str]]:
     """Parse the metadata CSV.
 
     Returns ``((line, entry) rows to build, row issues, sources of held-back rows)``; a row is held
@@ -153,7 +159,8 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
     except StopIteration:
         raise MetadataError(f"metadata CSV {csv_path} is empty; expected a header row 'image,place[,x,y,z][,heading]'") from None
     cols = {h.strip().lower(): i for i, h in enumerate(header)}
-    missing = [c for c in ("image", "place") if c not in cols]
+    level_cols = bool(levels) and all(n.lower() in cols for n in levels)  # levels as columns: place optional
+    missing = [c for c in ("image", "place") if c not in cols and not (c == "place" and level_cols)]
     if missing:
         raise MetadataError(
             f"metadata CSV {csv_path}: header {header!r} lacks column(s) {', '.join(missing)}; "
@@ -165,6 +172,7 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
     rows: list[tuple[int, ImageEntry]] = []
     issues: list[Issue] = []
     held_back: list[str] = []
+    pattern = compile_transit_pattern(transit_pattern) if levels else None
     for lineno, rec in enumerate(reader, start=2):
         if not rec or all(not c.strip() for c in rec):
             continue
@@ -172,7 +180,14 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
             if len(rec) < len(header):
                 rec = rec + [""] * (len(header) - len(rec))
             image = rec[cols["image"]].strip().replace("\\", "/")
-            place = rec[cols["place"]].strip()
+            place = rec[cols["place"]].strip() if "place" in cols else ""
+            lv: tuple[str, ...] = ()
+            if levels:
+                cells = {c: rec[i].strip() for c, i in cols.items()}
+                where = f"{name} line {lineno}"
+                lv = levels_of_row(levels, cells, place, where)
+                place = place or "/".join(lv)
+                transit = transit_of_row(cells, lv, pattern, where)
             if not image:
                 raise MetadataError(f"{name} line {lineno}: empty 'image' cell")
             if image.startswith("/") or ".." in PurePosixPath(image).parts:
@@ -198,13 +213,18 @@ def read_metadata(csv_path: Path) -> tuple[list[tuple[int, ImageEntry]], list[Is
                         f"{name} line {lineno}: split {rec[cols['split']].strip()!r} for {image!r}: expected "
                         f"gallery (or empty) to build it, or query to hold it back"
                     )
-            rows.append((lineno, ImageEntry(source=image, image_id=image_id_of(image), place=place, position=position, heading=heading)))
+            entry = ImageEntry(source=image, image_id=image_id_of(image), place=place, position=position, heading=heading)
+            if levels:
+                clip = rec[cols["clip"]].strip() if "clip" in cols else None
+                entry = dataclasses.replace(entry, levels=lv, transit=transit, walk=walk_of(image, clip))
+            rows.append((lineno, entry))
         except MetadataError as exc:
             issues.append(Issue("bad_row", name, str(exc), line=lineno))
     return rows, issues, held_back
 
 
-def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None) -> InputSet:
+def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None, *, levels: tuple[str, ...] = (),
+                   transit_pattern: Optional[str] = None) -> InputSet:
     """Resolve the list of images to build (sorted by relative path) and the input problems found so far."""
     images_dir = Path(images_dir)
     if not images_dir.exists():
@@ -218,7 +238,7 @@ def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None) -> Inp
         n_unlisted = 0
         held_back: list[str] = []
     else:
-        rows, issues, held_back = read_metadata(Path(metadata_csv))
+        rows, issues, held_back = read_metadata(Path(metadata_csv), levels, transit_pattern)
         present = set(files)
         seen: dict[str, int] = {}
         entries = []

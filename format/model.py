@@ -136,6 +136,37 @@ class ImageRecord:
     heading: Optional[float] = None  # degrees
 
 
+MAX_LEVELS = 16  # levels of a place hierarchy (site/deck/area uses 3)
+FLAG_TRANSIT = 1  # Hierarchy.image_flags bit 0: the image shows a stairs/lift place (coarser levels may change there)
+
+
+@dataclass
+class Hierarchy:
+    """Hierarchical places: each image's place has one value per level (coarse to fine).
+
+    ``values[l]`` are the distinct values of level ``l``, sorted; ``image_values[i, l]`` indexes them.
+    ``reliability[l]`` in [0, 1] calibrates the per-level vote of a query result: the probability of
+    value v is ``reliability * vote(v) + (1 - reliability) * gallery_share(v)``, fitted at build time
+    on held-out gallery frames.  Walks are the capture videos of the gallery: ``image_walk[i] =
+    (walk id or -1, step)``; the walk model learns place transitions from them.
+    """
+
+    level_names: tuple[str, ...]
+    values: tuple[tuple[str, ...], ...]
+    image_values: np.ndarray  # (n_images, n_levels) uint32
+    image_flags: np.ndarray  # (n_images,) uint8, FLAG_TRANSIT
+    walk_names: tuple[str, ...] = ()
+    image_walk: Optional[np.ndarray] = None  # (n_images, 2) int32; None = no walks (all -1)
+    reliability: tuple[float, ...] = ()  # per level; () = 1.0 each
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.level_names)
+
+    def reliabilities(self) -> tuple[float, ...]:
+        return tuple(self.reliability) if self.reliability else (1.0,) * self.n_levels
+
+
 @dataclass
 class BundleContent:
     producer: str  # e.g. "vforest-builder 0.1.0"
@@ -150,3 +181,4 @@ class BundleContent:
     onnx_model: Optional[bytes] = None  # embedded ONNX model (self-contained bundle)
     build_report_json: str = "{}"  # free-form provenance: parameters, skipped images, timings
     extra: dict = field(default_factory=dict)  # reserved; not serialised
+    hierarchy: Optional[Hierarchy] = None  # format 1.1: hierarchical places (levels, transit flags, walks)

@@ -41,12 +41,14 @@ from .model import (
     ClusterIndex,
     Decomposition,
     GlobalDescriptorConfig,
+    Hierarchy,
     ImageRecord,
     InvertedFile,
     LocalFeatureConfig,
     ModelDescriptor,
     VocabularyTree,
 )
+from .model import MAX_LEVELS
 from .validate import check_cluster_arrays
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -831,6 +833,62 @@ class Bundle:
             raise CorruptBundleError(f"{self.path}: image_descriptors: {arr.shape[0]} rows for {self.n_images} images")
         return arr
 
+    # ------------------------------------------------------------- hierarchy
+    @property
+    def hierarchy(self) -> Optional[Hierarchy]:
+        """Hierarchical places (format 1.1), or None when the bundle has none (1.0 bundles)."""
+        if "hierarchy" not in self._memo:
+            self._memo["hierarchy"] = self._hierarchy()
+        return self._memo["hierarchy"]
+
+    def _strings(self, off_ref: int, data_ref: int, where: str, max_count: int) -> tuple[str, ...]:
+        off = self.array(self._sec_index(off_ref, f"{where} offsets"), f"{where} offsets", dtype="<u8", ndim=1)
+        data = self.array(self._sec_index(data_ref, f"{where} data"), f"{where} data", dtype="|u1", ndim=1)
+        if off.shape[0] < 1 or off.shape[0] - 1 > max_count:
+            raise CorruptBundleError(f"{self.path}: {where}: {off.shape[0] - 1} strings, expected 0..{max_count}")
+        o = off.astype(np.int64, copy=False) if int(off.max(initial=0)) < (1 << 62) else None
+        if o is None or o[0] != 0 or (np.diff(o) < 0).any() or int(o[-1]) > data.size:
+            raise CorruptBundleError(f"{self.path}: {where}: string offsets not rising from 0 within the {data.size}-byte pool")
+        raw = data.tobytes()
+        return tuple(self._text(raw[o[j]:o[j + 1]], f"{where} string {j}") for j in range(len(o) - 1))
+
+    @_guard("hierarchy")
+    def _hierarchy(self) -> Optional[Hierarchy]:
+        h = self._fb.Hierarchy()
+        if h is None:
+            return None
+        n = self.n_images
+        nl = int(h.LevelsLength())
+        if not 1 <= nl <= MAX_LEVELS:
+            raise CorruptBundleError(f"{self.path}: hierarchy: {nl} levels (1..{MAX_LEVELS} allowed)")
+        names, values, rel = [], [], []
+        for lv in range(nl):
+            t = self._table(h.Levels(lv), f"hierarchy level {lv}")
+            names.append(self._text(t.Name(), f"hierarchy level {lv} name"))
+            values.append(self._strings(t.ValueOffsetsSection(), t.ValueDataSection(), f"hierarchy level {lv} values", max(n, 1)))
+            r = float(t.Reliability())
+            if not 0.0 <= r <= 1.0:
+                raise CorruptBundleError(f"{self.path}: hierarchy level {lv}: reliability {r} outside [0, 1]")
+            rel.append(r)
+        if len(set(names)) != nl or not all(names):
+            raise CorruptBundleError(f"{self.path}: hierarchy: level names must be distinct and non-empty")
+        iv = self.array(self._sec_index(h.ImageValuesSection(), "hierarchy.image_values_section"), "hierarchy.image_values", dtype="<u4", ndim=2)
+        if iv.shape != (n, nl):
+            raise CorruptBundleError(f"{self.path}: hierarchy.image_values: shape {iv.shape}, expected ({n}, {nl})")
+        for lv in range(nl):
+            if n and int(iv[:, lv].max()) >= len(values[lv]):
+                raise CorruptBundleError(f"{self.path}: hierarchy.image_values: level {lv} index outside 0..{len(values[lv]) - 1}")
+        fl = self.array(self._sec_index(h.ImageFlagsSection(), "hierarchy.image_flags_section"), "hierarchy.image_flags", dtype="|u1", ndim=1)
+        if fl.shape != (n,):
+            raise CorruptBundleError(f"{self.path}: hierarchy.image_flags: shape {fl.shape}, expected ({n},)")
+        walks = self._strings(h.WalkOffsetsSection(), h.WalkDataSection(), "hierarchy walks", max(n, 1))
+        iw = self.array(self._sec_index(h.ImageWalkSection(), "hierarchy.image_walk_section"), "hierarchy.image_walk", dtype="<i4", ndim=2)
+        if iw.shape != (n, 2):
+            raise CorruptBundleError(f"{self.path}: hierarchy.image_walk: shape {iw.shape}, expected ({n}, 2)")
+        if n and (int(iw[:, 0].min()) < -1 or int(iw[:, 0].max()) >= len(walks)):
+            raise CorruptBundleError(f"{self.path}: hierarchy.image_walk: walk id outside -1..{len(walks) - 1}")
+        return Hierarchy(tuple(names), tuple(values), iv, fl, walks, iw, tuple(rel))
+
     # --------------------------------------------------------------- content
     def content_header(self) -> BundleContent:
         """Everything except the clusters and image records (``clusters=[]``, ``images=[]``); arrays are views."""
@@ -846,6 +904,7 @@ class Bundle:
             image_descriptors=self.image_descriptors,
             onnx_model=self.onnx_model_bytes(),
             build_report_json=self.build_report_json,
+            hierarchy=self.hierarchy,
         )
 
     def to_content(self) -> BundleContent:
@@ -871,6 +930,7 @@ class Bundle:
         if desc.shape[1] != self.global_config.dim or dec.centroids.shape[1] != self.global_config.dim:
             raise CorruptBundleError(f"{self.path}: descriptor dim {desc.shape[1]} / centroid dim {dec.centroids.shape[1]} != global_config.dim {self.global_config.dim}")
         self.onnx_model_bytes()
+        self.hierarchy  # noqa: B018  (checks its sections and bounds)
         recs = self.images()
         total = sum(self.cluster_info(c).image_count for c in range(self.n_clusters))
         if total != self.n_images:

@@ -19,12 +19,14 @@ from .fb import Bundle as fbBundle
 from .fb import Cluster as fbCluster
 from .fb import Decomposition as fbDecomposition
 from .fb import GlobalDescriptorConfig as fbGlobal
+from .fb import Hierarchy as fbHierarchy
+from .fb import HierarchyLevel as fbLevel
 from .fb import Images as fbImages
 from .fb import InvertedFile as fbInverted
 from .fb import LocalFeatureConfig as fbLocal
 from .fb import ModelDescriptor as fbModel
 from .fb import VocabularyTree as fbTree
-from .model import BundleContent, ClusterIndex
+from .model import MAX_LEVELS, BundleContent, ClusterIndex, Hierarchy
 from .validate import check_cluster_arrays
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -201,6 +203,79 @@ def _images(b: flatbuffers.Builder, s: _Sections, c: BundleContent) -> int:
     return fbImages.End(b)
 
 
+def _string_table(strings) -> tuple[np.ndarray, bytes]:
+    data = [str(t).encode("utf-8") for t in strings]
+    offsets = np.zeros(len(data) + 1, dtype=np.uint64)
+    offsets[1:] = np.cumsum([len(d) for d in data], dtype=np.uint64) if data else []
+    return offsets, b"".join(data)
+
+
+def check_hierarchy(h: Hierarchy, n_images: int) -> None:
+    """Raise InvalidContentError when the hierarchy does not fit ``n_images`` images."""
+    nl = h.n_levels
+    if not 1 <= nl <= MAX_LEVELS:
+        raise InvalidContentError(f"hierarchy: {nl} levels (1..{MAX_LEVELS} allowed)")
+    if len(set(h.level_names)) != nl or any(not str(n) for n in h.level_names):
+        raise InvalidContentError(f"hierarchy: level names must be distinct and non-empty, got {list(h.level_names)}")
+    if len(h.values) != nl:
+        raise InvalidContentError(f"hierarchy: {len(h.values)} value lists for {nl} levels")
+    iv = np.asarray(h.image_values)
+    if iv.shape != (n_images, nl):
+        raise InvalidContentError(f"hierarchy: image_values shape {iv.shape}, expected ({n_images}, {nl})")
+    for lv, vals in enumerate(h.values):
+        if len(vals) > max(n_images, 1) or list(vals) != sorted(set(vals)):
+            raise InvalidContentError(f"hierarchy level {h.level_names[lv]!r}: values must be distinct, sorted, at most one per image")
+        if n_images and (iv[:, lv].min() < 0 or iv[:, lv].max() >= len(vals)):
+            raise InvalidContentError(f"hierarchy level {h.level_names[lv]!r}: image value index outside 0..{len(vals) - 1}")
+    if np.asarray(h.image_flags).shape != (n_images,):
+        raise InvalidContentError(f"hierarchy: image_flags shape {np.asarray(h.image_flags).shape}, expected ({n_images},)")
+    rel = h.reliabilities()
+    if len(rel) != nl or not all(0.0 <= float(r) <= 1.0 for r in rel):
+        raise InvalidContentError(f"hierarchy: reliability must be {nl} values in [0, 1], got {list(rel)}")
+    if h.image_walk is not None:
+        w = np.asarray(h.image_walk)
+        if w.shape != (n_images, 2):
+            raise InvalidContentError(f"hierarchy: image_walk shape {w.shape}, expected ({n_images}, 2)")
+        if n_images and (w[:, 0].min() < -1 or w[:, 0].max() >= len(h.walk_names)):
+            raise InvalidContentError(f"hierarchy: walk ids must be -1 or 0..{len(h.walk_names) - 1}")
+
+
+def _hierarchy(b: flatbuffers.Builder, s: _Sections, h: Hierarchy, n_images: int) -> int:
+    check_hierarchy(h, n_images)
+    level_offs = []
+    for lv, (name, vals) in enumerate(zip(h.level_names, h.values)):
+        off, data = _string_table(vals)
+        vo = s.add(f"hierarchy.level{lv}.value_offsets", off, "<u8")
+        vd = s.add_bytes(f"hierarchy.level{lv}.value_data", data)
+        nm = _str(b, name)
+        fbLevel.Start(b)
+        fbLevel.AddName(b, nm)
+        fbLevel.AddValueOffsetsSection(b, vo)
+        fbLevel.AddValueDataSection(b, vd)
+        fbLevel.AddReliability(b, float(h.reliabilities()[lv]))
+        level_offs.append(fbLevel.End(b))
+    fbHierarchy.StartLevelsVector(b, len(level_offs))
+    for off in reversed(level_offs):
+        b.PrependUOffsetTRelative(off)
+    levels_vec = b.EndVector()
+    iv = s.add("hierarchy.image_values", np.asarray(h.image_values), "<u4")  # raw: used in place by filters
+    fl = s.add("hierarchy.image_flags", np.asarray(h.image_flags), "|u1", compress=True)
+    woff, wdata = _string_table(h.walk_names)
+    wo = s.add("hierarchy.walk_offsets", woff, "<u8")
+    wd = s.add_bytes("hierarchy.walk_data", wdata)
+    walk = np.asarray(h.image_walk) if h.image_walk is not None else np.stack(
+        [np.full(n_images, -1, np.int32), np.zeros(n_images, np.int32)], axis=1)
+    iw = s.add("hierarchy.image_walk", walk, "<i4", compress=True)
+    fbHierarchy.Start(b)
+    fbHierarchy.AddLevels(b, levels_vec)
+    fbHierarchy.AddImageValuesSection(b, iv)
+    fbHierarchy.AddImageFlagsSection(b, fl)
+    fbHierarchy.AddWalkOffsetsSection(b, wo)
+    fbHierarchy.AddWalkDataSection(b, wd)
+    fbHierarchy.AddImageWalkSection(b, iw)
+    return fbHierarchy.End(b)
+
+
 def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes, list[_PlannedSection]]:
     """The metadata flatbuffer and the planned data sections (in file order)."""
     c = content
@@ -276,6 +351,7 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
     clusters_vec = b.EndVector()
     images_off = _images(b, s, c)
     desc = s.add("image_descriptors", np.asarray(c.image_descriptors), "<f2")
+    hier_off = _hierarchy(b, s, c.hierarchy, len(c.images)) if c.hierarchy is not None else None
 
     producer = _str(b, c.producer)
     report = _str(b, c.build_report_json)
@@ -292,6 +368,8 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
     fbBundle.AddImages(b, images_off)
     fbBundle.AddImageDescriptorsSection(b, desc)
     fbBundle.AddBuildReportJson(b, report)
+    if hier_off is not None:
+        fbBundle.AddHierarchy(b, hier_off)
     root = fbBundle.End(b)
     b.Finish(root, file_identifier=L.FILE_IDENTIFIER)
     return bytes(b.Output()), s.items

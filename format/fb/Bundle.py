@@ -150,8 +150,19 @@ class Bundle(object):
             return self._tab.String(o + self._tab.Pos)
         return None
 
+    # Bundle
+    def Hierarchy(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(28))
+        if o != 0:
+            x = self._tab.Indirect(o + self._tab.Pos)
+            from vforest.format.fb.Hierarchy import Hierarchy
+            obj = Hierarchy()
+            obj.Init(self._tab.Bytes, x)
+            return obj
+        return None
+
 def BundleStart(builder):
-    builder.StartObject(12)
+    builder.StartObject(13)
 
 def Start(builder):
     BundleStart(builder)
@@ -233,6 +244,12 @@ def BundleAddBuildReportJson(builder, buildReportJson):
 
 def AddBuildReportJson(builder, buildReportJson):
     BundleAddBuildReportJson(builder, buildReportJson)
+
+def BundleAddHierarchy(builder, hierarchy):
+    builder.PrependUOffsetTRelativeSlot(12, flatbuffers.number_types.UOffsetTFlags.py_type(hierarchy), 0)
+
+def AddHierarchy(builder, hierarchy):
+    BundleAddHierarchy(builder, hierarchy)
 
 def BundleEnd(builder):
     return builder.EndObject()
