@@ -74,6 +74,7 @@ PROJECT_ROOT = Path(__file__).resolve().parents[1]
 BUILTIN = ("ie_tower", "ukbench_subset", "vprbench_corridor")
 PROTOCOLS = ("given", "cross-clip")
 
+IE_TOWER_LEVELS = ("floor", "area")  # a place is (floor = the CSV's label, area)
 _CLIP_RE = re.compile(r"^(.*)_frame_\d+$")
 _UKB_RE = re.compile(r"^ukbench(\d+)$")
 
@@ -96,6 +97,7 @@ class Item:
     heading: Optional[float] = None
     group: Optional[int] = None  # ukbench group
     key: str = ""  # dataset-wide identity (same image in gallery and queries => same key)
+    levels: tuple[str, ...] = ()  # place hierarchy values, coarse to fine (Dataset.level_names)
 
 
 @dataclass
@@ -110,6 +112,7 @@ class Dataset:
     n_dropped_queries: int = 0
     _truth: Optional[dict[int, frozenset[int]]] = field(default=None, repr=False)  # explicit ground truth
     _gallery_by_source: Optional[dict[str, int]] = field(default=None, repr=False)
+    level_names: tuple[str, ...] = ()  # place hierarchy (ie_tower: floor, area); empty = flat places
 
     # ---- relevance ---------------------------------------------------------------------------
     def is_excluded(self, query: Item, g: Item) -> bool:
@@ -218,7 +221,7 @@ class Dataset:
             truth = {new: truth.get(q.index, frozenset()) for new, q in enumerate(qs)}
         qs = [_reindex(q, new) for new, q in enumerate(qs)]
         return Dataset(self.name, self.protocol, self.image_root, self.gallery, qs, self.relevance,
-                       self.metadata_csv, self.n_dropped_queries, truth)
+                       self.metadata_csv, self.n_dropped_queries, truth, level_names=self.level_names)
 
     def restrict_gallery(self, keep: Sequence[int]) -> "Dataset":
         """A copy whose gallery is only ``keep`` (e.g. the images a bundle actually holds), re-indexed;
@@ -233,7 +236,7 @@ class Dataset:
             truth = {q.index: frozenset(new_of[i] for i in self._truth.get(q.index, ()) if i in new_of)
                      for q in self.queries}
         ds = Dataset(self.name, self.protocol, self.image_root, gallery, list(self.queries), self.relevance,
-                     self.metadata_csv, self.n_dropped_queries, truth)
+                     self.metadata_csv, self.n_dropped_queries, truth, level_names=self.level_names)
         kept = [q for q in ds.queries if ds.relevant(q)]
         if not kept:
             raise DatasetError(f"dataset {self.name!r}: no query has a correct answer among the {len(keep)} "
@@ -243,7 +246,7 @@ class Dataset:
                 truth = {new: truth.get(q.index, frozenset()) for new, q in enumerate(kept)}
             ds = Dataset(self.name, self.protocol, self.image_root, gallery,
                          [_reindex(q, i) for i, q in enumerate(kept)], self.relevance, self.metadata_csv,
-                         self.n_dropped_queries + len(ds.queries) - len(kept), truth)
+                         self.n_dropped_queries + len(ds.queries) - len(kept), truth, level_names=self.level_names)
         return ds
 
     def summary(self) -> dict:
@@ -284,7 +287,7 @@ def default_data_root() -> Path:
 
 
 def load_dataset(name_or_csv: str | os.PathLike, data_root: str | os.PathLike | None = None, *,
-                 protocol: str = "given") -> Dataset:
+                 protocol: str = "given", levels: Sequence[str] | str | None = None) -> Dataset:
     """Load a built-in dataset by name or a generic CSV by path."""
     if protocol not in PROTOCOLS:
         raise DatasetError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
@@ -301,7 +304,7 @@ def load_dataset(name_or_csv: str | os.PathLike, data_root: str | os.PathLike | 
         }[name]
         return loader(folder, protocol)
     if name.lower().endswith(".csv") or os.path.isfile(name):
-        return load_csv_dataset(name, protocol=protocol)
+        return load_csv_dataset(name, protocol=protocol, levels=levels)
     raise DatasetError(f"unknown dataset {name!r}: use one of {', '.join(BUILTIN)} or a path to a CSV file")
 
 
@@ -320,12 +323,12 @@ def _read_csv(path: Path) -> list[dict[str, str]]:
 
 
 def _finish(name: str, protocol: str, root: Path, gallery: list[Item], queries: list[Item], relevance: str,
-            metadata_csv: Optional[str] = None, truth=None) -> Dataset:
+            metadata_csv: Optional[str] = None, truth=None, level_names: tuple[str, ...] = ()) -> Dataset:
     if not gallery:
         raise DatasetError(f"dataset {name!r} has no gallery images")
     if not queries:
         raise DatasetError(f"dataset {name!r} has no query images")
-    ds = Dataset(name, protocol, str(root), gallery, queries, relevance, metadata_csv, 0, truth)
+    ds = Dataset(name, protocol, str(root), gallery, queries, relevance, metadata_csv, 0, truth, level_names=level_names)
     if protocol == "cross-clip":
         if any(q.clip is None for q in queries):
             raise DatasetError(f"dataset {name!r} has no clip ids, so the cross-clip protocol is undefined")
@@ -355,11 +358,12 @@ def _load_ie_tower(folder: Path, protocol: str) -> Dataset:
         if split not in ("gallery", "query"):
             raise DatasetError(f"{csv_path}: unknown split {split!r} for {src}")
         lst = gallery if split == "gallery" else queries
-        lst.append(Item(len(lst), str(data / src), src, f"{r['label'].strip()}/{r['area'].strip()}", split,
-                        clip=clip_of(src), key=src))
+        floor, area = r["label"].strip(), r["area"].strip()
+        lst.append(Item(len(lst), str(data / src), src, f"{floor}/{area}", split,
+                        clip=clip_of(src), key=src, levels=(floor, area)))
     rel = ("same (label, area)" if protocol == "given" else
            "same (label, area) from a different clip; the query's own clip is excluded from the ranking")
-    return _finish("ie_tower", protocol, data, gallery, queries, rel, str(csv_path))
+    return _finish("ie_tower", protocol, data, gallery, queries, rel, str(csv_path), level_names=IE_TOWER_LEVELS)
 
 
 def _load_ukbench(folder: Path, protocol: str) -> Dataset:
@@ -449,12 +453,25 @@ def _load_corridor(folder: Path, protocol: str) -> Dataset:
                    "ref index in ground_truth_new.npy row (ref i-2 .. i+2)", None, truth)
 
 
-def load_csv_dataset(path: str | os.PathLike, *, protocol: str = "given") -> Dataset:
-    """Generic CSV: columns image, place, split, optional x, y, z, clip, heading (see module doc)."""
+def load_csv_dataset(path: str | os.PathLike, *, protocol: str = "given",
+                     levels: Sequence[str] | str | None = None) -> Dataset:
+    """Generic CSV: columns image, place, split, optional x, y, z, clip, heading (see module doc).
+
+    ``levels`` (e.g. ``"site,deck,area"``): the place hierarchy, read exactly as the builder reads it
+    (columns of those names, or the place as a path)."""
+    from .errors import MetadataError
+    from .hierarchy import levels_of_row, parse_level_names
+
     csv_path = Path(path)
     rows = _read_csv(csv_path)
+    try:
+        level_names = parse_level_names(levels)
+    except MetadataError as exc:
+        raise DatasetError(str(exc)) from None
     cols = set(rows[0])
     need = {"image", "place", "split"}
+    if level_names and all(n.lower() in {c.lower() for c in cols} for n in level_names):
+        need = {"image", "split"}
     if not need <= cols:
         raise DatasetError(f"{csv_path}: needs columns {sorted(need)} (optional x,y,z,clip,heading); got {sorted(cols)}")
     has_xyz = {"x", "y", "z"} <= cols
@@ -485,14 +502,26 @@ def load_csv_dataset(path: str | os.PathLike, *, protocol: str = "given") -> Dat
         clip = (r.get("clip") or "").strip() or None
         lst = gallery if split == "gallery" else queries
         full = src if os.path.isabs(src) else str(root / src)
-        lst.append(Item(len(lst), full, src, (r.get("place") or "").strip(), split, clip=clip, position=pos,
-                        heading=heading, key=src))
+        place = (r.get("place") or "").strip()
+        lv: tuple[str, ...] = ()
+        if level_names:
+            cells = {str(k).strip().lower(): (v or "").strip() for k, v in r.items() if k is not None}
+            try:
+                lv = levels_of_row(level_names, cells, place, f"{csv_path}:{line}")
+            except MetadataError as exc:
+                raise DatasetError(str(exc)) from None
+            place = place or "/".join(lv)
+        lst.append(Item(len(lst), full, src, place, split, clip=clip, position=pos,
+                        heading=heading, key=src, levels=lv))
     return _finish(csv_path.stem, protocol, root, gallery, queries,
-                   "same place label" + (" from a different clip" if protocol == "cross-clip" else ""), str(csv_path))
+                   "same place label" + (" from a different clip" if protocol == "cross-clip" else ""), str(csv_path),
+                   level_names=level_names)
 
 
 def write_build_csv(dataset: Dataset, path: str | os.PathLike) -> int:
-    """Write the builder's metadata CSV (``image,place[,x,y,z][,heading]``) for the gallery only.
+    """Write the builder's metadata CSV (``image,place[,x,y,z][,heading][,<levels>][,clip]``) for the gallery only.
+
+    With a place hierarchy (ie_tower: ``floor,area``) build with ``--levels floor,area``.
 
     Build the bundle from ``dataset.image_root`` with it, e.g. for ie_tower::
 
@@ -503,12 +532,16 @@ def write_build_csv(dataset: Dataset, path: str | os.PathLike) -> int:
     """
     has_pos = all(g.position is not None for g in dataset.gallery)
     has_heading = all(g.heading is not None for g in dataset.gallery)
+    levels = list(dataset.level_names) if all(len(g.levels) == len(dataset.level_names) for g in dataset.gallery) else []
+    has_clip = all(g.clip is not None for g in dataset.gallery)
     tmp = os.fspath(path) + ".tmp"
     with open(tmp, "w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh)
-        w.writerow(["image", "place"] + (["x", "y", "z"] if has_pos else []) + (["heading"] if has_heading else []))
+        w.writerow(["image", "place"] + (["x", "y", "z"] if has_pos else []) + (["heading"] if has_heading else [])
+                   + levels + (["clip"] if has_clip else []))
         for g in dataset.gallery:
             w.writerow([g.source.replace("\\", "/"), g.place] + (list(g.position) if has_pos else [])
-                       + ([g.heading] if has_heading else []))
+                       + ([g.heading] if has_heading else []) + (list(g.levels) if levels else [])
+                       + ([g.clip] if has_clip else []))
     os.replace(tmp, path)
     return len(dataset.gallery)

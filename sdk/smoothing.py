@@ -2,17 +2,35 @@
 
 A handheld app queries frame after frame; a single bad frame must not make the
 "you are here" marker jump.  :class:`PlaceFilter` is a discrete HMM forward
-filter over place labels: the person stays at a place with probability
-``stay_probability`` per frame and otherwise moves to any other place; each
-query's hits are the emission evidence.
+filter over place labels.
+
+* ``PlaceFilter(places)``: flat places; the person stays at a place with
+  probability ``stay_probability`` per frame and otherwise moves to any other
+  place; each query's hits are the emission evidence.
+* ``PlaceFilter.from_index(index)``: the walk model of a bundle with a place
+  hierarchy (``--levels``).  Transitions come from the hierarchy and from the
+  gallery's own walks: staying is likely (the stay probability is learned from
+  the gallery walks), moving to another place that shares the coarser levels
+  (another area of the same deck) is possible, weighted by the moves seen in
+  the gallery walks; the coarser levels (the deck) change only between transit
+  places (stairs, lifts) or where a gallery walk crossed them.  The evidence of
+  a frame is its calibrated per-level probabilities (likelihood ratios against
+  the gallery share) times an optional per-frame prior from the app (e.g. a
+  barometer floor estimate); a level is reported unknown until its posterior
+  reaches ``settle_probability``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Iterable, Mapping, Optional, Sequence
 
 import numpy as np
+
+from vforest.sdk.hierarchy import LevelEstimate, PlaceHierarchy
+
+#: a walk-model level is settled (reported, not "unknown") once its posterior reaches this
+DEFAULT_SETTLE_PROBABILITY = 0.9
 
 
 @dataclass(frozen=True)
@@ -20,6 +38,14 @@ class SmoothedPlace:
     place: str  # the filtered "you are here" place
     probability: float  # posterior probability of that place
     raw_place: str | None  # the single-frame prediction that came in
+    levels: tuple[LevelEstimate, ...] = ()  # walk model: posterior marginal of each level, coarse to fine
+    settled: tuple[bool, ...] = ()  # walk model: level posterior >= settle_probability
+
+    def describe(self) -> str:
+        """Finest first, e.g. ``"pump room, deck unknown"`` (walk model), else the place."""
+        if not self.levels:
+            return self.place
+        return ", ".join(e.value if ok else f"{e.level} unknown" for e, ok in zip(reversed(self.levels), reversed(self.settled)))
 
 
 class PlaceFilter:
@@ -50,6 +76,9 @@ class PlaceFilter:
         self._pos = {p: i for i, p in enumerate(self.places)}
         self.stay = float(stay_probability)
         self.floor = float(floor)
+        self.transition: Optional[np.ndarray] = None  # walk model: (n, n) row-stochastic, else the flat model
+        self.hierarchy: Optional[PlaceHierarchy] = None
+        self.settle = DEFAULT_SETTLE_PROBABILITY
         self.reset()
 
     def reset(self) -> None:
@@ -57,6 +86,8 @@ class PlaceFilter:
         self.belief = np.full(n, 1.0 / n)
 
     def _predict(self) -> np.ndarray:
+        if self.transition is not None:
+            return self.belief @ self.transition
         n = len(self.places)
         if n == 1:
             return self.belief.copy()
@@ -81,6 +112,181 @@ class PlaceFilter:
         best = int(np.argmax(posterior))
         return SmoothedPlace(self.places[best], float(posterior[best]), raw_place)
 
-    def update_from_result(self, result) -> SmoothedPlace:
-        """Convenience: fold a :class:`vforest.sdk.QueryResult`."""
-        return self.update([h.place for h in result.hits], [h.score for h in result.hits], raw_place=result.place)
+    def update_from_result(self, result, priors: Optional[Mapping[str, Mapping[str, float]]] = None) -> SmoothedPlace:
+        """Fold a :class:`vforest.sdk.QueryResult`.
+
+        Walk model only: ``priors`` maps a level name to weights per value for this frame (an external
+        floor estimate, e.g. ``{"deck": {"4": 0.6, "5": 0.4}}``; values left out get 0)."""
+        if self.hierarchy is None:
+            if priors:
+                raise ValueError("priors need the walk model (PlaceFilter.from_index on a bundle with --levels)")
+            return self.update([h.place for h in result.hits], [h.score for h in result.hits], raw_place=result.place)
+        return self.update_levels(result.votes, priors=priors, raw_place=result.place)
+
+    # ------------------------------------------------------------------ walk model
+    @classmethod
+    def from_index(cls, index, *, exclude_walks: Iterable[str] = (), settle_probability: float = DEFAULT_SETTLE_PROBABILITY,
+                   stay_probability: Optional[float] = None) -> "PlaceFilter":
+        """The walk model of ``index``'s bundle (needs a place hierarchy: build with ``--levels``).
+
+        ``exclude_walks``: gallery walks (video names) not to learn from, e.g. the walk under evaluation.
+        ``stay_probability``: None learns it from the gallery walks."""
+        ph = getattr(index, "hierarchy", None)
+        if ph is None:
+            ph = PlaceHierarchy.from_bundle(index.bundle)
+        if ph is None:
+            raise ValueError("the bundle has no place hierarchy (build it with --levels); use PlaceFilter(places)")
+        return cls.from_hierarchy(ph, exclude_walks=exclude_walks, settle_probability=settle_probability,
+                                  stay_probability=stay_probability)
+
+    @classmethod
+    def from_hierarchy(cls, ph: PlaceHierarchy, *, exclude_walks: Iterable[str] = (),
+                       settle_probability: float = DEFAULT_SETTLE_PROBABILITY,
+                       stay_probability: Optional[float] = None) -> "PlaceFilter":
+        if not 0.0 < settle_probability <= 1.0:
+            raise ValueError(f"settle_probability must be in (0, 1], got {settle_probability}")
+        model = walk_transitions(ph, exclude_walks=exclude_walks, stay_probability=stay_probability)
+        f = cls(model.places, stay_probability=model.stay)
+        order = [model.places.index(p) for p in f.places]  # PlaceFilter keeps places sorted
+        f.transition = model.matrix[np.ix_(order, order)]
+        f.hierarchy = ph
+        f.settle = float(settle_probability)
+        f._levels = np.stack([ph.place_levels[p] for p in f.places])  # (n_places, n_levels) value indices
+        f.walk = model
+        return f
+
+    def update_levels(self, votes: Mapping[str, float], *, priors: Optional[Mapping[str, Mapping[str, float]]] = None,
+                      raw_place: Optional[str] = None) -> SmoothedPlace:
+        """Fold one frame's place vote (``QueryResult.votes``) through the per-level evidence."""
+        ph = self.hierarchy
+        if ph is None:
+            raise ValueError("update_levels needs the walk model (PlaceFilter.from_index)")
+        level_priors = prior_vectors(ph, priors)
+        probs = ph.calibrated(votes, None)
+        evidence = np.ones(len(self.places))
+        for lv in range(ph.n_levels):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.where(ph.shares[lv] > 0, probs[lv] / ph.shares[lv], 0.0)
+            if level_priors[lv] is not None:
+                ratio = ratio * level_priors[lv]
+            evidence *= ratio[self._levels[:, lv]]
+        posterior = self._predict() * evidence
+        total = posterior.sum()
+        if not np.isfinite(total) or total <= 0:  # the evidence ruled out every place: keep the prediction
+            posterior = self._predict()
+            total = posterior.sum()
+        self.belief = posterior / total
+        best = int(np.argmax(self.belief))
+        levels, settled = [], []
+        for lv in range(ph.n_levels):
+            m = np.bincount(self._levels[:, lv], weights=self.belief, minlength=len(ph.values[lv]))
+            order = np.lexsort((np.arange(len(m)), -m))[:5]
+            dist = tuple((ph.values[lv][int(k)], float(m[k])) for k in order if m[k] > 0)
+            k = int(order[0])
+            levels.append(LevelEstimate(ph.level_names[lv], ph.values[lv][k], float(m[k]), dist))
+            settled.append(bool(m[k] >= self.settle))
+        return SmoothedPlace(self.places[best], float(self.belief[best]), raw_place, tuple(levels), tuple(settled))
+
+
+def prior_vectors(ph: PlaceHierarchy, priors: Optional[Mapping[str, Mapping[str, float]]]) -> list[Optional[np.ndarray]]:
+    """App priors by level name -> one weight vector per level (None = no prior); unknown names raise."""
+    out: list[Optional[np.ndarray]] = [None] * ph.n_levels
+    if not priors:
+        return out
+    for name, weights in priors.items():
+        try:
+            lv = ph.level_index(name)
+        except KeyError:
+            raise ValueError(f"unknown level {name!r} in priors; the bundle's levels are {', '.join(ph.level_names)}") from None
+        vec = np.zeros(len(ph.values[lv]))
+        for value, w in weights.items():
+            try:
+                k = ph.value_index(lv, str(value))
+            except KeyError:
+                raise ValueError(f"unknown {name} {value!r} in priors") from None
+            w = float(w)
+            if not np.isfinite(w) or w < 0:
+                raise ValueError(f"prior weight for {name}={value!r} must be finite and >= 0, got {w}")
+            vec[k] = w
+        if vec.sum() <= 0:
+            raise ValueError(f"the prior for level {name!r} gives every value weight 0")
+        out[lv] = vec / vec.sum()
+    return out
+
+
+@dataclass(frozen=True)
+class WalkTransitions:
+    """The walk model's transition matrix and what it was learned from (printable)."""
+
+    places: list[str]
+    matrix: np.ndarray  # (n, n) row-stochastic
+    stay: float  # probability of staying at a place between two frames
+    n_walks: int  # gallery walks learned from
+    n_steps: int  # consecutive frame pairs in them
+    n_moves: int  # pairs that changed place
+    n_level_crossings: int  # pairs that changed a coarser level (learned crossings)
+    transit_places: int
+
+
+def walk_transitions(ph: PlaceHierarchy, *, exclude_walks: Iterable[str] = (),
+                     stay_probability: Optional[float] = None) -> WalkTransitions:
+    """Transition matrix over the hierarchy's places.
+
+    * stay: learned from consecutive gallery frames, ``(stays + 1) / (pairs + 2)``, capped at
+      ``1 - 1 / mean walk length`` so a walk may always leave a place; 0.9 without walks.
+    * move (1 - stay) to place b: weight ``1 + learned moves a -> b`` when b shares a's coarser levels,
+      or when a and b are both transit places (stairs, lifts), or when a gallery walk went from a to b;
+      every other move has weight 0 (no deck change outside stairs and lifts).
+    """
+    places = sorted(ph.place_levels)
+    pos = {p: i for i, p in enumerate(places)}
+    n = len(places)
+    lv = np.stack([ph.place_levels[p] for p in places])  # (n, L)
+    # place index of each image: the place whose level values it has
+    key_of = {tuple(v.tolist()): i for i, v in enumerate(lv)}
+    img_place = np.array([key_of.get(tuple(v.tolist()), -1) for v in ph.image_values], np.int64)
+    transit = np.zeros(n, bool)
+    np.logical_or.at(transit, img_place[img_place >= 0], ph.transit[img_place >= 0])
+    excluded = {ph.walk_names.index(w) for w in exclude_walks if w in ph.walk_names}
+    counts = np.zeros((n, n), np.float64)
+    n_steps = n_walks = 0
+    lengths = []
+    walk_ids = ph.image_walk[:, 0]
+    for w in np.unique(walk_ids[walk_ids >= 0]):
+        if int(w) in excluded:
+            continue
+        members = np.flatnonzero(walk_ids == w)
+        seq = img_place[members[np.argsort(ph.image_walk[members, 1], kind="stable")]]
+        seq = seq[seq >= 0]
+        if len(seq) < 2:
+            continue
+        n_walks += 1
+        lengths.append(len(seq))
+        np.add.at(counts, (seq[:-1], seq[1:]), 1.0)
+        n_steps += len(seq) - 1
+    stays = float(np.trace(counts))
+    moves = counts.copy()
+    np.fill_diagonal(moves, 0.0)
+    if stay_probability is None:
+        if n_steps:
+            stay = (stays + 1.0) / (n_steps + 2.0)
+            stay = min(stay, 1.0 - 1.0 / float(np.mean(lengths)))
+        else:
+            stay = 0.9
+    else:
+        stay = float(stay_probability)
+    if not 0.0 <= stay <= 1.0:
+        raise ValueError(f"stay_probability must be in [0, 1], got {stay}")
+    coarse_same = np.ones((n, n), bool)
+    for j in range(lv.shape[1] - 1):
+        coarse_same &= lv[:, j][:, None] == lv[:, j][None, :]
+    allowed = coarse_same | (transit[:, None] & transit[None, :]) | (moves > 0)
+    np.fill_diagonal(allowed, False)
+    weight = np.where(allowed, 1.0 + moves, 0.0)
+    rows = weight.sum(axis=1, keepdims=True)
+    m = np.divide(weight, rows, out=np.zeros_like(weight), where=rows > 0)
+    matrix = (1.0 - stay) * m
+    # a place with nowhere to go keeps its whole mass
+    matrix[np.arange(n), np.arange(n)] = 1.0 - matrix.sum(axis=1)
+    crossings = int((moves[~coarse_same]).sum()) if lv.shape[1] > 1 else 0
+    return WalkTransitions(places, matrix, float(stay), n_walks, n_steps, int(moves.sum()), crossings, int(transit.sum()))

@@ -1,0 +1,102 @@
+"""The walk model of PlaceFilter: transitions from the hierarchy and the gallery's walks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vforest.format.model import FLAG_TRANSIT, Hierarchy
+from vforest.sdk.hierarchy import PlaceHierarchy
+from vforest.sdk.smoothing import PlaceFilter, walk_transitions
+
+DECKS = ("4", "5")
+AREAS = ("mess", "pump room", "stairs")
+
+
+def _hierarchy(walk_paths: list[list[tuple[str, str]]], reliability=(0.3, 0.9)) -> PlaceHierarchy:
+    """Images: 2 per place, plus the frames of the given gallery walks (deck, area) in order."""
+    items = [(d, a, None) for d in DECKS for a in AREAS for _ in range(2)]
+    for w, path in enumerate(walk_paths):
+        items += [(d, a, w) for d, a in path]
+    values = (DECKS, tuple(sorted(AREAS)))
+    iv = np.array([[values[0].index(d), values[1].index(a)] for d, a, _ in items], np.uint32)
+    flags = np.array([FLAG_TRANSIT if a == "stairs" else 0 for _, a, _ in items], np.uint8)
+    walk = np.zeros((len(items), 2), np.int32)
+    step: dict = {}
+    for i, (_, _, w) in enumerate(items):
+        walk[i, 0] = -1 if w is None else w
+        if w is not None:
+            walk[i, 1] = step.get(w, 0)
+            step[w] = walk[i, 1] + 1
+    names = tuple(f"walk{w}" for w in range(len(walk_paths)))
+    h = Hierarchy(("deck", "area"), values, iv, flags, names, walk, tuple(reliability))
+    return PlaceHierarchy(h, [f"{d}/{a}" for d, a, _ in items])
+
+
+def _votes(place: str) -> dict:
+    return {place: 1.0}
+
+
+def test_no_deck_change_outside_stairs_or_lifts():
+    ph = _hierarchy([[("4", "mess"), ("4", "mess"), ("4", "pump room")]])
+    t = walk_transitions(ph)
+    deck = {p: p.split("/")[0] for p in t.places}
+    for i, a in enumerate(t.places):
+        for j, b in enumerate(t.places):
+            if deck[a] != deck[b] and not (a.endswith("stairs") and b.endswith("stairs")):
+                assert t.matrix[i, j] == 0.0, (a, b)
+    assert np.allclose(t.matrix.sum(axis=1), 1.0)
+    assert t.matrix[t.places.index("4/stairs"), t.places.index("5/stairs")] > 0
+
+
+def test_filter_cannot_jump_decks_from_a_non_transit_area():
+    ph = _hierarchy([], reliability=(0.9, 0.9))
+    f = PlaceFilter.from_hierarchy(ph, stay_probability=0.8)
+    f.belief[:] = 0.0
+    f.belief[f.places.index("4/mess")] = 1.0  # the walker is known to be in deck 4's mess
+    est = f.update_levels(_votes("5/mess"))  # a frame that looks like deck 5's mess
+    deck = dict(est.levels[0].distribution)
+    assert deck.get("5", 0.0) == 0.0 and deck["4"] == pytest.approx(1.0)
+    # through the stairs the walker may change deck: 4/mess -> 4/stairs -> 5/stairs -> 5/mess
+    for frame in ("4/stairs", "5/stairs", "5/mess", "5/mess", "5/mess"):
+        est = f.update_levels(_votes(frame))
+    assert est.levels[0].value == "5" and est.levels[0].probability > 0.5
+
+
+def test_learned_crossing_from_a_gallery_walk():
+    ph = _hierarchy([[("4", "mess"), ("5", "mess")]])  # a gallery video went from deck 4 to deck 5 in the mess
+    t = walk_transitions(ph)
+    assert t.n_level_crossings == 1
+    assert t.matrix[t.places.index("4/mess"), t.places.index("5/mess")] > 0
+    t2 = walk_transitions(ph, exclude_walks=["walk0"])  # held out: nothing learned from it
+    assert t2.matrix[t2.places.index("4/mess"), t2.places.index("5/mess")] == 0.0
+
+
+def test_deck_unknown_until_evidence_or_a_hint_separates_the_decks():
+    ph = _hierarchy([], reliability=(0.0, 0.9))  # deck votes carry no information, area votes do
+    f = PlaceFilter.from_hierarchy(ph, stay_probability=0.95)
+    for _ in range(5):
+        est = f.update_levels({"4/pump room": 0.5, "5/pump room": 0.5})
+    assert est.levels[1].value == "pump room" and est.settled[1]
+    assert not est.settled[0]
+    assert est.describe() == "pump room, deck unknown"
+    est = f.update_levels({"4/pump room": 0.5, "5/pump room": 0.5}, priors={"deck": {"4": 1.0}})  # a hint
+    assert est.settled[0] and est.levels[0].value == "4"
+    assert est.describe() == "pump room, 4"
+
+
+def test_bad_priors_are_clear_errors():
+    f = PlaceFilter.from_hierarchy(_hierarchy([]))
+    with pytest.raises(ValueError, match="unknown level 'floor'"):
+        f.update_levels({}, priors={"floor": {"4": 1.0}})
+    with pytest.raises(ValueError, match="unknown deck '9'"):
+        f.update_levels({}, priors={"deck": {"9": 1.0}})
+    with pytest.raises(ValueError, match="weight 0"):
+        f.update_levels({}, priors={"deck": {"4": 0.0}})
+
+
+def test_stay_probability_is_learned_from_walks():
+    ph = _hierarchy([[("4", "mess")] * 10, [("5", "stairs")] * 10])
+    t = walk_transitions(ph)
+    assert t.n_walks == 2 and t.n_steps == 18 and t.n_moves == 0
+    assert t.stay == pytest.approx(1.0 - 1.0 / 10)  # capped: a walk may always leave
