@@ -302,12 +302,20 @@ def _parser() -> argparse.ArgumentParser:
                    help="write the builder's metadata CSV (image,place[,x,y,z]) for the gallery and exit")
     p.add_argument("--data-root", default=None, help="folder holding the datasets (default: $VFOREST_DATA, "
                                                       "else ../shared/datasets beside the project)")
-    p.add_argument("--protocol", default="given", choices=PROTOCOLS)
+    p.add_argument("--protocol", default="given", choices=PROTOCOLS + ("walk",),
+                   help="given | cross-clip | walk (each held-out video as a walk, see vforest.builder.walk_eval)")
+    p.add_argument("--levels", default=None, metavar="NAMES",
+                   help="CSV datasets: the place levels (as for vforest build --levels)")
+    p.add_argument("--filter-level", default=None, metavar="LEVEL",
+                   help="walk protocol: the level given as a filter in its 'filter' mode (default: the coarsest "
+                        "level with several values)")
+    p.add_argument("--limit-walks", type=int, default=None, metavar="N", help="walk protocol: at most N walks (evenly spread)")
     p.add_argument("--clusters", type=int, default=None, help="visit the L nearest clusters (default: the SDK's)")
     p.add_argument("--strategy", default=None, choices=["nearest", "l-nearest", "budget"])
     p.add_argument("--budget-ms", type=float, default=None)
     p.add_argument("--metric", default="l1", choices=["l1", "l2"])
-    p.add_argument("--top-k", type=int, default=10)
+    p.add_argument("--top-k", type=int, default=None,
+                   help="hits per query (default 10; walk protocol: 5, the SDK default its calibration used)")
     p.add_argument("--limit", type=int, default=None, help="evaluate at most N queries (evenly spread)")
     p.add_argument("--model", default=None, help="ONNX model, for bundles built without an embedded model")
     p.add_argument("--threads", type=int, default=2)
@@ -322,6 +330,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Optional[list[str]] = None) -> int:
     args = _parser().parse_args(argv)
+    if args.top_k is None:
+        args.top_k = 5 if args.protocol == "walk" else 10
     if args.top_k < 1:
         raise EvalError("--top-k must be >= 1")
     if args.clusters is not None and args.clusters < 1:
@@ -330,7 +340,9 @@ def main(argv: Optional[list[str]] = None) -> int:
         jdir = os.path.dirname(os.path.abspath(args.json))
         if not os.path.isdir(jdir):
             raise EvalError(f"folder for --json does not exist: {jdir}")
-    ds = load_dataset(args.dataset, args.data_root, protocol=args.protocol).limit(args.limit)
+    if args.protocol == "walk":
+        return _main_walk(args)
+    ds = load_dataset(args.dataset, args.data_root, protocol=args.protocol, levels=args.levels).limit(args.limit)
     if args.write_build_csv:
         n = write_build_csv(ds, args.write_build_csv)
         print(f"wrote {args.write_build_csv}: {n} gallery images; build with\n"
@@ -364,6 +376,22 @@ def main(argv: Optional[list[str]] = None) -> int:
         with open(tmp, "w") as fh:
             json.dump(res, fh, indent=2, sort_keys=True)
         os.replace(tmp, args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _main_walk(args) -> int:
+    from vforest.builder.walk_eval import evaluate_walks, format_walk_table, write_json
+
+    if not args.bundle:
+        raise EvalError("--bundle is required for --protocol walk")
+    ds = load_dataset(args.dataset, args.data_root, protocol="given", levels=args.levels)
+    res = evaluate_walks(ds, args.bundle, top_k=args.top_k, visit=args.clusters, filter_level=args.filter_level,
+                         limit_walks=args.limit_walks, model_path=args.model, threads=args.threads,
+                         progress=not args.quiet)
+    print(format_walk_table(res))
+    if args.json:
+        write_json(res, args.json)
         print(f"wrote {args.json}")
     return 0
 

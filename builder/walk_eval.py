@@ -1,0 +1,228 @@
+"""`vforest eval --protocol walk`: each held-out video is a walk, in frame order, against a gallery
+without that video.
+
+For every video that holds query frames, all its frames (gallery and query split) are queried in
+frame order through the SDK (``Index.describe`` + ``Index.search``), with the video's own images
+excluded from the ranking (``exclude=``) and from the walk model (``PlaceFilter.from_index(...,
+exclude_walks=[video])``).  Each frame is searched
+
+* ``none``: without any hint;
+* ``filter``: with the true value of the coarsest informative level as a filter
+  (``where={"floor": truth}``) and the same value as the walk model's prior, as an app that knows
+  the deck from the work order would.
+
+The two searches of a frame run back to back in alternating order, so their timings are
+interleaved query by query.  Reported per mode and level: per-frame R@1 raw (the result's level
+answer) and smoothed (the walk model's), the frames until the walk first holds a correct settled
+answer, how often a settled answer is wrong, and the calibration (reliability table, expected
+calibration error) of the single-frame per-level probabilities.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections import defaultdict
+from typing import Optional, Sequence
+
+import numpy as np
+
+from vforest.builder.datasets import Dataset, Item
+
+
+class WalkEvalError(ValueError):
+    """The walk protocol cannot run on this dataset / bundle."""
+
+
+def dataset_walks(dataset: Dataset) -> list[tuple[str, list[Item]]]:
+    """(video, frames in frame order) for every video that holds a query frame."""
+    frames: dict[str, list[Item]] = defaultdict(list)
+    with_query = set()
+    for it in list(dataset.gallery) + list(dataset.queries):
+        if it.clip is None:
+            raise WalkEvalError(f"dataset {dataset.name!r} has no clip (video) ids; the walk protocol needs them")
+        frames[it.clip].append(it)
+        if it.split == "query":
+            with_query.add(it.clip)
+    return [(c, sorted(frames[c], key=lambda it: it.source)) for c in sorted(with_query)]
+
+
+def _calibration(probs: list[float], correct: list[bool], bins: int = 10) -> dict:
+    p = np.asarray(probs, np.float64)
+    y = np.asarray(correct, np.float64)
+    if p.size == 0:
+        return {"ece": None, "bins": []}
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    idx = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
+    rows, ece = [], 0.0
+    for b in range(bins):
+        m = idx == b
+        if not m.any():
+            continue
+        conf, acc = float(p[m].mean()), float(y[m].mean())
+        ece += m.mean() * abs(conf - acc)
+        rows.append({"range": [float(edges[b]), float(edges[b + 1])], "n": int(m.sum()), "mean_p": conf, "accuracy": acc})
+    return {"ece": float(ece), "mean_p": float(p.mean()), "accuracy": float(y.mean()), "bins": rows}
+
+
+def _search(index, feats, **kw):
+    if feats is None:  # runtime without the describe/search split
+        raise WalkEvalError("this SDK has no Index.describe/search")
+    return index.search(feats, **kw)
+
+
+def evaluate_walks(dataset: Dataset, bundle_path: str | os.PathLike, *, top_k: int = 5, visit: Optional[int] = None,
+                   filter_level: Optional[str] = None, limit_walks: Optional[int] = None, model_path=None,
+                   threads: int = 2, progress: bool = False) -> dict:
+    """Run the walk protocol (see the module doc); returns a JSON-friendly dict."""
+    from vforest.sdk import Index, PlaceFilter
+
+    walks = dataset_walks(dataset)
+    if limit_walks is not None and limit_walks < len(walks):
+        pick = np.unique(np.linspace(0, len(walks) - 1, limit_walks).round().astype(int))
+        walks = [walks[i] for i in pick]
+    index = Index.open(bundle_path, model_path=model_path, threads=threads)
+    try:
+        ph = index.hierarchy
+        if ph is None:
+            raise WalkEvalError(f"{bundle_path}: the bundle has no place levels (build it with --levels)")
+        names = list(ph.level_names)
+        if filter_level is None:  # the coarsest level with more than one value (the deck)
+            filter_level = next((n for n, v in zip(names, ph.values) if len(v) > 1), names[0])
+        if filter_level not in names:
+            raise WalkEvalError(f"--filter-level {filter_level!r} is not a level of the bundle ({', '.join(names)})")
+        flv = names.index(filter_level)
+        sources = [r.source for r in index.images]
+        to_gallery = dataset.map_bundle_sources(sources)
+        bundle_of_clip: dict[str, list[int]] = defaultdict(list)
+        for b, g in enumerate(to_gallery):
+            if g >= 0 and dataset.gallery[int(g)].clip is not None:
+                bundle_of_clip[dataset.gallery[int(g)].clip].append(b)
+        modes = ("none", "filter")
+        rec = {m: defaultdict(list) for m in modes}  # per-frame records
+        first_ok = {m: [] for m in modes}
+        timing = {m: [] for m in modes}
+        total_ms = {m: [] for m in modes}
+        describe_ms = []
+        n_frames = 0
+        for wi, (clip, frames) in enumerate(walks):
+            excl = bundle_of_clip.get(clip, [])
+            filters = {m: PlaceFilter.from_index(index, exclude_walks=[clip]) for m in modes}
+            first = {m: None for m in modes}
+            for fi, it in enumerate(frames):
+                if len(it.levels) != len(names):
+                    raise WalkEvalError(f"{it.source}: dataset levels {it.levels} do not match the bundle's {names}")
+                truth = it.levels
+                feats = index.describe(it.path)
+                describe_ms.append(float(sum(v for k, v in feats.timings.items() if k != "total")))
+                order = modes if (n_frames % 2 == 0) else tuple(reversed(modes))
+                results = {}
+                for m in order:
+                    kw = dict(top_k=top_k, visit=visit, exclude=excl or None)
+                    if m == "filter":
+                        kw["where"] = {filter_level: truth[flv]}
+                    t0 = time.perf_counter()
+                    results[m] = _search(index, feats, **kw)
+                    timing[m].append((time.perf_counter() - t0) * 1000.0)
+                    total_ms[m].append(results[m].timings.total)
+                for m in modes:
+                    res = results[m]
+                    pri = {filter_level: {truth[flv]: 1.0}} if m == "filter" else None
+                    est = filters[m].update_from_result(res, priors=pri)
+                    raw_levels = res.levels
+                    r = rec[m]
+                    for lv, name in enumerate(names):
+                        raw_ok = raw_levels[lv].value == truth[lv]
+                        r[f"raw_{name}"].append(raw_ok)
+                        r[f"raw_p_{name}"].append(raw_levels[lv].probability)
+                        r[f"smooth_{name}"].append(est.levels[lv].value == truth[lv])
+                        r[f"settled_{name}"].append(est.settled[lv])
+                        r[f"settled_wrong_{name}"].append(est.settled[lv] and est.levels[lv].value != truth[lv])
+                    place_truth = "/".join(truth)
+                    r["raw_place"].append(all(raw_levels[lv].value == truth[lv] for lv in range(len(names))))
+                    smooth_place = all(est.levels[lv].value == truth[lv] for lv in range(len(names)))
+                    r["smooth_place"].append(smooth_place)
+                    settled = all(est.settled)
+                    r["settled_place"].append(settled)
+                    r["settled_wrong_place"].append(settled and not smooth_place)
+                    r["top_hit_place"].append(bool(res.hits) and res.hits[0].place == place_truth)
+                    if first[m] is None and settled and smooth_place:
+                        first[m] = fi + 1
+                n_frames += 1
+            for m in modes:
+                first_ok[m].append({"walk": clip, "frames": len(frames), "first_correct_settled": first[m]})
+            if progress:
+                print(f"  walk {wi + 1}/{len(walks)} {clip}: {len(frames)} frames", file=sys.stderr, flush=True)
+        out = {"dataset": dataset.name, "bundle": os.fspath(bundle_path), "levels": names,
+               "filter_level": filter_level, "n_walks": len(walks), "n_frames": n_frames, "top_k": top_k,
+               "visit": visit, "reliability": dict(zip(names, [float(x) for x in ph.reliability])), "modes": {}}
+        for m in modes:
+            r = rec[m]
+            per = {}
+            for key in ["place"] + names:
+                per[key] = {
+                    "raw_r1": float(np.mean(r[f"raw_{key}"])),
+                    "smoothed_r1": float(np.mean(r[f"smooth_{key}"])),
+                    "settled_fraction": float(np.mean(r[f"settled_{key}"])),
+                    "settled_wrong_fraction": float(np.mean(r[f"settled_wrong_{key}"])),
+                }
+            for name in names:
+                per[name]["calibration"] = _calibration(r[f"raw_p_{name}"], r[f"raw_{name}"])
+            firsts = [w["first_correct_settled"] for w in first_ok[m]]
+            got = [f for f in firsts if f is not None]
+            out["modes"][m] = {
+                "per_level": per,
+                "top_hit_place_r1": float(np.mean(r["top_hit_place"])),
+                "walks_settled_correct": len(got),
+                "frames_to_correct_settled": {"median": float(np.median(got)) if got else None,
+                                              "mean": float(np.mean(got)) if got else None},
+                "walks": first_ok[m],
+                "search_ms": {"p50": float(np.median(timing[m])), "mean": float(np.mean(timing[m]))},
+                "result_total_ms_p50": float(np.median(total_ms[m])),
+            }
+        t_none, t_filter = np.asarray(timing["none"]), np.asarray(timing["filter"])
+        out["filtered_over_unfiltered"] = {
+            "search_ratio_of_medians": float(np.median(t_filter) / max(np.median(t_none), 1e-9)),
+            "search_ratio_of_means": float(t_filter.mean() / max(t_none.mean(), 1e-9)),
+            "with_describe_ratio_of_means": float((t_filter.mean() + np.mean(describe_ms))
+                                                  / max(t_none.mean() + np.mean(describe_ms), 1e-9)),
+            "describe_ms_mean": float(np.mean(describe_ms)),
+        }
+        return out
+    finally:
+        index.close()
+
+
+def format_walk_table(res: dict) -> str:
+    names = ["place"] + list(res["levels"])
+    lines = [f"walk protocol: {res['dataset']}, {res['n_walks']} walks, {res['n_frames']} frames; bundle {res['bundle']}",
+             f"  per-level reliability (build-time calibration): {res['reliability']}"]
+    for m, r in res["modes"].items():
+        label = "no hint" if m == "none" else f"{res['filter_level']} given as filter"
+        lines.append(f"  [{label}]")
+        lines.append(f"    {'level':<10} {'raw R@1':>8} {'smoothed':>9} {'settled':>8} {'settled&wrong':>14}")
+        for k in names:
+            p = r["per_level"][k]
+            lines.append(f"    {k:<10} {100 * p['raw_r1']:7.1f}% {100 * p['smoothed_r1']:8.1f}% "
+                         f"{100 * p['settled_fraction']:7.1f}% {100 * p['settled_wrong_fraction']:13.1f}%")
+        f = r["frames_to_correct_settled"]
+        lines.append(f"    walks reaching a correct settled place: {r['walks_settled_correct']}/{res['n_walks']}"
+                     + (f", after {f['median']:.0f} frames (median)" if f["median"] is not None else ""))
+        for k in res["levels"]:
+            c = r["per_level"][k]["calibration"]
+            if c["ece"] is not None:
+                lines.append(f"    calibration {k}: mean p {c['mean_p']:.3f} vs accuracy {c['accuracy']:.3f}, ECE {c['ece']:.3f}")
+        lines.append(f"    search p50 {r['search_ms']['p50']:.2f} ms")
+    fr = res["filtered_over_unfiltered"]
+    lines.append(f"  filtered / unfiltered search time: {fr['search_ratio_of_means']:.2f}x (means), "
+                 f"{fr['search_ratio_of_medians']:.2f}x (medians); with describe {fr['with_describe_ratio_of_means']:.2f}x")
+    return "\n".join(lines)
+
+
+def write_json(res: dict, path: str) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(res, fh, indent=2, sort_keys=True)
+    os.replace(tmp, path)
