@@ -276,6 +276,9 @@ class Index:
             self._n_words.append(int(_field(info, "n_words", 2)))
         self._cost = _CostModel()
         self._clusters = _ClusterCache(bundle, cache_bytes)
+        self._levels_lock = threading.Lock()
+        self._hierarchy: Any = None  # PlaceHierarchy, built on first use (opening stays O(1))
+        self._filters: Any = None  # FilterCompiler, likewise
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -382,6 +385,29 @@ class Index:
     def images(self) -> list:
         return list(self._bundle.images())
 
+    @property
+    def hierarchy(self):
+        """The bundle's place hierarchy (:class:`~vforest.sdk.hierarchy.PlaceHierarchy`), or None."""
+        if self._hierarchy is None and self._bundle.hierarchy is not None:
+            from vforest.sdk.hierarchy import PlaceHierarchy
+
+            with self._levels_lock:
+                if self._hierarchy is None:
+                    self._hierarchy = PlaceHierarchy.from_bundle(self._bundle)
+        return self._hierarchy
+
+    def _compile_where(self, where):
+        if where is None:
+            return None
+        if self._filters is None:
+            from vforest.sdk.filters import FilterCompiler
+
+            ph = self.hierarchy
+            with self._levels_lock:
+                if self._filters is None:
+                    self._filters = FilterCompiler(ph, self._ranges, self._n_images)
+        return self._filters.compile(where)
+
     def cache_stats(self) -> dict:
         """The cluster cache: ``bytes`` held, ``cap``, ``entries``, ``hits``, ``misses`` (since open).
 
@@ -475,6 +501,7 @@ class Index:
         *,
         metric: str = "l1",
         exclude: Optional[Iterable[int]] = None,
+        where: Optional[dict] = None,
     ) -> QueryResult:
         """Answer one query.
 
@@ -499,6 +526,7 @@ class Index:
             raise QueryError(f"unknown metric {metric!r}; use 'l1' or 'l2'")
         strategy, l_max = self._resolve(strategy, clusters, budget_ms)
         excluded = self._check_exclude(exclude)
+        filt = self._compile_where(where)
         deadline = t_start + budget_ms / 1000.0 if budget_ms is not None else None
 
         t = {s: 0.0 for s in ("decode_resize", "cnn", "sift", "routing", "descent", "scoring", "merge")}
@@ -525,6 +553,8 @@ class Index:
         # routing
         dist = self._distances(g, self._centroids, self._route_distance)
         order = np.lexsort((np.arange(len(dist)), dist))  # ties -> lower cluster id
+        if filt is not None:  # skip clusters without a matching image
+            order = order[filt.cluster_any[order]]
         t4 = time.perf_counter()
         t["routing"] = (t4 - t3) * 1000.0
 
@@ -534,7 +564,9 @@ class Index:
         per_cluster: list[tuple[int, Any, np.ndarray, np.ndarray]] = []
         postings_total = 0
 
-        if n_kp == 0:
+        if len(order) == 0:
+            global_reason = "no database image matches the filter"
+        elif n_kp == 0:
             global_reason = "no SIFT keypoints in the query image; ranked by the global descriptor only"
             visited = [int(c) for c in order[:l_max]] if strategy != "budget" else [int(order[0])]
         elif deadline is not None and time.perf_counter() >= deadline:
@@ -559,7 +591,8 @@ class Index:
                 words = quantize(cl.tree, desc)
                 word_ids, weights = bow_vector(words, cl.idf)
                 tc1 = time.perf_counter()
-                loc, raw = score_cluster(cl, word_ids, weights, metric=metric)
+                bitmap = filt.cluster_bitmap(start, count) if filt is not None else None
+                loc, raw = score_cluster(cl, word_ids, weights, metric=metric, image_mask=bitmap)
                 tc2 = time.perf_counter()
                 t["descent"] += (tc1 - tc0) * 1000.0
                 t["scoring"] += (tc2 - tc1) * 1000.0
@@ -584,10 +617,15 @@ class Index:
                                 "ranked by the global descriptor only"
         if global_reason is not None:
             cand_idx, cand_scores = self._global_rank(g, visited)
+        if filt is not None and len(cand_idx):
+            keep = filt.image_mask[cand_idx]
+            cand_idx, cand_scores = cand_idx[keep], cand_scores[keep]
         if excluded is not None and len(cand_idx):
             keep = ~np.isin(cand_idx, excluded)
             cand_idx, cand_scores = cand_idx[keep], cand_scores[keep]
         hits, place, confidence, votes = self._hits_and_vote(cand_idx, cand_scores, top_k)
+        ph = self.hierarchy
+        levels = ph.estimate(votes, filt.level_priors if filt is not None else None) if ph is not None else ()
         t6 = time.perf_counter()
         t["merge"] = (t6 - t5) * 1000.0
         t["total"] = (t6 - t_start) * 1000.0
@@ -607,6 +645,7 @@ class Index:
             budget_ms=float(budget_ms) if budget_ms is not None else None,
             postings_touched=postings_total,
             votes=votes,
+            levels=levels,
         )
         if tracer is not None:
             keypoints = feats.keypoints

@@ -97,6 +97,16 @@ class QueryResult:
     budget_ms: Optional[float] = None
     postings_touched: int = 0
     votes: dict = field(default_factory=dict, compare=False)  # place -> vote share, best first
+    # place hierarchy (bundles built with --levels): the answer and its calibrated probability per level,
+    # coarse to fine (vforest.sdk.hierarchy.LevelEstimate); () for flat bundles
+    levels: tuple = field(default=(), compare=False)
+
+    def level(self, name: str):
+        """The :class:`~vforest.sdk.hierarchy.LevelEstimate` of level ``name`` (KeyError when absent)."""
+        for e in self.levels:
+            if e.level == name:
+                return e
+        raise KeyError(name)
 
     @property
     def top(self) -> Optional[Hit]:
@@ -122,4 +132,5 @@ class QueryResult:
             "n_keypoints": self.n_keypoints,
             "postings_touched": self.postings_touched,
             "timings_ms": self.timings.as_dict(),
+            "levels": [e.to_dict() for e in self.levels],
         }

@@ -294,8 +294,12 @@ def score_cluster(
     word_ids: np.ndarray,
     weights: np.ndarray,
     metric: str = "l1",
+    image_mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Score a query bag of words against every image of one cluster via its inverted file.
+
+    ``image_mask`` (optional, (image_count,) bool by cluster-local index): a filter's per-cluster
+    bitmap; postings of images outside it are dropped before scoring.
 
     Parameters
     ----------
@@ -337,6 +341,11 @@ def score_cluster(
     if qn <= 0:
         return empty
     imgs, dw, qw = _gather_postings(cluster, word_ids, weights)
+    if image_mask is not None and imgs.size:
+        if image_mask.shape != (int(cluster.image_count),):
+            raise VocabularyError(f"image_mask: shape {image_mask.shape}, expected ({int(cluster.image_count)},)")
+        keep = image_mask[imgs]
+        imgs, dw, qw = imgs[keep], dw[keep], qw[keep]
     if imgs.size == 0:
         return empty
     count = int(cluster.image_count)

@@ -209,3 +209,78 @@ def test_reader_bounds_hierarchy_fields(built_columns, tmp_path):
         with open_bundle(crafted) as b:
             with pytest.raises(CorruptBundleError, match="image_values"):
                 b.hierarchy
+
+
+# ------------------------------------------------------------------------------------------ where=
+def _deck_of(idx, i: int) -> str:
+    h = idx.bundle.hierarchy
+    return h.values[1][int(h.image_values[i, 1])]
+
+
+def test_where_never_returns_a_non_matching_image(built_columns, decks):
+    from vforest.sdk import Index
+
+    out, _ = built_columns
+    root, rows = decks
+    with Index.open(out) as idx:
+        for r in rows[::2]:
+            path = str(root / r["image"])
+            for where, allowed in (({"deck": "4"}, {"4"}), ({"deck": ["5"]}, {"5"}),
+                                   ({"deck": {"4": 0.0, "5": 1.0}}, {"5"}), ({"deck": ["4", "5"], "site": "A"}, {"4", "5"})):
+                res = idx.query(path, top_k=10, where=where)
+                assert res.hits, where
+                assert {_deck_of(idx, h.image_index) for h in res.hits} <= allowed
+                deck = res.level("deck")
+                assert deck.value in allowed and {v for v, p in deck.distribution if p > 0} <= allowed
+            res = idx.query(path, top_k=10, where={"area": "mess", "deck": "5"})
+            assert all(h.place == "A/5/mess" for h in res.hits)
+
+
+def test_where_honours_the_budget(built_columns, decks):
+    from vforest.sdk import Index
+
+    out, _ = built_columns
+    root, rows = decks
+    with Index.open(out) as idx:
+        path = str(root / rows[1]["image"])
+        res = idx.query(path, top_k=10, budget_ms=1e-3, where={"deck": "5"})  # spent before the search
+        assert res.budget_exhausted and res.budget_ms == pytest.approx(1e-3)
+        assert res.hits and all(_deck_of(idx, h.image_index) == "5" for h in res.hits)
+        res = idx.query(path, top_k=10, budget_ms=10_000, where={"deck": "5"})
+        assert not res.budget_exhausted
+        assert all(_deck_of(idx, h.image_index) == "5" for h in res.hits)
+
+
+def test_where_with_an_unknown_key_or_value_is_a_clear_error(built_columns, decks, tmp_path):
+    from vforest.sdk import Index
+    from vforest.sdk.index import QueryError
+
+    out, _ = built_columns
+    root, rows = decks
+    path = str(root / rows[0]["image"])
+    with Index.open(out) as idx:
+        with pytest.raises(QueryError, match=r"unknown filter key 'floor'; this bundle's levels are: site, deck, area") as e:
+            idx.query(path, where={"floor": "4"})
+        assert "\n" not in str(e.value)
+        with pytest.raises(QueryError, match=r"no database image has deck='7'"):
+            idx.query(path, where={"deck": "7"})
+        with pytest.raises(QueryError, match="mapping"):
+            idx.query(path, where="deck=4")
+        with pytest.raises(QueryError, match="prior weight"):
+            idx.query(path, where={"deck": {"4": -1}})
+
+
+def test_where_on_a_bundle_without_levels_is_a_clear_error(tmp_path, decks, vgg16_gem64):
+    from vforest.sdk import Index
+    from vforest.sdk.index import QueryError
+
+    root, rows = decks
+    csv_path = _write(tmp_path / "flat.csv", [dict(r, place=r["area"]) for r in rows], ["image", "place"])
+    out = tmp_path / "flat.vfb"
+    build_bundle(root, out, metadata_csv=csv_path, model_path=vgg16_gem64[0], config=_cfg(levels=()), progress=False)
+    with Index.open(out) as idx:
+        assert idx.hierarchy is None
+        res = idx.query(str(root / rows[0]["image"]))
+        assert res.levels == ()
+        with pytest.raises(QueryError, match="--levels"):
+            idx.query(str(root / rows[0]["image"]), where={"deck": "4"})
