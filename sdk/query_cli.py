@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--model", default=None, metavar="PATH",
                     help="ONNX model, for bundles without an embedded one (must be the bundle's model)")
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads (default 2)")
+    ap.add_argument("--where", action="append", default=[], metavar="LEVEL=VALUE",
+                    help="only return images whose place level matches (bundles built with --levels): deck=4, "
+                         "deck=4,5 (several), deck=4:0.7,5:0.3 (prior per value); repeat for several levels")
     ap.add_argument("--json", action="store_true", help="print one JSON document instead of text")
     ap.add_argument("--trace", default=None, metavar="FILE.rrd", help="write a Rerun recording of the queries")
     ap.add_argument("--image-root", default=None, metavar="DIR",
@@ -72,6 +75,12 @@ def format_result(name: str, res: QueryResult) -> str:
     lines.append("  " + ", ".join(notes))
     if res.used_global_only:
         lines.append(f"  note: {res.global_only_reason}")
+    if res.levels:
+        from vforest.sdk.hierarchy import describe_levels
+
+        lines.append(f"  levels: {describe_levels(res.levels)}  ("
+                     + "; ".join(f"{e.level} " + ", ".join(f"{v} {p:.2f}" for v, p in e.distribution[:3]) for e in res.levels)
+                     + ")")
     for h in res.hits:
         pos = ""
         if h.position is not None:
@@ -98,13 +107,16 @@ def main(argv: Optional[list[str]] = None) -> int:
     failures = 0
     out_json = []
     try:
+        from vforest.sdk.filters import parse_where_args
+
+        where = parse_where_args(args.where) if args.where else None
         with Index.open(args.bundle, model_path=args.model, threads=args.threads) as index:
             if args.trace:
                 tracer = _open_tracer(args.trace, args.image_root)
             for img in args.images:
                 try:
                     res = index.query(img, top_k=args.top_k, clusters=args.clusters, budget_ms=args.budget_ms,
-                                      strategy=args.strategy, tracer=tracer, metric=args.metric)
+                                      strategy=args.strategy, tracer=tracer, metric=args.metric, where=where)
                 except ImageError as exc:
                     failures += 1
                     if args.json:

@@ -284,3 +284,19 @@ def test_where_on_a_bundle_without_levels_is_a_clear_error(tmp_path, decks, vgg1
         assert res.levels == ()
         with pytest.raises(QueryError, match="--levels"):
             idx.query(str(root / rows[0]["image"]), where={"deck": "4"})
+
+
+def test_cli_where(built_columns, decks, capsys):
+    from vforest.sdk.query_cli import main as query_main
+
+    out, _ = built_columns
+    root, rows = decks
+    img = str(root / rows[0]["image"])
+    assert query_main([str(out), img, "--where", "deck=5", "--top-k", "4"]) == 0
+    text = capsys.readouterr().out
+    assert "levels:" in text
+    hits = [ln for ln in text.splitlines() if ln.strip().startswith("#")]
+    assert hits and all("A/5/" in ln for ln in hits)
+    assert query_main([str(out), img, "--where", "decks=5"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown filter key 'decks'" in err and len(err.strip().splitlines()) == 1
