@@ -67,9 +67,15 @@ def _calibration(probs: list[float], correct: list[bool], bins: int = 10) -> dic
     return {"ece": float(ece), "mean_p": float(p.mean()), "accuracy": float(y.mean()), "bins": rows}
 
 
-def _search(index, feats, **kw):
-    if feats is None:  # runtime without the describe/search split
-        raise WalkEvalError("this SDK has no Index.describe/search")
+def _describe(index, path):
+    """Index.describe when the runtime has the describe/search split, else None (query per mode)."""
+    return index.describe(path) if hasattr(index, "describe") else None
+
+
+def _search(index, feats, path, **kw):
+    if feats is None:  # older runtime: describe again inside query
+        kw["clusters"] = kw.pop("visit", None)
+        return index.query(path, **kw)
     return index.search(feats, **kw)
 
 
@@ -115,8 +121,9 @@ def evaluate_walks(dataset: Dataset, bundle_path: str | os.PathLike, *, top_k: i
                 if len(it.levels) != len(names):
                     raise WalkEvalError(f"{it.source}: dataset levels {it.levels} do not match the bundle's {names}")
                 truth = it.levels
-                feats = index.describe(it.path)
-                describe_ms.append(float(sum(v for k, v in feats.timings.items() if k != "total")))
+                t0 = time.perf_counter()
+                feats = _describe(index, it.path)
+                describe_ms.append((time.perf_counter() - t0) * 1000.0)
                 order = modes if (n_frames % 2 == 0) else tuple(reversed(modes))
                 results = {}
                 for m in order:
@@ -124,8 +131,10 @@ def evaluate_walks(dataset: Dataset, bundle_path: str | os.PathLike, *, top_k: i
                     if m == "filter":
                         kw["where"] = {filter_level: truth[flv]}
                     t0 = time.perf_counter()
-                    results[m] = _search(index, feats, **kw)
-                    timing[m].append((time.perf_counter() - t0) * 1000.0)
+                    results[m] = _search(index, feats, it.path, **kw)
+                    wall = (time.perf_counter() - t0) * 1000.0
+                    # the search stages only (routing .. merge), whichever runtime
+                    timing[m].append(float(results[m].timings.search) if feats is None else wall)
                     total_ms[m].append(results[m].timings.total)
                 for m in modes:
                     res = results[m]

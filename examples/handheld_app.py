@@ -34,6 +34,32 @@ def walk_frames():
             yield f"glitch({odd['image']})", row["place"], bad
 
 
+def deck_walk(index, budget_ms: float, visit: int) -> None:
+    """The walk model on look-alike floors: a walk along floor 4's hallway, which looks like floor 3's.
+
+    It starts "floor unknown" (the frames tell the area, not the floor) and settles when a hint
+    arrives: here, at the fourth frame, the work order says floor 4 (an app could equally pass a
+    barometer estimate as weights per floor)."""
+    from vforest.sdk import PlaceFilter
+
+    if index.hierarchy is None:
+        print("\n(walk model: this bundle has no place levels; build it with --levels floor,area)")
+        return
+    rows = [r for r in csv.DictReader(open(DATA / "queries.csv", newline="")) if r["place"] == "floor4/hallway"]
+    frames = [(r["image"], cv2.imread(str(DATA / "queries" / r["image"]))) for r in rows]
+    frames = frames + frames[::-1]  # walk along the hallway and back
+    walk = PlaceFilter.from_index(index)
+    print(f"\nwalk model ({walk.walk.transit_places} stairs/lift places, stay probability {walk.stay:.3f} learned "
+          f"from {walk.walk.n_walks} gallery walks); truth floor4/hallway")
+    print(f"{'frame':<40} {'single frame':<36} {'walk model':<28}")
+    for i, (name, img) in enumerate(frames):
+        hint = {"floor": {"floor4": 1.0}} if i == 3 else None
+        res = index.query(img, top_k=5, clusters=visit, budget_ms=budget_ms, strategy="budget")
+        est = walk.update_from_result(res, priors=hint)
+        single = ", ".join(f"{e.level} {e.value} {e.probability:.2f}" for e in reversed(res.levels))
+        print(f"{name:<40} {single:<36} {est.describe():<28}" + ("  <- hint: work order says floor4" if hint else ""))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", type=Path, default=None, help="bundle to use (default: build the quickstart sample)")
@@ -65,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name:<46} {res.place:<24} {est.place:<24} {est.probability:5.2f} "
                   f"{res.timings['total']:6.1f} {len(res.clusters_visited):>7}{cut}")
         print(f"\nraw single-frame answers right: {raw_ok}/{n}; smoothed: {smooth_ok}/{n}  (* = budget cut the search)")
+        deck_walk(index, args.budget_ms, args.visit)
     return 0
 
 

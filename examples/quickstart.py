@@ -42,7 +42,9 @@ def build_sample_index(out: Path, arch: str = "efficientnet-lite0", clusters: in
         t0 = time.perf_counter()
         # 81 frames in 3 clusters: about 27 images per cluster, so 10^3 words per tree
         # (branching 10, depth 3) is plenty; installations of thousands of frames use depth 4.
-        config = BuildConfig.preset("compact", clusters=clusters, depth=depth)
+        # places are floor/area paths: --levels floor,area lets the SDK answer "hallway, floor unknown"
+        config = BuildConfig.preset("compact", clusters=clusters, depth=depth, levels=("floor", "area"),
+                                    level_calibration_queries=40)
         report = build_bundle(DATA / "gallery", bundle_path, metadata_csv=DATA / "gallery.csv", model_path=model_path,
                               config=config, progress=not quiet)
         if not quiet:

@@ -300,3 +300,32 @@ def test_cli_where(built_columns, decks, capsys):
     assert query_main([str(out), img, "--where", "decks=5"]) == 2
     err = capsys.readouterr().err
     assert "unknown filter key 'decks'" in err and len(err.strip().splitlines()) == 1
+
+
+def test_walk_protocol_runs_through_the_sdk(built_columns, decks, tmp_path):
+    from vforest.builder.datasets import load_dataset
+    from vforest.builder.walk_eval import evaluate_walks, format_walk_table
+
+    out, _ = built_columns
+    root, rows = decks
+    # every walk's last frame is a query frame; the gallery is what the bundle holds
+    walk_rows = []
+    for r in rows:
+        clip = r["image"].rsplit("_frame_", 1)[0]
+        last = r["image"].endswith(f"_frame_{FRAMES:06d}.png")
+        walk_rows.append(dict(r, clip=clip, split="query" if last else "gallery"))
+    csv_path = _write(root / "walks.csv", walk_rows, ["image", "site", "deck", "area", "clip", "split"])
+    ds = load_dataset(str(csv_path), levels="site,deck,area")
+    assert ds.level_names == ("site", "deck", "area") and ds.gallery[0].levels[0] == "A"
+    res = evaluate_walks(ds, out, top_k=3)
+    assert res["n_walks"] == len(DECKS) * len(AREAS) and res["n_frames"] == len(rows)
+    assert res["filter_level"] == "deck"  # the coarsest level with several values
+    for mode in ("none", "filter"):
+        per = res["modes"][mode]["per_level"]
+        for key in ("place", "site", "deck", "area"):
+            for v in ("raw_r1", "smoothed_r1", "settled_fraction", "settled_wrong_fraction"):
+                assert 0.0 <= per[key][v] <= 1.0
+        assert per["site"]["raw_r1"] == 1.0
+    # with the deck given, the deck answer is right on every frame
+    assert res["modes"]["filter"]["per_level"]["deck"]["smoothed_r1"] == 1.0
+    assert "filtered / unfiltered" in format_walk_table(res)
