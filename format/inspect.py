@@ -90,6 +90,19 @@ def describe(b: Bundle) -> dict[str, Any]:
             for s in b.sections
         ],
         "checksums": "ok",
+        "hierarchy": _hierarchy_info(b),
+    }
+
+
+def _hierarchy_info(b: Bundle) -> Optional[dict[str, Any]]:
+    hi = b.hierarchy
+    if hi is None:
+        return None
+    return {
+        "levels": [{"name": n, "values": len(v), "reliability": r, "first_values": list(v[:5])}
+                   for n, v, r in zip(hi.level_names, hi.values, hi.reliabilities())],
+        "transit_images": int((hi.image_flags & 1).sum()),
+        "walks": len(hi.walk_names),
     }
 
 
@@ -127,6 +140,11 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
     for i, c in enumerate(info["clusters"]):
         p(f"  {i:>7} {c['image_start']:>8} {c['image_count']:>7} {c['n_words']:>8} {c['n_nodes']:>8} {c['nnz']:>10} "
           f"{c['branching']:>3} {c['depth']:>3} {c['score_mean']:>10.4g} {c['score_std']:>9.4g} {_human(c['decoded_bytes']):>10}")
+    hi = info.get("hierarchy")
+    if hi:
+        p("levels        " + " / ".join(f"{lv['name']} ({lv['values']} values, reliability {lv['reliability']:.2f})"
+                                         for lv in hi["levels"])
+          + f"; {hi['transit_images']} transit images; {hi['walks']} walks")
     p("sections")
     p(f"  {'#':>4} {'name':<34} {'offset':>12} {'stored':>11} {'codec':<5} {'decoded':>11} {'dtype':<4} {'shape':<16} crc32")
     for s in info["sections"]:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from vforest.format import write_bundle
+from vforest.format import FORMAT_VERSION, write_bundle
 from vforest.format.inspect import main
 from vforest.format.testing import make_synthetic_content
 
@@ -27,7 +27,7 @@ def bundle(tmp_path_factory) -> Path:
 def test_inspect_text(bundle, capsys):
     assert main([str(bundle)]) == 0
     out, err = capsys.readouterr()
-    assert "format        1.0" in out and "clusters 2" in out
+    assert f"format        {FORMAT_VERSION[0]}.{FORMAT_VERSION[1]}" in out and "clusters 2" in out
     assert "RANDOM-INIT" in out and "RANDOM-INIT" in err
     assert "cluster/1/inverted.images" in out and "zstd" in out and "checksums     all ok" in out
 
