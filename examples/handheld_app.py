@@ -51,13 +51,13 @@ def deck_walk(index, budget_ms: float, visit: int) -> None:
     walk = PlaceFilter.from_index(index)
     print(f"\nwalk model ({walk.walk.transit_places} stairs/lift places, stay probability {walk.stay:.3f} learned "
           f"from {walk.walk.n_walks} gallery walks); truth floor4/hallway")
-    print(f"{'frame':<40} {'single frame':<36} {'walk model':<28}")
+    print(f"  {'frame':<40} {'single frame':<36} {'walk model':<28}")
     for i, (name, img) in enumerate(frames):
         hint = {"floor": {"floor4": 1.0}} if i == 3 else None
         res = index.query(img, top_k=5, clusters=visit, budget_ms=budget_ms, strategy="budget")
         est = walk.update_from_result(res, priors=hint)
         single = ", ".join(f"{e.level} {e.value} {e.probability:.2f}" for e in reversed(res.levels))
-        print(f"{name:<40} {single:<36} {est.describe():<28}" + ("  <- hint: work order says floor4" if hint else ""))
+        print(f"  {name:<40} {single:<36} {est.describe():<28}" + ("  <- hint: work order says floor4" if hint else ""))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -62,6 +62,11 @@ def test_handheld_app_smooths_a_walk(quickstart):
     m = re.search(r"raw single-frame answers right: (\d+)/17; smoothed: (\d+)/17", out)
     assert m, out
     assert int(m.group(2)) >= 6
+    # the walk model on look-alike floors: unknown floor first, settled on floor4 once the hint arrives
+    walk = out.split("walk model (", 1)[1].splitlines()[2:]
+    assert len(walk) == 6 and all(ln.startswith("  f04_hallway_") for ln in walk), walk
+    assert "floor unknown" in walk[0]
+    assert "<- hint" in walk[3] and all("hallway, floor4" in ln for ln in walk[3:])
 
 
 def test_trace_debugging_writes_a_recording_that_explains_misses(quickstart):
