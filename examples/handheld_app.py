@@ -54,7 +54,7 @@ def deck_walk(index, budget_ms: float, visit: int) -> None:
     print(f"  {'frame':<40} {'single frame':<36} {'walk model':<28}")
     for i, (name, img) in enumerate(frames):
         hint = {"floor": {"floor4": 1.0}} if i == 3 else None
-        res = index.query(img, top_k=5, clusters=visit, budget_ms=budget_ms, strategy="budget")
+        res = index.query(img, top_k=5, visit=visit, budget_ms=budget_ms)
         est = walk.update_from_result(res, priors=hint)
         single = ", ".join(f"{e.level} {e.value} {e.probability:.2f}" for e in reversed(res.levels))
         print(f"  {name:<40} {single:<36} {est.describe():<28}" + ("  <- hint: work order says floor4" if hint else ""))
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
         raw_ok = smooth_ok = n = 0
         print(f"{'frame':<46} {'raw':<24} {'smoothed':<24} {'p':>5} {'ms':>6} {'clusters':>8}")
         for name, truth, frame in walk_frames():
-            res = index.query(frame, top_k=5, clusters=args.visit, budget_ms=args.budget_ms, strategy="budget")
+            res = index.query(frame, top_k=5, visit=args.visit, budget_ms=args.budget_ms)
             est = smoother.update_from_result(res)
             n += 1
             raw_ok += res.place == truth
