@@ -44,6 +44,76 @@ def attach_levels(base: str, out: str, dataset, *, queries: int, seed: int = 0) 
     return rep
 
 
+def markdown(res: dict, command: str) -> str:
+    """The results file: what was run, when, under which load, each target met or missed."""
+    m = res["measured"]
+    none, filt = res["modes"]["none"]["per_level"], res["modes"]["filter"]["per_level"]
+    fr = res["filtered_over_unfiltered"]
+    settled_wrong = max(none["place"]["settled_wrong_fraction"], filt["place"]["settled_wrong_fraction"])
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "**missed**"
+
+    lines = [
+        "# ie_tower walks: hierarchical places, filtered search, the walk model (issue 15)",
+        "",
+        f"Measured {m['started']} on the shared {m['cpu_count']}-core machine, load average "
+        f"{m['loadavg_before'][0]:.1f} before / {m['loadavg_after'][0]:.1f} after (other engineers' jobs ran too; "
+        "timings are noisy, accuracy is exact). Every figure comes from `Index.describe` + `Index.search` "
+        "(the SDK's shipped query path) and `PlaceFilter.from_index`.",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"* Bundle: {res['bundle']} (ie_tower gallery, 2,373 frames; levels {', '.join(res['levels'])}; "
+        f"k = 10 clusters, B10 L3 trees, EfficientNet-Lite0 int8); the SDK's default visit and top_k {res['top_k']}.",
+        f"* Walks: {res['n_walks']} videos that hold query frames, every frame of each (gallery and query split, "
+        f"{res['n_frames']} frames), in frame order; the video's own images are excluded from the ranking and from "
+        "the walk model's learned transitions.",
+        f"* Per-level reliability fitted at build time on held-out gallery frames: {res['reliability']}.",
+    ]
+    if res.get("calibration"):
+        c = res["calibration"]
+        lines.append(f"* Calibration queries: {c['queries']} held-out gallery frames, their own video excluded; their "
+                     f"top-1 per level {c['held_out_top1']}; transit areas (default pattern) {c['transit_areas']}.")
+    lines += ["", "## Per-frame R@1 per level, raw (single frame) and smoothed (walk model)", "",
+              "| mode | level | raw R@1 | smoothed R@1 | settled | settled and wrong |", "|---|---|---|---|---|---|"]
+    for mode, label in (("none", "no hint"), ("filter", f"{res['filter_level']} given as filter")):
+        for k in ["place"] + list(res["levels"]):
+            p = res["modes"][mode]["per_level"][k]
+            lines.append(f"| {label} | {k} | {100 * p['raw_r1']:.1f} % | {100 * p['smoothed_r1']:.1f} % | "
+                         f"{100 * p['settled_fraction']:.1f} % | {100 * p['settled_wrong_fraction']:.1f} % |")
+    lines += ["", "## Frames to a correct settled answer (place: every level settled and right)", ""]
+    for mode in ("none", "filter"):
+        r = res["modes"][mode]
+        f = r["frames_to_correct_settled"]
+        lines.append(f"* {mode}: {r['walks_settled_correct']} of {res['n_walks']} walks reach one; median "
+                     f"{f['median']} frames, mean {f['mean']}" if f["median"] is not None else
+                     f"* {mode}: no walk reaches a correct settled place")
+    lines += ["", "## Calibration of the single-frame per-level probabilities (held-out videos)", "",
+              "| mode | level | mean p of the answer | accuracy | ECE |", "|---|---|---|---|---|"]
+    for mode in ("none", "filter"):
+        for k in res["levels"]:
+            c = res["modes"][mode]["per_level"][k]["calibration"]
+            lines.append(f"| {mode} | {k} | {c['mean_p']:.3f} | {c['accuracy']:.3f} | {c['ece']:.3f} |")
+    area = res["levels"][-1]
+    lines += ["", "## Targets", "", "| target | measured | |", "|---|---|---|",
+              f"| {area} R@1 >= 90 % per frame, smoothed (no hint) | {100 * none[area]['smoothed_r1']:.1f} % | "
+              f"{verdict(none[area]['smoothed_r1'] >= 0.90)} |",
+              f"| place R@1 >= 80 % smoothed, {res['filter_level']} as filter | {100 * filt['place']['smoothed_r1']:.1f} % | "
+              f"{verdict(filt['place']['smoothed_r1'] >= 0.80)} |",
+              f"| place R@1 >= 35 % smoothed, no hint | {100 * none['place']['smoothed_r1']:.1f} % | "
+              f"{verdict(none['place']['smoothed_r1'] >= 0.35)} |",
+              f"| settled-and-wrong <= 5 % of frames (place, worse mode) | {100 * settled_wrong:.1f} % | "
+              f"{verdict(settled_wrong <= 0.05)} |",
+              f"| filtered query <= 1.2x unfiltered (search stages, interleaved per query, mean) | "
+              f"{fr['search_ratio_of_means']:.2f}x (medians {fr['search_ratio_of_medians']:.2f}x; with describe "
+              f"{fr['with_describe_ratio_of_means']:.2f}x) | {verdict(fr['search_ratio_of_means'] <= 1.2)} |",
+              "", "Search p50: no hint {:.2f} ms, filtered {:.2f} ms; describe mean {:.1f} ms.".format(
+                  res["modes"]["none"]["search_ms"]["p50"], res["modes"]["filter"]["search_ms"]["p50"],
+                  fr["describe_ms_mean"]), ""]
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", required=True)
@@ -74,7 +144,8 @@ def main(argv=None) -> int:
     print(table)
     out = Path(args.out)
     (out / "eval_walks.json").write_text(json.dumps(res, indent=2, sort_keys=True))
-    (out / "eval_walks.txt").write_text(table + "\n")
+    (out / "eval_walks.md").write_text(markdown(res, "nice -n 10 .venv/bin/python benchmarks/eval_walks.py "
+                                                + " ".join(argv if argv is not None else sys.argv[1:])) + "\n")
     print(f"wrote {out / 'eval_walks.json'}")
     return 0
 
