@@ -79,6 +79,8 @@ class PlaceFilter:
         self.transition: Optional[np.ndarray] = None  # walk model: (n, n) row-stochastic, else the flat model
         self.hierarchy: Optional[PlaceHierarchy] = None
         self.settle = DEFAULT_SETTLE_PROBABILITY
+        self.walk: Optional["WalkTransitions"] = None  # walk model: what the transitions were learned from
+        self._levels: Optional[np.ndarray] = None  # walk model: (n_places, n_levels) value indices
         self.reset()
 
     def reset(self) -> None:
