@@ -23,6 +23,7 @@ from vforest.sdk.index import (
     QueryError,
     QueryTracer,
 )
+from vforest.sdk.hierarchy import LevelEstimate, PlaceHierarchy
 from vforest.sdk.query import QueryFeatures
 from vforest.sdk.result import Hit, QueryResult, StageTimings
 
@@ -40,6 +41,8 @@ __all__ = [
     "QueryTracer",
     "PlaceFilter",
     "SmoothedPlace",
+    "LevelEstimate",
+    "PlaceHierarchy",
     "METRICS",
     # errors (all subclass ValueError)
     "IndexError_",
