@@ -27,7 +27,7 @@ import os
 import threading
 import time
 from collections import OrderedDict, defaultdict
-from typing import Any, Iterable, Optional, Protocol, runtime_checkable
+from typing import Any, Iterable, Mapping, Optional, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -219,6 +219,9 @@ class Index:
         self._verify_config = (VerifyConfig(top_n=int(vm.top_n), model=vm.geometric_model, threshold_px=float(vm.threshold_px))
                                if vm is not None else VerifyConfig())
         self._fusion, self._fusion_reason = FusionModel.from_verification(vm)
+        self._levels_lock = threading.Lock()
+        self._hierarchy: Any = None  # PlaceHierarchy, built on first use (opening stays O(1))
+        self._filters: Any = None  # FilterCompiler (where=), likewise
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -337,6 +340,30 @@ class Index:
     def images(self) -> list:
         return list(self._bundle.images())
 
+    @property
+    def hierarchy(self):
+        """The bundle's place hierarchy (:class:`~vforest.sdk.hierarchy.PlaceHierarchy`), or None."""
+        if self._hierarchy is None and self._bundle.hierarchy is not None:
+            from vforest.sdk.hierarchy import PlaceHierarchy
+
+            with self._levels_lock:
+                if self._hierarchy is None:
+                    self._hierarchy = PlaceHierarchy.from_bundle(self._bundle)
+        return self._hierarchy
+
+    def _compile_where(self, where):
+        """``where=`` -> a compiled :class:`~vforest.sdk.filters.ImageFilter` (None = no filter)."""
+        if where is None:
+            return None
+        if self._filters is None:
+            from vforest.sdk.filters import FilterCompiler
+
+            ph = self.hierarchy
+            with self._levels_lock:
+                if self._filters is None:
+                    self._filters = FilterCompiler(ph, self._ranges, self._n_images)
+        return self._filters.compile(where)
+
     def cache_stats(self) -> dict:
         """The cluster cache: ``bytes`` held, ``cap``, ``entries``, ``hits``, ``misses`` (since open).
 
@@ -353,7 +380,8 @@ class Index:
     def query(self, image: ImageInput, *, top_k: int = 5, visit: Optional[int] = None,
               budget_ms: Optional[float] = None, metric: str = "l1", exclude: Optional[Iterable[int]] = None,
               global_weight: Optional[float] = None, verify: Optional[int] = None,
-              min_confidence: Optional[float] = None, tracer: Optional[QueryTracer] = None) -> QueryResult:
+              min_confidence: Optional[float] = None, tracer: Optional[QueryTracer] = None,
+              where: Optional[Mapping] = None) -> QueryResult:
         """Answer one query: ``search(describe(image), ...)``.
 
         ``image``: a path or a numpy array (grey, BGR, BGRA; uint8, uint16 or float in [0, 1]; any
@@ -367,6 +395,9 @@ class Index:
         (default: the bundle's fitted top-N; 0 turns verification off).  ``min_confidence``: answer
         ``place=None`` ("not sure", with ``not_sure_reason``) when the confidence is below it.
         ``tracer``: a :class:`QueryTracer` to record the query.
+        ``where``: only images whose place levels match, e.g. ``{"deck": "4"}``, ``{"deck": ["4", "5"]}``
+        or a prior per value ``{"deck": {"4": 0.7, "5": 0.3}}`` (:mod:`vforest.sdk.filters`; bundles built
+        with ``--levels``).
 
         Raises :class:`~vforest.sdk.features.ImageError` (a ValueError) for empty, zero-size or
         undecodable input and :class:`QueryError` for bad arguments.
@@ -374,7 +405,8 @@ class Index:
         options = self._options(top_k=top_k, visit=visit, budget_ms=budget_ms, metric=metric, exclude=exclude,
                                 global_weight=global_weight)
         answer = self._answer_options(verify, min_confidence, None, True)
-        return self._search(self.describe(image), options, tracer, answer)
+        filt = self._compile_where(where)
+        return self._search(self.describe(image), options, tracer, answer, filt)
 
     def describe(self, image: ImageInput) -> QueryFeatures:
         """Stage 1: decode the image, its CNN global descriptor and its local features."""
@@ -395,7 +427,8 @@ class Index:
                budget_ms: Optional[float] = None, metric: str = "l1", exclude: Optional[Iterable[int]] = None,
                global_weight: Optional[float] = None, verify: Optional[int] = None,
                min_confidence: Optional[float] = None, tracer: Optional[QueryTracer] = None,
-               verify_config: Optional[VerifyConfig] = None, fuse: bool = True) -> QueryResult:
+               verify_config: Optional[VerifyConfig] = None, fuse: bool = True,
+               where: Optional[Mapping] = None) -> QueryResult:
         """Stages 2-6 for features from :meth:`describe` (same keywords as :meth:`query`).
 
         ``verify_config`` replaces the bundle's verification settings (``verify`` still sets top-N);
@@ -408,7 +441,8 @@ class Index:
             raise QueryError(f"search() takes the QueryFeatures of Index.describe(), got {type(features).__name__}")
         options = self._options(top_k=top_k, visit=visit, budget_ms=budget_ms, metric=metric, exclude=exclude,
                                 global_weight=global_weight)
-        return self._search(features, options, tracer, self._answer_options(verify, min_confidence, verify_config, fuse))
+        return self._search(features, options, tracer, self._answer_options(verify, min_confidence, verify_config, fuse),
+                            self._compile_where(where))
 
     def _answer_options(self, verify_n, min_confidence, config: Optional[VerifyConfig], fuse_on: bool) -> "_AnswerOptions":
         cfg = config if config is not None else self._verify_config
@@ -431,7 +465,8 @@ class Index:
         except OptionsError as exc:
             raise QueryError(str(exc)) from None
 
-    def _search(self, features: QueryFeatures, options: SearchOptions, tracer, answer: "_AnswerOptions") -> QueryResult:
+    def _search(self, features: QueryFeatures, options: SearchOptions, tracer, answer: "_AnswerOptions",
+                filt=None) -> QueryResult:
         self._check_open()
         if features.global_descriptor.shape != (self._centroids.shape[1],):
             raise QueryError(f"the features' global descriptor has shape {features.global_descriptor.shape}; "
@@ -439,28 +474,33 @@ class Index:
         watch = Stopwatch()
         budget = Budget(options.budget_ms, features.started, self._cost)
         with watch.stage("routing"):
-            route = self._route(features)
-        search = self._visit(features, route, options, budget, watch)
+            route = self._route(features, filt)
+        search = self._visit(features, route, options, budget, watch, filt)
         with watch.stage("merge"):
-            candidates = self._merge(features, search, options)
+            candidates = self._merge(features, search, options, filt)
         with watch.stage("verify"):
             verification, why_not = self._verify(features, search, candidates, answer.config, budget)
-        result = self._answer(features, search, candidates, options, watch, verification, why_not, answer)
+        result = self._answer(features, search, candidates, options, watch, verification, why_not, answer, filt)
         if tracer is not None and features.image_bgr is not None:
             tracer.log_query(features.image_bgr, result, keypoints=features.keypoints_in_original(),
                              centroid_similarity=(-route.distances).astype(np.float32), index=self)
         return result
 
-    def _route(self, features: QueryFeatures) -> Route:
-        """Stage 2: every cluster, nearest centroid first."""
+    def _route(self, features: QueryFeatures, filt=None) -> Route:
+        """Stage 2: every cluster, nearest centroid first (with a filter: only clusters holding a match)."""
         d = distances_to(features.global_descriptor[None], self._centroids, self._route_distance)[0]
-        return Route(order=nearest_first(d), distances=d)
+        order = nearest_first(d)
+        if filt is not None:
+            order = order[filt.cluster_any[order]]
+        return Route(order=order, distances=d)
 
     def _visit(self, features: QueryFeatures, route: Route, options: SearchOptions, budget: Budget,
-               watch: Stopwatch) -> ClusterSearch:
+               watch: Stopwatch, filt=None) -> ClusterSearch:
         """Stage 3: descend and score the nearest clusters, as many as ``visit`` and the budget allow."""
         limit = options.visit_limit(self._n_clusters)
         nearest = tuple(int(c) for c in route.order[:limit])
+        if not nearest:
+            return ClusterSearch((), (), global_only_reason="no database image matches the filter")
         if features.n_keypoints == 0:
             return ClusterSearch((), nearest if not budget.limited else nearest[:1], global_only_reason=(
                 "no keypoints in the query image; ranked by the global descriptor only"))
@@ -475,7 +515,7 @@ class Index:
             if not fits:
                 break
             t0 = time.perf_counter()
-            hits = self._search_cluster(c, features.descriptors, options.metric, watch)
+            hits = self._search_cluster(c, features.descriptors, options.metric, watch, filt)
             nnz, n_words = self._sizes[c]
             budget.observe_cluster(c, estimated=estimated, actual=hits.postings, ms=(time.perf_counter() - t0) * 1000.0,
                                    nnz=nnz, n_words=n_words, image_count=count)
@@ -483,14 +523,17 @@ class Index:
         return ClusterSearch(tuple(visited), tuple(h.cluster for h in visited),
                              budget_exhausted=budget.limited and len(visited) < len(nearest))
 
-    def _search_cluster(self, c: int, descriptors: np.ndarray, metric: str, watch: Stopwatch) -> ClusterHits:
-        """One cluster: the query's words in its tree, then its inverted file's scores."""
+    def _search_cluster(self, c: int, descriptors: np.ndarray, metric: str, watch: Stopwatch,
+                        filt=None) -> ClusterHits:
+        """One cluster: the query's words in its tree, then its inverted file's scores (a filter's
+        per-cluster bitmap drops the postings of non-matching images)."""
         with watch.stage("descent"):  # includes decoding the cluster on a cache miss
             cl = self._clusters.get(c)
             words = quantize(cl.tree, descriptors)
             word_ids, weights = bow_vector(words, cl.idf)
         with watch.stage("scoring"):
-            local, raw = score_cluster(cl, word_ids, weights, metric=metric)
+            bitmap = filt.cluster_bitmap(*self._ranges[c]) if filt is not None else None
+            local, raw = score_cluster(cl, word_ids, weights, metric=metric, image_mask=bitmap)
             off = cl.inverted.offsets
             wid = np.asarray(word_ids, dtype=np.int64)
             postings = int((off[wid + 1] - off[wid]).sum()) if len(wid) else 0
@@ -499,7 +542,7 @@ class Index:
                            scores=np.asarray(raw, np.float64), image_count=count,
                            query_words=np.asarray(words, np.int32), postings=postings)
 
-    def _merge(self, features: QueryFeatures, search: ClusterSearch, options: SearchOptions) -> Candidates:
+    def _merge(self, features: QueryFeatures, search: ClusterSearch, options: SearchOptions, filt=None) -> Candidates:
         """Stage 4: one ranking over the visited clusters (global descriptor only when BoW cannot rank)."""
         reason = search.global_only_reason
         if reason is None:
@@ -512,6 +555,9 @@ class Index:
             idx, scores = self._global_rank(features.global_descriptor, search.clusters_visited)
         if options.exclude is not None and len(idx):
             keep = ~np.isin(idx, options.exclude)
+            idx, scores = idx[keep], scores[keep]
+        if filt is not None and len(idx):  # the global-only ranking covers whole clusters
+            keep = filt.image_mask[idx]
             idx, scores = idx[keep], scores[keep]
         return Candidates(idx, scores, reason)
 
@@ -546,8 +592,9 @@ class Index:
 
     def _answer(self, features: QueryFeatures, search: ClusterSearch, candidates: Candidates,
                 options: SearchOptions, watch: Stopwatch, verification: Optional[Verification] = None,
-                why_not: Optional[str] = None, answer: Optional["_AnswerOptions"] = None) -> QueryResult:
-        """Stage 6: the top hits and the place they vote for (fused with the verification when fitted)."""
+                why_not: Optional[str] = None, answer: Optional["_AnswerOptions"] = None, filt=None) -> QueryResult:
+        """Stage 6: the top hits, the place they vote for (fused with the verification when fitted) and,
+        for bundles with place levels, each level's answer."""
         answer = answer or _AnswerOptions(self._verify_config, True, None)
         calibrated = False
         not_sure = None
@@ -583,6 +630,8 @@ class Index:
                 not_sure = (f"not sure: confidence {confidence:.2f} is below min_confidence {answer.min_confidence:.2f}"
                             + ("" if calibrated else " (an uncalibrated vote share: this bundle has no fitted confidence)"))
                 place = None
+            ph = self.hierarchy
+            levels = ph.estimate(votes, filt.level_priors if filt is not None else None) if ph is not None else ()
         timings = {**features.timings, **watch.ms, "total": sum(features.timings.values()) + watch.elapsed_ms()}
         return QueryResult(
             hits=hits,
@@ -603,6 +652,7 @@ class Index:
             calibrated=calibrated,
             not_sure_reason=not_sure,
             verification=verification,
+            levels=levels,
         )
 
     def _hits_and_vote(self, idx: np.ndarray, scores: np.ndarray, top_k: int, inliers=None, probability=None):

@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--trusted-key", action="append", default=None, metavar="PUB",
                     help="refuse the bundle unless BUNDLE.sig signs it with this Ed25519 public key (repeatable; "
                          "needs vforest[sign])")
+    ap.add_argument("--where", action="append", default=[], metavar="LEVEL=VALUE",
+                    help="only return images whose place level matches (bundles built with --levels): deck=4, "
+                         "deck=4,5 (several), deck=4:0.7,5:0.3 (prior per value); repeat for several levels")
     ap.add_argument("--json", action="store_true", help="print one JSON document instead of text")
     ap.add_argument("--trace", default=None, metavar="FILE.rrd", help="write a Rerun recording of the queries")
     ap.add_argument("--image-root", default=None, metavar="DIR",
@@ -74,6 +77,12 @@ def format_result(name: str, res: QueryResult) -> str:
     lines.append("  " + ", ".join(notes))
     if res.used_global_only:
         lines.append(f"  note: {res.global_only_reason}")
+    if res.levels:
+        from vforest.sdk.hierarchy import describe_levels
+
+        lines.append(f"  levels: {describe_levels(res.levels)}  ("
+                     + "; ".join(f"{e.level} " + ", ".join(f"{v} {p:.2f}" for v, p in e.distribution[:3]) for e in res.levels)
+                     + ")")
     for h in res.hits:
         pos = ""
         if h.position is not None:
@@ -101,6 +110,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     failures = 0
     out_json = []
     try:
+        from vforest.sdk.filters import parse_where_args
+
+        where = parse_where_args(args.where) if args.where else None
         with Index.open(args.bundle, model_path=args.model, threads=args.threads,
                         trusted_keys=args.trusted_key) as index:
             if args.trace:
@@ -108,7 +120,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             for img in args.images:
                 try:
                     res = index.query(img, top_k=args.top_k, visit=args.visit, budget_ms=args.budget_ms,
-                                      tracer=tracer, metric=args.metric)
+                                      tracer=tracer, metric=args.metric, where=where)
                 except ImageError as exc:
                     failures += 1
                     if args.json:

@@ -111,6 +111,16 @@ class QueryResult:
     calibrated: bool = False  # confidence is the bundle's fitted probability (else the vote share)
     not_sure_reason: Optional[str] = None  # set when place is None because confidence < min_confidence
     verification: Any = field(default=None, compare=False, repr=False)  # vforest.sdk.verify.Verification, or None
+    # place hierarchy (bundles built with --levels): the answer and its calibrated probability per level,
+    # coarse to fine (vforest.sdk.hierarchy.LevelEstimate); () for flat bundles
+    levels: tuple = field(default=(), compare=False)
+
+    def level(self, name: str):
+        """The :class:`~vforest.sdk.hierarchy.LevelEstimate` of level ``name`` (KeyError when absent)."""
+        for e in self.levels:
+            if e.level == name:
+                return e
+        raise KeyError(name)
 
     @property
     def top(self) -> Optional[Hit]:
@@ -139,4 +149,5 @@ class QueryResult:
             "verification_reason": self.verification_reason,
             "calibrated": self.calibrated,
             "not_sure_reason": self.not_sure_reason,
+            "levels": [e.to_dict() for e in self.levels],
         }

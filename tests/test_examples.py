@@ -73,6 +73,11 @@ def test_handheld_app_builds_the_fast_orb_sample_by_default(quickstart):
     m = re.search(r"raw single-frame answers right: (\d+)/17; smoothed: (\d+)/17", out)
     assert m and int(m.group(2)) >= 6, out
     assert re.search(r"[\d.]+ frames per second", out), out
+    # the walk model on look-alike floors: unknown floor first, settled on floor4 once the hint arrives
+    walk = out.split("walk model (", 1)[1].splitlines()[2:]
+    assert len(walk) == 6 and all(ln.startswith("  f04_hallway_") for ln in walk), walk
+    assert "floor unknown" in walk[0]
+    assert "<- hint" in walk[3] and all("hallway, floor4" in ln for ln in walk[3:])
 
 
 def test_trace_debugging_writes_a_recording_that_explains_misses(quickstart):

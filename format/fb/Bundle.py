@@ -161,8 +161,19 @@ class Bundle(object):
             return obj
         return None
 
+    # Bundle
+    def Hierarchy(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(30))
+        if o != 0:
+            x = self._tab.Indirect(o + self._tab.Pos)
+            from vforest.format.fb.Hierarchy import Hierarchy
+            obj = Hierarchy()
+            obj.Init(self._tab.Bytes, x)
+            return obj
+        return None
+
 def BundleStart(builder):
-    builder.StartObject(13)
+    builder.StartObject(14)
 
 def Start(builder):
     BundleStart(builder)
@@ -250,6 +261,12 @@ def BundleAddVerification(builder, verification):
 
 def AddVerification(builder, verification):
     BundleAddVerification(builder, verification)
+
+def BundleAddHierarchy(builder, hierarchy):
+    builder.PrependUOffsetTRelativeSlot(13, flatbuffers.number_types.UOffsetTFlags.py_type(hierarchy), 0)
+
+def AddHierarchy(builder, hierarchy):
+    BundleAddHierarchy(builder, hierarchy)
 
 def BundleEnd(builder):
     return builder.EndObject()
