@@ -296,7 +296,7 @@ def test_cli_build_and_report(tmp_path, vgg_model, synth_dataset, capsys):
     rc = vforest([
         "build", str(root), "--metadata", str(csv_path), "--model", str(vgg_model), "-o", str(out),
         "--clusters", "2", "--algorithm", "minibatch", "--branching", "4", "--depth", "2", "--max-features", "100",
-        "--max-side", "200", "--no-rootsift", "--no-embed-model", "--seed", "5", "--report", str(rep), "--zstd-level", "3",
+        "--max-side", "200", "--features", "rootsift", "--no-rootsift", "--no-embed-model", "--seed", "5", "--report", str(rep), "--zstd-level", "3",
     ])
     assert rc == 0
     text = capsys.readouterr().out
