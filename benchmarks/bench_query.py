@@ -108,7 +108,7 @@ def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, w
                     checkpoint=None) -> dict:
     """Every query through every configuration (rotating order); per configuration: stages, R@1.
 
-    ``checkpoint(rows)`` is called every 50 queries with the rows so far (a run cut short keeps them)."""
+    ``checkpoint(rows)`` is called every 10 queries with the rows so far (a run cut short keeps them)."""
     from vforest.sdk import Index
 
     names = list(configs)
@@ -133,9 +133,9 @@ def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, w
                 stages[n].setdefault(k, []).append(v)
             correct[n] += bool(r.hits) and r.hits[0].place == place
             visited[n].append(len(r.clusters_visited))
+        if checkpoint is not None and (i + 1) % 10 == 0:
+            checkpoint(_rows(names, indexes, configs, stages, correct, visited, i + 1))
         if (i + 1) % 50 == 0:
-            if checkpoint is not None:
-                checkpoint(_rows(names, indexes, configs, stages, correct, visited, i + 1))
             print(f"[bench] {i + 1}/{len(queries)} ({time.time() - t_start:.0f} s, load {os.getloadavg()[0]:.1f}) " + "  ".join(
                 f"{n}: R@1 {correct[n] / (i + 1):.3f} p50 {pct(stages[n]['total'], 50):.0f} ms" for n in names), flush=True)
     out = _rows(names, indexes, configs, stages, correct, visited, len(queries))
