@@ -6,6 +6,8 @@ with exactly one clear line on stderr and no traceback; and bundle strings print
 from __future__ import annotations
 
 import dataclasses
+
+from vforest.format.testing import BundleParts
 import json
 import os
 import subprocess
@@ -40,7 +42,9 @@ def w(tmp_path_factory, vgg16_gem64):
     write_bundle(evil, dataclasses.replace(content, images=evil_records, producer=f"evil{ESC}[5m{BEL}"), zstd_level=3)
     # absurd local-feature settings (uint32 max: OpenCV cannot even take it)
     huge = d / "huge_features.vfb"
-    write_bundle(huge, dataclasses.replace(content, local_config=dataclasses.replace(content.local_config, max_features=2**32 - 1)), zstd_level=3)
+    parts = BundleParts.read(good)  # the writer refuses such a bundle: craft it, checksums recomputed
+    parts.set_field("local_config/max_features", 2**32 - 1)
+    parts.write(huge)
     # an embedded model whose weights live in ./secret.bin
     ext_model, values = HI.external_data_onnx(H.tiny_onnx_model())
     ext = d / "external.vfb"
