@@ -219,7 +219,6 @@ def format_walk_table(res: dict) -> str:
 
 
 def write_json(res: dict, path: str) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(res, fh, indent=2, sort_keys=True)
-    os.replace(tmp, path)
+    from vforest.format.atomic import write_atomic
+
+    write_atomic(path, json.dumps(res, indent=2, sort_keys=True))

@@ -397,7 +397,11 @@ def _child_main(args: dict) -> None:  # pragma: no cover - runs in a subprocess
             # "accepted" means every first-use check passed, as inspect's verify requires
             for c in range(idx.n_clusters):
                 idx.bundle.cluster(c)
+                g = idx.bundle.cluster_geometry(c)
+                if g is not None:
+                    g.materialize()  # what verifying a candidate of this cluster decodes
             idx.images  # noqa: B018
+            idx.bundle.verification, idx.bundle.hierarchy  # noqa: B018
             return [h.image_index for h in a.hits], [h.image_index for h in b.hits]
 
     reference = {}

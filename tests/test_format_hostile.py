@@ -60,7 +60,10 @@ def _child(code: str, *, limit_bytes: int, timeout: float = 120) -> dict:
         import json, resource, sys, traceback
         resource.setrlimit(resource.RLIMIT_AS, ({limit_bytes}, {limit_bytes}))
         from vforest.format import BundleError
-        def peak_mb():
+        def peak_mb():  # VmHWM: ru_maxrss can carry the parent's peak over exec
+            for line in open("/proc/self/status"):
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
             return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         def report(outcome, **kw):
             print(json.dumps(dict(outcome=outcome, peak_mb=peak_mb(), **kw)))

@@ -205,12 +205,19 @@ def test_newer_minor_with_unknown_fields_is_read(tmp_path, content, monkeypatch)
     from vforest.format.fb import Bundle as fbBundle
     from vforest.format.fb import Cluster as fbCluster
 
-    orig_start, orig_end = fbBundle.Start, fbBundle.End
-    orig_cstart, orig_cend = fbCluster.Start, fbCluster.End
-    monkeypatch.setattr(fbBundle, "Start", lambda b: b.StartObject(14))
-    monkeypatch.setattr(fbBundle, "End", lambda b: (b.PrependInt64Slot(13, 123456789, 0), orig_end(b))[1])
-    monkeypatch.setattr(fbCluster, "Start", lambda b: b.StartObject(12))
-    monkeypatch.setattr(fbCluster, "End", lambda b: (b.PrependFloat64Slot(11, 2.5, 0.0), orig_cend(b))[1])
+    import inspect
+    import re
+
+    def n_fields(mod) -> int:  # the table's field count in the generated code: the next slot is unknown
+        start = getattr(mod, mod.__name__.rsplit(".", 1)[-1] + "Start")
+        return int(re.search(r"StartObject\((\d+)\)", inspect.getsource(start)).group(1))
+
+    nb, nc = n_fields(fbBundle), n_fields(fbCluster)
+    orig_end, orig_cend = fbBundle.End, fbCluster.End
+    monkeypatch.setattr(fbBundle, "Start", lambda b: b.StartObject(nb + 1))
+    monkeypatch.setattr(fbBundle, "End", lambda b: (b.PrependInt64Slot(nb, 123456789, 0), orig_end(b))[1])
+    monkeypatch.setattr(fbCluster, "Start", lambda b: b.StartObject(nc + 1))
+    monkeypatch.setattr(fbCluster, "End", lambda b: (b.PrependFloat64Slot(nc, 2.5, 0.0), orig_cend(b))[1])
     p = tmp_path / "future.vfb"
     write_bundle(p, content)
     monkeypatch.undo()

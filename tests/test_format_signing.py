@@ -120,7 +120,8 @@ def test_inspect_shows_the_signer(site, tmp_path):
 
 
 def test_one_changed_byte_is_refused_even_with_checksums_recomputed(site, tmp_path):
-    for section in ("images.string_data", "image_descriptors", "cluster/0/inverted.weights"):
+    # (a byte of a cluster's weights or norms no longer passes the format's own checks: those agree with the postings)
+    for section in ("images.string_data", "image_descriptors"):
         b = _copy(site, tmp_path, f"{section.replace('/', '_')}.vfb")
         _rewrite_section_byte(b, section)
         with open_bundle(b) as bundle:  # the format's own checks pass: only the signature can tell
