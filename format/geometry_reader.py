@@ -49,14 +49,17 @@ class GeometryView:
         if cached is not None:
             return b.array(self._pts[blk], f"cluster {c} geometry block {blk} points", dtype="<u2", ndim=2), cached
         where = f"cluster {c} geometry block {blk}"
-        pts = b.array(self._pts[blk], f"{where} points", dtype="<u2", ndim=2)
-        raw = b.array(self._wds[blk], f"{where} words", ndim=1)
-        if raw.dtype.str not in ("<u2", "<u4"):
-            raise CorruptBundleError(f"{b.path}: {where}: words have dtype {raw.dtype.str}, expected <u2 or <u4")
         lo = blk * self.block_images
         hi = min(lo + self.block_images, self.counts.shape[0])
         counts = self.counts[lo:hi]
         n = int(self._off[hi] - self._off[lo])
+        # shapes checked against the counts from the section table, before a byte is decoded
+        b._declared(self._pts[blk], f"{where} points", "<u2", (n, 2))
+        ws = b.section(b._sec_index(self._wds[blk], f"{where} words_section"))
+        if ws.dtype not in ("<u2", "<u4") or tuple(ws.shape) != (n,):
+            raise CorruptBundleError(f"{b.path}: {where}: words section {ws.dtype} {tuple(ws.shape)}, counts say ({n},) <u2 or <u4")
+        pts = b.array(self._pts[blk], f"{where} points", dtype="<u2", ndim=2)
+        raw = b.array(self._wds[blk], f"{where} words", ndim=1)
         if pts.shape != (n, 2) or raw.shape != (n,):
             raise CorruptBundleError(f"{b.path}: {where}: points {pts.shape} / words {raw.shape}, counts say {n} features")
         words = decode_words(raw, counts)

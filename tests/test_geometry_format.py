@@ -141,5 +141,5 @@ def test_crafted_geometry_with_valid_crc_is_corrupt(tmp_path, path):
     raw = zstandard.ZstdCompressor(level=3).compress(pts.tobytes())
     p = _write(tmp_path, _replace_payload(data, name, raw, pts.nbytes, (3, 2)))
     with open_bundle(p) as b:
-        with pytest.raises(CorruptBundleError, match="features"):
+        with pytest.raises(CorruptBundleError, match="geometry block 0 points: section .* has shape"):
             b.cluster_geometry(1).image(0)
