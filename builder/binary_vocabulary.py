@@ -21,7 +21,6 @@ from vforest.sdk.vocabulary import VocabularyError
 
 __all__ = ["train_binary_tree"]
 
-MAX_NODES = 5_000_000
 _CHUNK = 1 << 15  # descriptors per step of the chunked assignment / vote
 
 
@@ -100,17 +99,9 @@ def train_binary_tree(
         raise VocabularyError(f"binary descriptors must be a non-empty 2-D array (n, n_bytes), got shape {x.shape}")
     if x.dtype != np.uint8:
         raise VocabularyError(f"binary descriptors must be packed uint8 bits, got dtype {x.dtype}")
-    if not (isinstance(branching, (int, np.integer)) and branching >= 2):
-        raise VocabularyError(f"branching must be an integer >= 2, got {branching!r}")
-    if not (isinstance(depth, (int, np.integer)) and depth >= 1):
-        raise VocabularyError(f"depth must be an integer >= 1, got {depth!r}")
-    if sum(branching ** level for level in range(depth + 1)) > MAX_NODES:
-        raise VocabularyError(f"tree too large: branching={branching} depth={depth} exceeds {MAX_NODES} nodes")
-    if max_train_descriptors < 1:
-        raise VocabularyError("max_train_descriptors must be >= 1")
-    rng = np.random.default_rng(seed)
-    if x.shape[0] > max_train_descriptors:
-        x = x[np.sort(rng.choice(x.shape[0], size=max_train_descriptors, replace=False))]
+    from .vocabulary import training_sample
+
+    x, rng = training_sample(x, branching, depth, max_train_descriptors, seed)
     x = np.ascontiguousarray(x)
     B = int(branching)
     n_bytes = x.shape[1]

@@ -77,6 +77,24 @@ def kmeans(x: np.ndarray, k: int, rng: np.random.Generator, *, n_iter: int = 20,
     return centres[used], remap[labels]
 
 
+def training_sample(x: np.ndarray, branching, depth, max_train_descriptors: int, seed: int):
+    """Check a tree's shape parameters and draw the seeded training subset: (descriptors, rng).
+
+    Shared by the float (hierarchical k-means) and binary (k-majority) trees."""
+    if not (isinstance(branching, (int, np.integer)) and branching >= 2):
+        raise VocabularyError(f"branching must be an integer >= 2, got {branching!r}")
+    if not (isinstance(depth, (int, np.integer)) and depth >= 1):
+        raise VocabularyError(f"depth must be an integer >= 1, got {depth!r}")
+    if sum(branching ** level for level in range(depth + 1)) > MAX_NODES:
+        raise VocabularyError(f"tree too large: branching={branching} depth={depth} exceeds {MAX_NODES} nodes")
+    if max_train_descriptors < 1:
+        raise VocabularyError("max_train_descriptors must be >= 1")
+    rng = np.random.default_rng(seed)
+    if x.shape[0] > max_train_descriptors:
+        x = x[np.sort(rng.choice(x.shape[0], size=max_train_descriptors, replace=False))]
+    return x, rng
+
+
 def train_vocabulary_tree(
     descriptors: np.ndarray,
     branching: int,
@@ -97,18 +115,7 @@ def train_vocabulary_tree(
     x = np.asarray(descriptors)
     if x.ndim != 2 or x.shape[0] == 0:
         raise VocabularyError(f"descriptors must be a non-empty 2-D array, got shape {x.shape}")
-    if not (isinstance(branching, (int, np.integer)) and branching >= 2):
-        raise VocabularyError(f"branching must be an integer >= 2, got {branching!r}")
-    if not (isinstance(depth, (int, np.integer)) and depth >= 1):
-        raise VocabularyError(f"depth must be an integer >= 1, got {depth!r}")
-    if sum(branching ** level for level in range(depth + 1)) > MAX_NODES:
-        raise VocabularyError(f"tree too large: branching={branching} depth={depth} exceeds {MAX_NODES} nodes")
-    if max_train_descriptors < 1:
-        raise VocabularyError("max_train_descriptors must be >= 1")
-    rng = np.random.default_rng(seed)
-    if x.shape[0] > max_train_descriptors:
-        sel = np.sort(rng.choice(x.shape[0], size=max_train_descriptors, replace=False))
-        x = x[sel]
+    x, rng = training_sample(x, branching, depth, max_train_descriptors, seed)
     x = np.ascontiguousarray(x, dtype=np.float32)
     if not np.isfinite(x).all():
         raise VocabularyError("descriptors contain NaN or inf")
