@@ -124,6 +124,7 @@ def read_cluster_geometry(b: "Bundle", i: int) -> Optional[GeometryView]:
     if not 1 <= units <= 1024 or not 1 <= block <= 1 << 20:
         raise CorruptBundleError(f"{b.path}: {where}: units_per_pixel {units} / block_images {block} out of range")
     n_blocks = math.ceil(info.image_count / block)
+    b._declared(g.CountsSection(), f"{where} counts", "<u4", (info.image_count,))  # before a byte is decoded
     counts = b.array(b._sec_index(g.CountsSection(), f"{where} counts_section"), f"{where} counts", dtype="<u4", ndim=1)
     if counts.shape != (info.image_count,):
         raise CorruptBundleError(f"{b.path}: {where}: counts for {counts.shape[0]} images, cluster has {info.image_count}")

@@ -40,3 +40,11 @@ def test_no_case_over_512_mb(report):
 def test_the_fuzzer_reaches_both_outcomes_with_every_mutator(report):
     assert report.counts.get("accepted", 0) > 0 and report.counts.get("refused", 0) > 0
     assert set(MUTATORS) <= set(report.mutations), sorted(report.mutations)
+
+
+def test_long_run_case_30683_geometry_counts_bomb_stays_under_512_mb(tmp_path):
+    # Found by the long run: a geometry counts section declaring 2^28 images was decoded (1.1 GB) before its shape was checked.
+    one = run_fuzz(1, workdir=tmp_path, master_seed=13, first_case=30683, batch=1, workers=1, timeout_s=30.0,
+                   limit_bytes=4 << 30, rss_limit_mb=512.0)
+    assert one.cases == 1 and one.counts.get("refused", 0) == 1, one.counts
+    assert not one.over_rss, one.over_rss
