@@ -214,6 +214,45 @@ class Hierarchy:
         return tuple(self.reliability) if self.reliability else (1.0,) * self.n_levels
 
 
+ROUTERS = ("centroids", "images")  # Routing.router: nearest centroid, or the clusters of the nearest images
+
+
+@dataclass
+class LocalAggregate:
+    """A second global descriptor made from an image's local features (format >= 1.2): VLAD over a small
+    codebook learned at build time, PCA-whitened and L2-normalised (Jegou et al. 2010).
+
+    Input rows are the local descriptors as float32 (the ``bits-u8`` layout is unpacked to 0/1 bits first).
+    """
+
+    kind: str  # "vlad"
+    codebook: np.ndarray  # (n_words, input_dim) float32
+    projection_mean: np.ndarray  # (n_words * input_dim,) float32, subtracted before projecting
+    projection: np.ndarray  # (dim, n_words * input_dim) float32, whitening folded in
+    image_descriptors: np.ndarray  # (n_images, dim) float16, bundle order
+
+    @property
+    def dim(self) -> int:
+        return int(self.projection.shape[0])
+
+
+@dataclass
+class Routing:
+    """How a query chooses the clusters it visits (format >= 1.2; absent: nearest CNN centroid, a fixed visit).
+
+    ``router`` "images" ranks database images by the evidence-weighted fusion of the CNN and (when
+    present) the local-aggregate similarities and visits the clusters of the best-ranked images first.
+    ``auto_margin`` / ``auto_max_visit`` drive ``visit="auto"`` (fitted at build time, SPEC.md).
+    ``self_check_json``: the build's held-out self-check (reach@1, R@1, ...).
+    """
+
+    router: str = "images"
+    aggregate: Optional[LocalAggregate] = None
+    auto_margin: float = 0.0
+    auto_max_visit: int = 1
+    self_check_json: str = "{}"
+
+
 @dataclass
 class BundleContent:
     producer: str  # e.g. "vforest-builder 0.1.0"
@@ -230,3 +269,4 @@ class BundleContent:
     extra: dict = field(default_factory=dict)  # reserved; not serialised
     verification: Optional[VerificationModel] = None  # fitted at build time (format >= 1.1)
     hierarchy: Optional[Hierarchy] = None  # format 1.1: hierarchical places (levels, transit flags, walks)
+    routing: Optional[Routing] = None  # format 1.2: router, local aggregate, auto visiting, self-check
