@@ -48,6 +48,7 @@ from vforest.format.model import (
     BundleContent,
     ClusterIndex,
     ImageRecord,
+    ROUTERS,
     InvertedFile,
     LocalFeatureConfig,
     VocabularyTree,
@@ -110,6 +111,9 @@ class BuildConfig:
     levels: tuple = ()  # place hierarchy level names, coarse to fine (e.g. ("site", "deck", "area")); () = flat places
     transit_pattern: str = DEFAULT_TRANSIT_PATTERN  # finest-level values where coarser levels may change (no transit column)
     level_calibration_queries: int = 120  # held-out gallery frames queried to calibrate the per-level probabilities
+    router: str = "images"  # "images": clusters of the nearest images (fitted, format 1.2) | "centroids": nearest centroid
+    route_aggregate: bool = True  # images router: also route by a VLAD aggregate of the local features
+    routing_self_test: int = 1000  # held-out gallery frames that fit "auto" visiting and give the self-check
 
     @classmethod
     def preset_names(cls) -> tuple[str, ...]:
@@ -157,6 +161,9 @@ class BuildConfig:
         need(isinstance(self.verify_top_n, int) and 0 <= self.verify_top_n <= 1000, f"verify_top_n must be in 0..1000, got {self.verify_top_n!r}")
         need(0 < float(self.verify_threshold_px) <= 100, f"verify_threshold_px must be in (0, 100], got {self.verify_threshold_px!r}")
         need(isinstance(self.self_test_queries, int) and self.self_test_queries >= 0, f"self_test_queries must be >= 0, got {self.self_test_queries!r}")
+        need(self.router in ROUTERS, f"unknown router {self.router!r}; use one of {', '.join(ROUTERS)}")
+        need(isinstance(self.routing_self_test, int) and self.routing_self_test >= 0,
+             f"routing_self_test must be >= 0, got {self.routing_self_test!r}")
         self.local_config()
 
     def local_config(self) -> LocalFeatureConfig:
@@ -207,6 +214,7 @@ class BuildReport:
     geometry_bytes: int = 0  # stored bytes of the geometric records
     hierarchy: dict = field(default_factory=dict)  # place levels: names, values per level, transit images, walks
     level_calibration: dict = field(default_factory=dict)  # per-level reliability fitted on held-out gallery frames
+    routing: dict = field(default_factory=dict)  # the router's fit: aggregate, auto margin, self-check (routing_fit)
 
     def deterministic_dict(self) -> dict:
         """What goes into the bundle: no timings, no output path, nothing from the wall clock."""
@@ -239,6 +247,7 @@ class BuildReport:
             "words_per_tree": self.words_per_tree,
             "descriptors_per_cluster": self.descriptors_per_cluster,
             "verification": self.verification,
+            "routing": self.routing,
         }
 
     def to_dict(self) -> dict:
@@ -284,6 +293,16 @@ class BuildReport:
                 lines.append(f"confidence  {cc}; out-of-fold ECE {v['confidence_ece_oof']:.3f} over {v['confidence_answers']} answers")
         elif v:
             lines.append(f"verify      not fitted: {v.get('reason', '?')}")
+        r = self.routing
+        if r:
+            agg = r.get("aggregate")
+            sc = r.get("self_check", {})
+            lines.append(f"routing     {r['router']} (CNN" + (f" + {agg['kind']} {agg['words']} words -> {agg['dim']}-D" if agg else "")
+                         + f"); auto: margin {r['auto_margin']:.3g}, at most {r['auto_max_visit']} clusters")
+            if sc.get("queries"):
+                r1 = f", R@1 {100 * sc['r_at_1']:.1f}" if "r_at_1" in sc else ""
+                lines.append(f"self-check  {sc['queries']} held-out frames: reach@1 {100 * sc['reach_at_1']:.1f}, auto reach "
+                             f"{100 * sc['reach_auto']:.1f} visiting {sc['mean_visit_auto']:.2f} clusters on average{r1}")
         if self.hierarchy:
             h = self.hierarchy
             lines.append(f"levels      {'/'.join(h['levels'])}: {', '.join(str(v) for v in h['values'])} values; "
@@ -638,6 +657,20 @@ def build_bundle(
     if hierarchy is not None:
         report.hierarchy = {"levels": list(hierarchy.level_names), "values": [len(v) for v in hierarchy.values],
                             "transit_images": int((hierarchy.image_flags & 1).sum()), "walks": len(hierarchy.walk_names)}
+    if config.router == "images" and dec.k > 1:
+        with times.stage("fit_routing"):
+            from .fit_verification import sample_held_out
+            from .routing_fit import fit_routing, weak_routing_warning
+
+            places = [r.place for r in records]
+            held = sample_held_out(places, config.routing_self_test, config.seed)
+            content.routing, report.routing = fit_routing(
+                final[order], [local[i] for i in order], lcfg.descriptor_layout, starts, places, seed=config.seed,
+                held_out=held, with_aggregate=config.route_aggregate, distance=gcfg.distance)
+            warn = weak_routing_warning(report.routing["self_check"], dec.k)
+            if warn:
+                notes.append(warn)
+            content.build_report_json = json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":"))
     with times.stage("write"):
         _write_bundle(out_path, content, config.zstd_level)
     if config.self_test_queries > 0 and config.verify_top_n > 0:
@@ -646,6 +679,13 @@ def build_bundle(
                                          [keypoints[i] for i in order], model_path)
         report.verification = vrep
         content.verification = vm
+        if content.routing is not None and vrep.get("r1_merged") is not None:
+            # the self-check's R@1: held-out frames through the shipped search, routed and visited "auto"
+            check = {**report.routing["self_check"], "r_at_1": vrep["r1_merged"]}
+            if vrep.get("fitted"):
+                check["r_at_1_verified"] = vrep["models"][vrep["geometric_model"]]["r1_fused_oof"]
+            report.routing["self_check"] = check
+            content.routing.self_check_json = json.dumps(check, sort_keys=True, separators=(",", ":"))
         content.build_report_json = json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":"))
         with times.stage("write_verified"):  # the same bundle again, now with the fitted model
             _write_bundle(out_path, content, config.zstd_level)
@@ -732,6 +772,10 @@ def _parser() -> argparse.ArgumentParser:
                         f"no transit column (default {DEFAULT_TRANSIT_PATTERN!r})")
     p.add_argument("--level-calibration-queries", type=int, default=None, metavar="N",
                    help="held-out gallery frames queried to calibrate the per-level probabilities (default 120)")
+    p.add_argument("--router", choices=ROUTERS, default=None,
+                   help="images (default): visit the clusters of the nearest images, fitted 'auto' visiting; centroids: "
+                        "the nearest CNN centroid (format 1.1 behaviour)")
+    p.add_argument("--no-route-aggregate", action="store_true", help="images router: route by the CNN descriptor only")
     p.add_argument("--report", metavar="REPORT.json", help="write the full build report (with timings) here")
     p.add_argument("--feature-cache", metavar="DIR", default=None,
                    help="keep extracted features here and reuse them in later builds (same images, model, settings)")
@@ -759,6 +803,7 @@ def config_from_args(args) -> BuildConfig:
         ("orb_fast_threshold", "orb_fast_threshold"),
         ("transit_pattern", "transit_pattern"),
         ("level_calibration_queries", "level_calibration_queries"),
+        ("router", "router"),
     ):
         v = getattr(args, name, None)
         if v is not None:
@@ -773,6 +818,8 @@ def config_from_args(args) -> BuildConfig:
         over["levels"] = parse_level_names(args.levels)
     if getattr(args, "no_embed_model", False):
         over["embed_model"] = False
+    if getattr(args, "no_route_aggregate", False):
+        over["route_aggregate"] = False
     return BuildConfig.preset(args.preset, **over)
 
 

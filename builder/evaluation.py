@@ -35,6 +35,7 @@ import numpy as np
 
 from vforest.builder import metrics as M
 from vforest.builder.datasets import PROTOCOLS, Dataset, load_dataset, write_build_csv
+from vforest.sdk.query import VISIT_HELP, visit_arg
 
 
 class EvalError(ValueError):
@@ -470,8 +471,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="walk protocol: the level given as a filter in its 'filter' mode (default: the coarsest "
                         "level with several values)")
     p.add_argument("--limit-walks", type=int, default=None, metavar="N", help="walk protocol: at most N walks (evenly spread)")
-    p.add_argument("--visit", type=int, default=None, metavar="L",
-                   help="clusters each query visits, nearest first (default: the SDK's)")
+    p.add_argument("--visit", type=visit_arg, default=None, metavar="L|auto", help=VISIT_HELP)
     p.add_argument("--budget-ms", type=float, default=None)
     p.add_argument("--metric", default="l1", choices=["l1", "l2"])
     p.add_argument("--top-k", type=int, default=None,
@@ -494,8 +494,6 @@ def main(argv: Optional[list[str]] = None) -> int:
         args.top_k = 5 if args.protocol == "walk" else 10
     if args.top_k < 1:
         raise EvalError("--top-k must be >= 1")
-    if args.visit is not None and args.visit < 1:
-        raise EvalError("--visit must be >= 1")
     if args.json:
         jdir = os.path.dirname(os.path.abspath(args.json))
         if not os.path.isdir(jdir):

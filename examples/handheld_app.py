@@ -22,6 +22,8 @@ from pathlib import Path
 
 import cv2
 
+from vforest.sdk.query import visit_arg
+
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "data"
 
@@ -68,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bundle", type=Path, default=None, help="bundle to use (default: build the quickstart sample)")
     ap.add_argument("--out", type=Path, default=Path("out/quickstart"))
     ap.add_argument("--budget-ms", type=float, default=150.0)
-    ap.add_argument("--visit", type=int, default=3, help="at most this many clusters per frame")
+    ap.add_argument("--visit", type=visit_arg, default="auto", metavar="L|auto",
+                    help="clusters per frame: 'auto' (default: the router's fitted margins) or at most L")
     ap.add_argument("--features", choices=("orb", "rootsift"), default="orb",
                     help="local features of the sample bundle built without --bundle (default orb: fast)")
     args = ap.parse_args(argv)

@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from vforest.sdk.query import visit_arg
+
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "data"
 
@@ -60,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--arch", default="efficientnet-lite0", choices=["efficientnet-lite0", "vgg16"])
     ap.add_argument("--clusters", type=int, default=3, help="k of the decomposition")
     ap.add_argument("--depth", type=int, default=3, help="vocabulary tree depth (branching 10)")
-    ap.add_argument("--visit", type=int, default=2, help="clusters visited per query (l)")
+    ap.add_argument("--visit", type=visit_arg, default="auto", metavar="L|auto",
+                    help="clusters visited per query: 'auto' (default: the router's fitted margins) or l")
     args = ap.parse_args(argv)
 
     from vforest.sdk import Index

@@ -19,6 +19,8 @@ import csv
 import sys
 from pathlib import Path
 
+from vforest.sdk.query import visit_arg
+
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "data"
 
@@ -28,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bundle", type=Path, default=None, help="bundle to use (default: build the quickstart sample)")
     ap.add_argument("--out", type=Path, default=Path("out/quickstart"))
     ap.add_argument("-o", "--output", type=Path, default=Path("out/why.rrd"))
-    ap.add_argument("--visit", type=int, default=1, help="clusters visited per query")
+    ap.add_argument("--visit", type=visit_arg, default=1, metavar="L|auto", help="clusters visited per query (default 1)")
     args = ap.parse_args(argv)
 
     from vforest.sdk import Index

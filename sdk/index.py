@@ -3,7 +3,8 @@
 One query is ``search(describe(image))``, in stages (types in :mod:`vforest.sdk.query`)::
 
     describe  image -> QueryFeatures      decode, CNN global descriptor, local features
-    route     QueryFeatures -> Route      centroids ranked by the routing distance
+    route     QueryFeatures -> Route      clusters ranked: by their best images (CNN + local aggregate,
+                                          fused by evidence; format >= 1.2) or by centroid distance
     visit     Route -> ClusterSearch      per visited cluster: descend its vocabulary tree
                                           (decoding the cluster on a cache miss), score its
                                           inverted file; the Budget decides how many fit
@@ -47,7 +48,7 @@ from vforest.sdk.query import (
 from vforest.sdk.fusion import FusionModel, evidence_of, fuse, global_similarity
 from vforest.sdk.result import Hit, QueryResult, StageTimings
 from vforest.sdk.verify import BundleGeometry, Verification, VerifyConfig, VerifyQuery, verify
-from vforest.sdk.routing import distances_to, nearest_first
+from vforest.sdk.routing import ImageRouter, auto_visit_count, distances_to, nearest_first
 from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, hybrid_merge
 from vforest.sdk.vocabulary import bow_vector, prepare_tree, quantize, score_cluster
 
@@ -219,6 +220,8 @@ class Index:
         self._verify_config = (VerifyConfig(top_n=int(vm.top_n), model=vm.geometric_model, threshold_px=float(vm.threshold_px))
                                if vm is not None else VerifyConfig())
         self._fusion, self._fusion_reason = FusionModel.from_verification(vm)
+        self._router_lock = threading.Lock()
+        self._routing: Any = None  # (Routing or None, ImageRouter or None), read on first query (opening stays O(1))
         self._levels_lock = threading.Lock()
         self._hierarchy: Any = None  # PlaceHierarchy, built on first use (opening stays O(1))
         self._filters: Any = None  # FilterCompiler (where=), likewise
@@ -385,8 +388,10 @@ class Index:
         """Answer one query: ``search(describe(image), ...)``.
 
         ``image``: a path or a numpy array (grey, BGR, BGRA; uint8, uint16 or float in [0, 1]; any
-        size).  ``visit``: clusters searched, nearest first (default 3; with ``budget_ms``, as many
-        as fit the budget, at most ``visit``).  ``budget_ms``: the answer is returned by this
+        size).  ``visit``: clusters searched, best first: a number, or ``"auto"`` (the default on
+        bundles with fitted routing, format >= 1.2: the router's fitted margin decides, and
+        ``result.visit_reason`` says why; older bundles default to 3, or with ``budget_ms`` as many as
+        fit).  ``budget_ms`` caps every choice.  ``budget_ms``: the answer is returned by this
         deadline, counted from the call, with the best ranking found so far.  ``metric``: BoW
         score, ``"l1"`` (DBoW2-style normalised L1) or ``"l2"``.  ``exclude``: database image
         indices never to return; the place vote is taken over the remaining hits.
@@ -474,7 +479,7 @@ class Index:
         watch = Stopwatch()
         budget = Budget(options.budget_ms, features.started, self._cost)
         with watch.stage("routing"):
-            route = self._route(features, filt)
+            route = self._route(features, filt, options.exclude)
         search = self._visit(features, route, options, budget, watch, filt)
         with watch.stage("merge"):
             candidates = self._merge(features, search, options, filt)
@@ -483,31 +488,89 @@ class Index:
         result = self._answer(features, search, candidates, options, watch, verification, why_not, answer, filt)
         if tracer is not None and features.image_bgr is not None:
             tracer.log_query(features.image_bgr, result, keypoints=features.keypoints_in_original(),
-                             centroid_similarity=(-route.distances).astype(np.float32), index=self)
+                             centroid_similarity=route.scores, index=self)
         return result
 
-    def _route(self, features: QueryFeatures, filt=None) -> Route:
-        """Stage 2: every cluster, nearest centroid first (with a filter: only clusters holding a match)."""
-        d = distances_to(features.global_descriptor[None], self._centroids, self._route_distance)[0]
-        order = nearest_first(d)
+    @property
+    def routing(self):
+        """The bundle's fitted :class:`~vforest.format.model.Routing` (format >= 1.2), or None."""
+        return self._router_state()[0]
+
+    def _router_state(self):
+        if self._routing is None:
+            with self._router_lock:
+                if self._routing is None:
+                    routing = getattr(self._bundle, "routing", None)
+                    router = None
+                    if routing is not None and routing.router == "images":
+                        starts = np.array([s for s, _ in self._ranges] + [self._n_images], np.int64)
+                        kind = "l1" if self._descriptor_distance == "l1" else "l2"
+                        signals = [(self._image_descriptors, kind)]
+                        if routing.aggregate is not None:
+                            signals.append((routing.aggregate.image_descriptors, "cos"))
+                        router = ImageRouter(starts, signals)
+                    self._routing = (routing, router)
+        return self._routing
+
+    def _route(self, features: QueryFeatures, filt=None, exclude: Optional[np.ndarray] = None) -> Route:
+        """Stage 2: the clusters to visit, best first, and how many "auto" visiting takes.
+
+        Without fitted routing: nearest centroid first.  With the "images" router: clusters in the order of
+        their best image under the evidence-fused CNN and local-aggregate similarities (excluded and
+        filtered-out images do not count).  A filter keeps only clusters holding a match."""
+        routing, router = self._router_state()
+        if router is None:
+            d = distances_to(features.global_descriptor[None], self._centroids, self._route_distance)[0]
+            order = nearest_first(d)
+            scores = (-d).astype(np.float32)
+        else:
+            queries = [features.global_descriptor, None]
+            if routing.aggregate is not None and features.n_keypoints:
+                from vforest.sdk.aggregate import aggregate
+
+                queries[1] = aggregate(routing.aggregate, features.descriptors, self._local_config.descriptor_layout)
+            image_scores, _ = router.image_scores(queries[:router.n_signals])
+            mask = None
+            if filt is not None or (exclude is not None and len(exclude)):
+                mask = np.ones(self._n_images, bool) if filt is None else filt.image_mask.copy()
+                if exclude is not None:
+                    mask[exclude] = False
+            scores = router.cluster_scores(image_scores, mask)
+            order = nearest_first(-scores)
+            order = order[np.isfinite(scores[order])]
         if filt is not None:
             order = order[filt.cluster_any[order]]
-        return Route(order=order, distances=d)
+        if routing is None:
+            return Route(order=order, scores=scores)
+        n_auto = auto_visit_count(scores[order], routing.auto_margin, routing.auto_max_visit)
+        why = (f"auto: {n_auto} cluster(s) within the fitted margin {routing.auto_margin:.3g} of the best "
+               f"(at most {routing.auto_max_visit})")
+        return Route(order=order, scores=scores, router=routing.router, auto_visit=n_auto, auto_reason=why)
 
     def _visit(self, features: QueryFeatures, route: Route, options: SearchOptions, budget: Budget,
                watch: Stopwatch, filt=None) -> ClusterSearch:
         """Stage 3: descend and score the nearest clusters, as many as ``visit`` and the budget allow."""
-        limit = options.visit_limit(self._n_clusters)
+        limit = options.visit_limit(self._n_clusters, route.auto_visit)
         nearest = tuple(int(c) for c in route.order[:limit])
+        if self._n_clusters == 1:
+            why = "a flat bundle: its one cluster"
+        elif isinstance(options.visit, int):
+            why = f"visit={options.visit}"
+        elif route.auto_visit is not None:
+            why = route.auto_reason
+        else:
+            why = ("this bundle has no fitted routing (format < 1.2): "
+                   + ("as many clusters as the budget allows" if options.budget_ms is not None and options.visit is None
+                      else f"the default {limit} nearest clusters"))
         if not nearest:
-            return ClusterSearch((), (), global_only_reason="no database image matches the filter")
+            return ClusterSearch((), (), global_only_reason="no database image matches the filter", visit_reason=why)
         if features.n_keypoints == 0:
             return ClusterSearch((), nearest if not budget.limited else nearest[:1], global_only_reason=(
-                "no keypoints in the query image; ranked by the global descriptor only"))
+                "no keypoints in the query image; ranked by the global descriptor only"), visit_reason=why)
         if budget.expired():
             return ClusterSearch((), nearest[:1], budget_exhausted=True, global_only_reason=(
                 f"the {options.budget_ms:g} ms budget was spent before the search (CNN + local features); "
-                f"ranked the nearest cluster by the global descriptor only"))
+                f"ranked the nearest cluster by the global descriptor only"), visit_reason=why + "; budget spent")
         visited: list[ClusterHits] = []
         for rank, c in enumerate(nearest):
             count = self._ranges[c][1]
@@ -520,8 +583,10 @@ class Index:
             budget.observe_cluster(c, estimated=estimated, actual=hits.postings, ms=(time.perf_counter() - t0) * 1000.0,
                                    nnz=nnz, n_words=n_words, image_count=count)
             visited.append(hits)
-        return ClusterSearch(tuple(visited), tuple(h.cluster for h in visited),
-                             budget_exhausted=budget.limited and len(visited) < len(nearest))
+        short = budget.limited and len(visited) < len(nearest)
+        if short:
+            why += f"; the {options.budget_ms:g} ms budget allowed {len(visited)} of {len(nearest)}"
+        return ClusterSearch(tuple(visited), tuple(h.cluster for h in visited), budget_exhausted=short, visit_reason=why)
 
     def _search_cluster(self, c: int, descriptors: np.ndarray, metric: str, watch: Stopwatch,
                         filt=None) -> ClusterHits:
@@ -638,6 +703,8 @@ class Index:
             place=place,
             confidence=confidence,
             clusters_visited=search.clusters_visited,
+            visit_reason=search.visit_reason,
+            router="centroids" if self.routing is None else self.routing.router,
             budget_exhausted=search.budget_exhausted,
             used_global_only=candidates.global_only_reason is not None,
             global_only_reason=candidates.global_only_reason,

@@ -16,7 +16,7 @@ import time
 from collections import defaultdict
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Iterator, Optional
+from typing import Iterator, Optional, Union
 
 import numpy as np
 
@@ -29,9 +29,13 @@ __all__ = [
     "Candidates",
     "Stopwatch",
     "DEFAULT_VISIT",
+    "AUTO",
+    "VISIT_HELP",
+    "visit_arg",
 ]
 
-DEFAULT_VISIT = 3  # clusters a query visits when neither `visit` nor `budget_ms` is given
+DEFAULT_VISIT = 3  # clusters a query visits on a bundle without fitted routing, when neither `visit` nor `budget_ms` is given
+AUTO = "auto"  # visit=AUTO: the router's margins decide (bundles with fitted routing, format >= 1.2; their default)
 
 
 class Stopwatch:
@@ -86,23 +90,47 @@ class OptionsError(ValueError):
     """Raised by :meth:`SearchOptions.checked`; the Index re-raises it as its QueryError."""
 
 
+def _bad_visit(v: str):
+    raise OptionsError(f"visit must be a positive integer or {AUTO!r}, got {v!r}")
+
+
 def _positive_int(name: str, v) -> int:
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
         raise OptionsError(f"{name} must be a positive integer, got {v!r}")
     return int(v)
 
 
+def visit_arg(text: str) -> Union[int, str]:
+    """argparse ``type=`` for every command's ``--visit``: a positive integer or "auto"."""
+    import argparse
+
+    if text == AUTO:
+        return AUTO
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer or {AUTO!r}, got {text!r}")
+    return v
+
+
+VISIT_HELP = ("clusters each query visits, best first: a number, or 'auto' (the router's fitted margins decide; "
+              "the default for bundles with fitted routing; older bundles default to 3)")
+
+
 @dataclass(frozen=True)
 class SearchOptions:
     """The keyword arguments of :meth:`Index.search`, checked once.
 
-    ``visit``: clusters the query visits, nearest first (default 3, or every cluster with a
-    ``budget_ms``, which then decides how many fit).  ``global_weight``: weight of the
+    ``visit``: clusters the query visits, nearest first: a number, or ``"auto"`` (the router's own
+    margins decide; the default on bundles with fitted routing).  Bundles without it default to 3, or
+    every cluster with a ``budget_ms``, which then decides how many fit.  ``global_weight``: weight of the
     global-descriptor term in the merge (0 ranks by BoW alone).
     """
 
     top_k: int = 5
-    visit: Optional[int] = None
+    visit: Union[int, str, None] = None
     budget_ms: Optional[float] = None
     metric: str = "l1"
     global_weight: Optional[float] = None
@@ -112,8 +140,8 @@ class SearchOptions:
     def checked(cls, *, top_k=5, visit=None, budget_ms=None, metric="l1", global_weight=None, exclude=None,
                 n_images: int) -> "SearchOptions":
         top_k = _positive_int("top_k", top_k)
-        if visit is not None:
-            visit = _positive_int("visit", visit)
+        if visit is not None and visit != AUTO:
+            visit = _positive_int("visit", visit) if not isinstance(visit, str) else _bad_visit(visit)
         if budget_ms is not None and (isinstance(budget_ms, bool) or not isinstance(budget_ms, (int, float))
                                       or not math.isfinite(budget_ms) or budget_ms <= 0):
             raise OptionsError(f"budget_ms must be a positive number of milliseconds, got {budget_ms!r}")
@@ -133,18 +161,29 @@ class SearchOptions:
         return cls(top_k, visit, None if budget_ms is None else float(budget_ms), metric,
                    None if global_weight is None else float(global_weight), exclude)
 
-    def visit_limit(self, n_clusters: int) -> int:
-        if self.visit is not None:
+    def visit_limit(self, n_clusters: int, auto_visit: Optional[int] = None) -> int:
+        """Clusters to visit at most: ``auto_visit`` is the route's own count (None: the bundle has no
+        fitted routing, so "auto" and the default fall back to the fixed default)."""
+        if isinstance(self.visit, int):
             return min(self.visit, n_clusters)
-        return n_clusters if self.budget_ms is not None else min(DEFAULT_VISIT, n_clusters)
+        if auto_visit is not None:
+            return min(auto_visit, n_clusters)
+        return n_clusters if self.budget_ms is not None and self.visit is None else min(DEFAULT_VISIT, n_clusters)
 
 
 @dataclass(frozen=True)
 class Route:
-    """Clusters ordered nearest first, and the routing distance to every cluster (cluster order)."""
+    """The clusters to consider, best first, and every cluster's routing score (higher = nearer).
 
-    order: np.ndarray  # (k,) int64
-    distances: np.ndarray  # (k,) float32
+    ``router`` "centroids": the score is the negated distance of the global descriptor to the centroid;
+    "images": the best evidence-fused similarity among the cluster's images.  ``auto_visit``: the clusters
+    "auto" visiting takes (None without fitted routing), ``auto_reason`` why."""
+
+    order: np.ndarray  # (m,) int64, m <= k (a filter drops clusters without a match)
+    scores: np.ndarray  # (k,) float32, cluster order
+    router: str = "centroids"
+    auto_visit: Optional[int] = None
+    auto_reason: str = ""
 
 
 @dataclass(frozen=True)
@@ -167,6 +206,7 @@ class ClusterSearch:
     clusters_visited: tuple[int, ...]
     budget_exhausted: bool = False
     global_only_reason: Optional[str] = None  # set when BoW cannot rank (no keypoints, no time)
+    visit_reason: str = ""  # why the search visited as many clusters as it did
 
 
 @dataclass(frozen=True)

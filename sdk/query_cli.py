@@ -20,6 +20,7 @@ from vforest.format.text import printable
 from vforest.sdk.features import ImageError
 from vforest.sdk.index import Index
 from vforest.sdk.result import QueryResult
+from vforest.sdk.query import VISIT_HELP, visit_arg
 
 
 class TraceUnavailableError(OSError):
@@ -34,8 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("bundle", help="the bundle file (.vfb)")
     ap.add_argument("images", nargs="+", metavar="IMAGE", help="query image files")
     ap.add_argument("--top-k", type=int, default=5, help="number of hits per image (default 5)")
-    ap.add_argument("--visit", type=int, default=None, metavar="L",
-                    help="clusters each query visits, nearest first (default 3; with --budget-ms: at most L)")
+    ap.add_argument("--visit", type=visit_arg, default=None, metavar="L|auto", help=VISIT_HELP)
     ap.add_argument("--budget-ms", type=float, default=None, metavar="MS",
                     help="latency budget per query: visit clusters while the next one fits")
     ap.add_argument("--metric", choices=("l1", "l2"), default="l1", help="BoW score (default l1, DBoW2-style)")

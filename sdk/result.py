@@ -79,7 +79,8 @@ class QueryResult:
     * ``place`` / ``confidence`` — the place label winning a score-weighted vote over
       the hits, and the winner's share of the vote in [0, 1] (``None`` / 0.0 when there
       are no hits).
-    * ``clusters_visited`` — cluster ids in the order they were searched.
+    * ``clusters_visited`` — cluster ids in the order they were searched; ``visit_reason`` says why
+      that many (``"auto: ..."``, ``visit=N``, the budget) and ``router`` how they were chosen.
     * ``budget_exhausted`` — the ``budget_ms`` deadline stopped the search before it visited
       every cluster it would have (or had passed before the search started).
     * ``used_global_only`` / ``global_only_reason`` — the ranking comes from the CNN
@@ -114,6 +115,8 @@ class QueryResult:
     # place hierarchy (bundles built with --levels): the answer and its calibrated probability per level,
     # coarse to fine (vforest.sdk.hierarchy.LevelEstimate); () for flat bundles
     levels: tuple = field(default=(), compare=False)
+    visit_reason: str = ""  # why the query visited as many clusters as it did ("auto: ...", "visit=3", budget)
+    router: str = "centroids"  # "centroids" (nearest CNN centroid) | "images" (clusters of the nearest images)
 
     def level(self, name: str):
         """The :class:`~vforest.sdk.hierarchy.LevelEstimate` of level ``name`` (KeyError when absent)."""
@@ -137,6 +140,8 @@ class QueryResult:
             "votes": dict(self.votes),
             "hits": [h.to_dict() for h in self.hits],
             "clusters_visited": list(self.clusters_visited),
+            "visit_reason": self.visit_reason,
+            "router": self.router,
             "metric": self.metric,
             "budget_ms": self.budget_ms,
             "budget_exhausted": self.budget_exhausted,

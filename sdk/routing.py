@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ROUTING_DISTANCES", "distances_to", "nearest_first"]
+__all__ = ["ROUTING_DISTANCES", "ImageRouter", "auto_visit_count", "cluster_best", "distances_to", "fuse_by_evidence", "image_similarities",
+           "nearest_first", "standardised"]
 
 ROUTING_DISTANCES = ("l1", "l2")
 
@@ -36,3 +37,113 @@ def nearest_first(distances: np.ndarray) -> np.ndarray:
     """Indices ordered by ascending distance, ties to the lower index."""
     d = np.asarray(distances)
     return np.lexsort((np.arange(d.shape[0]), d)).astype(np.int64)
+
+
+# ---------------------------------------------------------------------------------------- image routing
+# The "images" router (format >= 1.2, SPEC.md §3.5): rank the database images by each routing signal (the CNN
+# descriptor, the local aggregate), fuse the signals by their own evidence, and visit the clusters of the
+# best-ranked images first.  Cheaper and more robust than the nearest centroid: one small matrix product.
+
+def image_similarities(query: np.ndarray, images: np.ndarray, kind: str, image_sq_norms: np.ndarray | None = None) -> np.ndarray:
+    """(n,) float32 similarity (higher = nearer) of one query descriptor to every database image.
+
+    "cos": dot product (rows are L2-normalised); "l2": negated squared Euclidean distance by the
+    ||x||^2 - 2 x.c + ||c||^2 expansion (``image_sq_norms`` precomputed); "l1": negated L1 distance."""
+    q = np.asarray(query, np.float32).reshape(-1)
+    if images.shape[1] != q.shape[0]:
+        raise ValueError(f"descriptor dimension mismatch: query ({q.shape[0]},), images {images.shape}")
+    if kind == "cos":
+        return images @ q
+    if kind == "l2":
+        norms = image_sq_norms if image_sq_norms is not None else np.einsum("nd,nd->n", images, images)
+        return 2.0 * (images @ q) - norms - float(q @ q)
+    return -distances_to(q[None], images, "l1")[0]
+
+
+def standardised(similarity: np.ndarray) -> np.ndarray:
+    """Robust per-query z-scores: (s - median) / (1.4826 MAD), so signals with different scales compare."""
+    s = np.asarray(similarity, np.float32)
+    med = np.median(s)
+    mad = float(np.median(np.abs(s - med))) * 1.4826
+    spread = mad if mad > 1e-12 else max(float(s.std()), 1e-12)
+    return (s - med) / spread
+
+
+def fuse_by_evidence(similarities: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Fuse several (n,) image similarities into one (n,) score; also returns each signal's weight.
+
+    Each signal is standardised over this query's own scores, then weighted by its evidence: how far its best
+    image stands out (its top z-score).  A signal that finds nothing distinctive (a flat score profile, as the
+    CNN gives on an unfamiliar camera) is outweighed by one that does.  One signal: its z-scores."""
+    zs = [standardised(s) for s in similarities]
+    if len(zs) == 1:
+        return zs[0], np.ones(1, np.float32)
+    w = np.array([max(float(z.max()), 0.0) for z in zs], np.float32)
+    if w.sum() <= 0:
+        w[:] = 1.0
+    w = w / w.sum()
+    fused = np.zeros_like(zs[0])
+    for wi, z in zip(w, zs):
+        fused += wi * z
+    return fused, w
+
+
+def cluster_best(image_scores: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """(k,) the best image score of each cluster; images are contiguous per cluster, ``starts`` (k + 1,)
+    the cluster boundaries; an empty cluster scores -inf."""
+    s = np.asarray(image_scores, np.float32)
+    st = np.asarray(starts, np.int64)
+    k = st.shape[0] - 1
+    out = np.full(k, -np.inf, np.float32)
+    nonempty = st[1:] > st[:-1]
+    if nonempty.any() and s.size:
+        out[nonempty] = np.maximum.reduceat(s, st[:-1][nonempty])
+    return out
+
+
+def auto_visit_count(ordered_scores: np.ndarray, margin: float, max_visit: int) -> int:
+    """Clusters "auto" visiting takes: the first, then each next one (route order) whose best image scores
+    within ``margin`` of the first's, at most ``max_visit``."""
+    s = np.asarray(ordered_scores, np.float64)
+    if s.size == 0:
+        return 0
+    within = s >= s[0] - float(margin)
+    n = int(np.argmin(within)) if not within.all() else int(s.size)
+    return max(1, min(n, int(max_visit)))
+
+
+class ImageRouter:
+    """The "images" router over one bundle: each signal is (database rows (n, d), similarity kind), images
+    contiguous per cluster at ``starts`` (k + 1,).  Rows are held as float32 (converted once)."""
+
+    def __init__(self, starts: np.ndarray, signals: list[tuple[np.ndarray, str]]):
+        self.starts = np.asarray(starts, np.int64)
+        self._signals = []
+        for rows, kind in signals:
+            x = np.ascontiguousarray(np.asarray(rows, np.float32))
+            sq = np.einsum("nd,nd->n", x, x) if kind == "l2" else None
+            self._signals.append((x, kind, sq))
+
+    @property
+    def n_signals(self) -> int:
+        return len(self._signals)
+
+    def image_scores(self, queries: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) fused image scores for one query (one vector per signal, ``None`` = signal unavailable) and the
+        (n_signals,) evidence weights (0 for an unavailable signal)."""
+        sims, used = [], []
+        for j, ((rows, kind, sq), q) in enumerate(zip(self._signals, queries)):
+            if q is not None:
+                sims.append(image_similarities(q, rows, kind, sq))
+                used.append(j)
+        w = np.zeros(len(self._signals), np.float32)
+        if not sims:
+            return np.zeros(self._signals[0][0].shape[0], np.float32), w
+        fused, wu = fuse_by_evidence(sims)
+        w[used] = wu
+        return fused, w
+
+    def cluster_scores(self, image_scores: np.ndarray, image_mask: np.ndarray | None = None) -> np.ndarray:
+        """(k,) each cluster's best image score, over the images ``image_mask`` allows (-inf: none)."""
+        s = image_scores if image_mask is None else np.where(image_mask, image_scores, -np.inf).astype(np.float32)
+        return cluster_best(s, self.starts)

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Optional
 
 from ._util import TraceError
+from vforest.sdk.query import VISIT_HELP, visit_arg
 
 RRD_MAGIC = b"RRF2"
 
@@ -194,7 +195,7 @@ def _trace_parser() -> argparse.ArgumentParser:
                     help="folder the bundle's image source paths resolve under (for hit thumbnails)")
     ap.add_argument("--model", default=None, help="ONNX model, for bundles built without an embedded model")
     ap.add_argument("--top-k", type=int, default=5)
-    ap.add_argument("--visit", type=int, default=None, metavar="L", help="clusters each query visits (default 3)")
+    ap.add_argument("--visit", type=visit_arg, default=None, metavar="L|auto", help=VISIT_HELP)
     ap.add_argument("--budget-ms", type=float, default=None, help="time budget per query in ms")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--open", action="store_true", help="open the recording in the Rerun viewer afterwards")

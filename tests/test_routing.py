@@ -1,0 +1,122 @@
+"""The "images" router (sdk/routing.py) and its build-time fit (builder/routing_fit.py), on constructed data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vforest.builder.routing_fit import RouteSample, fit_auto, route_samples, self_check, weak_routing_warning
+from vforest.sdk.routing import (
+    ImageRouter,
+    auto_visit_count,
+    cluster_best,
+    fuse_by_evidence,
+    image_similarities,
+    nearest_first,
+    standardised,
+)
+
+
+def _unit(x):
+    return (x / np.linalg.norm(x, axis=-1, keepdims=True)).astype(np.float32)
+
+
+def _new_camera_case(seed=0):
+    """4 clusters of 50 images.  The query shows image 170 (cluster 3).  Its CNN descriptor is off, as on an
+    unfamiliar camera: a blend of cluster 0's images (near many, distinctive for none); its local aggregate
+    still matches image 170."""
+    rng = np.random.default_rng(seed)
+    n, k = 200, 4
+    starts = np.arange(0, n + 1, n // k)
+    cnn = _unit(rng.normal(size=(n, 32)))
+    agg = _unit(rng.normal(size=(n, 64)))
+    q_cnn = _unit(cnn[:50].mean(axis=0) + 0.02 * rng.normal(size=32))
+    q_agg = _unit(agg[170] + 0.3 * rng.normal(size=64) / 8)
+    return starts, cnn, agg, q_cnn, q_agg, 170
+
+
+def test_fused_router_finds_the_cluster_the_cnn_alone_misses():
+    starts, cnn, agg, q_cnn, q_agg, right = _new_camera_case()
+    cnn_only = ImageRouter(starts, [(cnn, "l2")])
+    fused = ImageRouter(starts, [(cnn, "l2"), (agg, "cos")])
+    s1, _ = cnn_only.image_scores([q_cnn])
+    s2, w = fused.image_scores([q_cnn, q_agg])
+    right_cluster = int(np.searchsorted(starts, right, side="right") - 1)
+    assert int(nearest_first(-cnn_only.cluster_scores(s1))[0]) != right_cluster
+    assert int(nearest_first(-fused.cluster_scores(s2))[0]) == right_cluster
+    assert w[1] > w[0]  # the aggregate stood out more, so it weighs more
+    assert int(np.argmax(s2)) == right
+
+
+def test_a_missing_signal_leaves_the_other_alone():
+    starts, cnn, agg, q_cnn, _, _ = _new_camera_case()
+    fused = ImageRouter(starts, [(cnn, "l2"), (agg, "cos")])
+    s, w = fused.image_scores([q_cnn, None])  # a query with no keypoints has no aggregate
+    np.testing.assert_allclose(s, standardised(image_similarities(q_cnn, cnn, "l2")), rtol=1e-5, atol=1e-5)
+    assert w.tolist() == [1.0, 0.0]
+
+
+def test_standardised_scores_do_not_depend_on_the_scale_of_a_signal():
+    rng = np.random.default_rng(1)
+    s = rng.normal(size=500).astype(np.float32)
+    np.testing.assert_allclose(standardised(s), standardised(7.0 * s + 3.0), rtol=1e-4, atol=1e-4)
+    a, b = rng.normal(size=300), rng.normal(size=300)
+    f1, _ = fuse_by_evidence([a, b])
+    f2, _ = fuse_by_evidence([100.0 * a, b])
+    np.testing.assert_allclose(f1, f2, rtol=1e-4, atol=1e-4)
+
+
+def test_l2_similarity_ranks_as_the_euclidean_distance():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(50, 8)).astype(np.float32)
+    q = rng.normal(size=8).astype(np.float32)
+    d = np.linalg.norm(x - q, axis=1)
+    np.testing.assert_allclose(-image_similarities(q, x, "l2"), d ** 2, rtol=1e-4, atol=1e-4)
+    assert np.array_equal(np.argsort(-image_similarities(q, x, "l1")), np.argsort(np.abs(x - q).sum(1)))
+    with pytest.raises(ValueError, match="dimension"):
+        image_similarities(q[:4], x, "l2")
+
+
+def test_cluster_best_handles_empty_clusters_and_masks():
+    s = np.array([1.0, 5.0, 2.0, 9.0, 3.0], np.float32)
+    starts = np.array([0, 2, 2, 5])  # cluster 1 is empty
+    assert cluster_best(s, starts).tolist() == [5.0, -np.inf, 9.0]
+    r = ImageRouter(starts, [(np.eye(5, dtype=np.float32), "cos")])
+    mask = np.array([True, True, True, False, True])
+    assert r.cluster_scores(s, mask).tolist() == [5.0, -np.inf, 3.0]
+
+
+def test_auto_visit_count_follows_the_margin_and_the_cap():
+    s = np.array([10.0, 9.5, 8.0, 2.0])
+    assert auto_visit_count(s, 0.0, 4) == 1
+    assert auto_visit_count(s, 0.6, 4) == 2
+    assert auto_visit_count(s, 2.0, 4) == 3
+    assert auto_visit_count(s, 100.0, 4) == 4
+    assert auto_visit_count(s, 100.0, 2) == 2
+    assert auto_visit_count(np.array([3.0]), 5.0, 1) == 1
+
+
+def test_fit_auto_takes_the_smallest_margin_that_reaches_the_target():
+    # gaps between the top cluster and the right one: 0 for 95 frames, 1.0 for 4 frames, 6.0 for 1 frame
+    samples = [RouteSample(np.array([5.0, 4.0]), 0)] * 95 + [RouteSample(np.array([5.0, 4.0]), 1)] * 4 \
+        + [RouteSample(np.array([9.0, 5.0, 3.0]), 2)]
+    margin, max_visit = fit_auto(samples, 3, target=0.99)
+    assert margin == pytest.approx(1.0)
+    assert max_visit == 2
+    check = self_check(samples, margin, max_visit)
+    assert check["reach_at_1"] == pytest.approx(0.95)
+    assert check["reach_auto"] == pytest.approx(0.99)
+    assert weak_routing_warning(check, 3) is None
+    weak = weak_routing_warning({"reach_at_1": 0.34}, 25)
+    assert "34 %" in weak and "fewer clusters" in weak
+
+
+def test_route_samples_exclude_the_frame_itself():
+    # two clusters; each place has one image in each: with the frame itself excluded, its twin in the other
+    # cluster is the nearest image, so that cluster comes first (unexcluded, its own cluster would)
+    starts = np.array([0, 2, 4])
+    rows = _unit(np.array([[1, 0], [0, 1], [1, 0.05], [0.05, 1]], np.float32))
+    places = ["a", "b", "a", "b"]
+    r = ImageRouter(starts, [(rows, "l2")])
+    out = route_samples(r, [rows], places, [0, 1])
+    assert [s.right_rank for s in out] == [0, 0]
