@@ -38,8 +38,8 @@ from . import layout as L
 from .testing import BundleParts, zstd_rle_frame
 
 # --------------------------------------------------------------------------- seeds
-SEED_SPECS = {  # name -> make_queryable_content kwargs
-    "k3": dict(n_images=24, n_clusters=3, dim=16, seed=11, branching=4, depth=3, words_per_image=30),
+SEED_SPECS = {  # name -> make_queryable_content kwargs; k3 carries a format 1.2 Routing (k1, k4b2 none: 1.2 without one)
+    "k3": dict(n_images=24, n_clusters=3, dim=16, seed=11, branching=4, depth=3, words_per_image=30, routing=True),
     "k1": dict(n_images=10, n_clusters=1, dim=8, seed=12, branching=3, depth=2, words_per_image=12),
     "k4b2": dict(n_images=20, n_clusters=4, dim=8, seed=13, branching=2, depth=4, words_per_image=10),
 }
@@ -401,7 +401,7 @@ def _child_main(args: dict) -> None:  # pragma: no cover - runs in a subprocess
                 if g is not None:
                     g.materialize()  # what verifying a candidate of this cluster decodes
             idx.images  # noqa: B018
-            idx.bundle.verification, idx.bundle.hierarchy  # noqa: B018
+            idx.bundle.verification, idx.bundle.hierarchy, idx.bundle.routing  # noqa: B018
             return [h.image_index for h in a.hits], [h.image_index for h in b.hits]
 
     reference = {}

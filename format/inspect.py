@@ -92,6 +92,27 @@ def describe(b: Bundle) -> dict[str, Any]:
         ],
         "checksums": "ok",
         "hierarchy": _hierarchy_info(b),
+        "routing": _routing_info(b),
+    }
+
+
+#: Keys of Routing.self_check_json that inspect summarises, in print order.
+SELF_CHECK_KEYS = ("reach_at_1", "r_at_1", "queries")
+
+
+def _routing_info(b: Bundle) -> Optional[dict[str, Any]]:
+    r = b.routing
+    if r is None:
+        return None
+    a = r.aggregate
+    check = json.loads(r.self_check_json)  # the reader checked it is a JSON object
+    return {
+        "router": r.router,
+        "aggregate": None if a is None else {"kind": a.kind, "n_words": int(a.codebook.shape[0]),
+                                             "input_dim": int(a.codebook.shape[1]), "dim": a.dim},
+        "auto_margin": r.auto_margin,
+        "auto_max_visit": r.auto_max_visit,
+        "self_check": {k: check[k] for k in SELF_CHECK_KEYS if k in check},
     }
 
 
@@ -152,6 +173,13 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
         p("levels        " + " / ".join(f"{lv['name']} ({lv['values']} values, reliability {lv['reliability']:.2f})"
                                          for lv in hi["levels"])
           + f"; {hi['transit_images']} transit images; {hi['walks']} walks")
+    ro = info.get("routing")
+    if ro:
+        a = ro["aggregate"]
+        agg = "none (CNN only)" if a is None else f"{a['kind']} {a['n_words']} words x {a['input_dim']} -> dim {a['dim']}"
+        check = " ".join(f"{k}={v}" for k, v in ro["self_check"].items()) or "none"
+        p(f"routing       router={ro['router']} aggregate={agg} auto_margin={ro['auto_margin']:g} "
+          f"auto_max_visit={ro['auto_max_visit']}; self-check {check}")
     p("sections")
     p(f"  {'#':>4} {'name':<34} {'offset':>12} {'stored':>11} {'codec':<5} {'decoded':>11} {'dtype':<4} {'shape':<16} crc32")
     for s in info["sections"]:

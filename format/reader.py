@@ -48,11 +48,13 @@ from .model import (
     InvertedFile,
     LocalFeatureConfig,
     ModelDescriptor,
+    Routing,
     VerificationModel,
     VocabularyTree,
 )
 from . import validate as V
 from .model import MAX_LEVELS
+from .routing_reader import check_routing_at_open, read_routing
 from .validate import TREE_OF_LAYOUT, check_local_config
 
 if False:  # typing only
@@ -495,6 +497,7 @@ class Bundle:
         self._declared(fb.ImageDescriptorsSection(), "image_descriptors", "<f2", (n, dim))
         infos = [self.cluster_info(c) for c in range(k)]
         self._fail("clusters", V.check_partition([i.image_start for i in infos], [i.image_count for i in infos], n))
+        check_routing_at_open(self)  # format 1.2: metadata and section shapes only
 
     # ------------------------------------------------------------ lifecycle
     def _release(self) -> None:
@@ -1175,6 +1178,19 @@ class Bundle:
             raise CorruptBundleError(f"{self.path}: hierarchy.image_walk: walk id outside -1..{len(walks) - 1}")
         return Hierarchy(tuple(names), tuple(values), iv, fl, walks, iw, tuple(rel))
 
+    # --------------------------------------------------------------- routing
+    @property
+    def routing(self) -> Optional[Routing]:
+        """The router, local aggregate and auto-visit parameters (format 1.2), or None (1.0 / 1.1 bundles,
+        or built without); the aggregate's sections are decoded and checked on first access."""
+        if "routing" not in self._memo:
+            self._memo["routing"] = self._read_routing()
+        return self._memo["routing"]
+
+    @_guard("routing")
+    def _read_routing(self) -> Optional[Routing]:
+        return read_routing(self)
+
     # --------------------------------------------------------------- content
     def content_header(self) -> BundleContent:
         """Everything except the clusters and image records (``clusters=[]``, ``images=[]``); arrays are views."""
@@ -1192,6 +1208,7 @@ class Bundle:
             build_report_json=self.build_report_json,
             verification=self.verification,
             hierarchy=self.hierarchy,
+            routing=self.routing,
         )
 
     def to_content(self) -> BundleContent:
@@ -1227,3 +1244,4 @@ class Bundle:
             if g is not None:
                 g.materialize()  # decodes and checks every block
         self.verification  # noqa: B018
+        self.routing  # noqa: B018  (decodes and checks the aggregate's sections)

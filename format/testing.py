@@ -23,8 +23,10 @@ from .model import (
     GlobalDescriptorConfig,
     ImageRecord,
     InvertedFile,
+    LocalAggregate,
     LocalFeatureConfig,
     ModelDescriptor,
+    Routing,
     VocabularyTree,
 )
 
@@ -100,6 +102,25 @@ def make_cluster(rng: np.random.Generator, tree: VocabularyTree, image_start: in
     )
 
 
+def make_routing(n_images: int, n_clusters: int, seed: int = 0, *, input_dim: int = 128, n_words: int = 8, dim: int = 16,
+                 router: str = "images") -> Routing:
+    """A small valid Routing with a VLAD aggregate: random codebook and projection, unit-norm image rows (every
+    fifth image without local features: a zero row), deterministic given ``seed``.  Not fitted to anything."""
+    rng = np.random.default_rng([seed, 12])
+    codebook = np.abs(rng.standard_normal((n_words, input_dim))).astype(np.float32)
+    codebook = np.sqrt(codebook / codebook.sum(axis=1, keepdims=True))  # RootSIFT-like rows
+    d = n_words * input_dim
+    proj = (rng.standard_normal((dim, d)) / np.sqrt(d)).astype(np.float32)
+    desc = rng.standard_normal((n_images, dim)).astype(np.float32)
+    desc /= np.linalg.norm(desc, axis=1, keepdims=True)
+    desc[::5] = 0.0
+    agg = LocalAggregate(kind="vlad", codebook=codebook, projection_mean=(0.01 * rng.standard_normal(d)).astype(np.float32),
+                         projection=proj, image_descriptors=desc.astype(np.float16))
+    check = {"queries": 40, "reach_at_1": 0.9, "r_at_1": 0.85, "synthetic": True}
+    return Routing(router=router, aggregate=agg, auto_margin=0.05, auto_max_visit=min(2, n_clusters),
+                   self_check_json=json.dumps(check, sort_keys=True))
+
+
 def make_synthetic_content(
     n_images: int = 40,
     n_clusters: int = 3,
@@ -113,11 +134,13 @@ def make_synthetic_content(
     whitening: bool = True,
     random_init: bool = True,
     geometry: bool = True,
+    routing: bool = False,
 ) -> BundleContent:
     """A valid, deterministic (given ``seed``) BundleContent.
 
     ``onnx_model`` is embedded verbatim (its sha256 goes into the model
     descriptor); it is not a runnable model unless you pass real ONNX bytes.
+    ``routing`` adds a format 1.2 :func:`make_routing` (SIFT-width aggregate).
     """
     if n_clusters < 1 or n_images < n_clusters:
         raise ValueError("need n_clusters >= 1 and n_images >= n_clusters")
@@ -203,6 +226,7 @@ def make_synthetic_content(
             fusion_features=("merged", "inliers"), fusion_coefficients=(-1.0, 0.5, 0.25),
             confidence_features=("probability",), confidence_coefficients=(-2.0, 4.0), report_json='{"synthetic": true}',
         ) if geometry else None,
+        routing=make_routing(n_images, n_clusters, seed) if routing else None,
     )
 
 
@@ -216,7 +240,13 @@ SCHEMA: dict[str, list[tuple[str, int, str]]] = {
     "Bundle": [("format_major", 0, "<H"), ("format_minor", 1, "<H"), ("producer", 2, "str"), ("created_unix", 3, "<q"),
                ("model", 4, "ModelDescriptor"), ("global_config", 5, "GlobalDescriptorConfig"),
                ("local_config", 6, "LocalFeatureConfig"), ("decomposition", 7, "Decomposition"), ("clusters", 8, "[Cluster]"),
-               ("images", 9, "Images"), ("image_descriptors_section", 10, "<i"), ("build_report_json", 11, "str")],
+               ("images", 9, "Images"), ("image_descriptors_section", 10, "<i"), ("build_report_json", 11, "str"),
+               ("routing", 14, "Routing")],
+    "Routing": [("router", 0, "str"), ("aggregate", 1, "LocalAggregate"), ("auto_margin", 2, "<d"), ("auto_max_visit", 3, "<I"),
+                ("self_check_json", 4, "str")],
+    "LocalAggregate": [("kind", 0, "str"), ("n_words", 1, "<I"), ("input_dim", 2, "<I"), ("dim", 3, "<I"),
+                       ("codebook_section", 4, "<i"), ("projection_mean_section", 5, "<i"), ("projection_section", 6, "<i"),
+                       ("image_descriptors_section", 7, "<i")],
     "ModelDescriptor": [("architecture", 0, "str"), ("weights", 1, "str"), ("input_size", 2, "<I"), ("mean", 3, "vec<d"),
                         ("std", 4, "vec<d"), ("pooling", 5, "str"), ("output_dim", 6, "<I"), ("quantization", 7, "str"),
                         ("onnx_sha256", 8, "str"), ("input_name", 9, "str"), ("output_name", 10, "str"), ("gem_p", 11, "<d"),

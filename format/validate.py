@@ -327,3 +327,65 @@ def check_local_config(lc) -> Optional[str]:
         if not 2 <= int(lc.orb_patch_size) <= 255 or not 0 <= int(lc.orb_edge_threshold) <= 255:
             return f"orb_patch_size={lc.orb_patch_size} / orb_edge_threshold={lc.orb_edge_threshold} outside 2..255 / 0..255"
     return None
+
+
+# ------------------------------------------------------------------ routing (format 1.2, SPEC.md §3.5)
+#: Routers a bundle may name (model.ROUTERS) and aggregate kinds the SDK computes.
+AGGREGATE_KINDS = ("vlad",)
+MAX_AGGREGATE_WORDS = 4096
+MAX_AGGREGATE_INPUT_DIM = 1024
+MAX_AGGREGATE_DIM = 4096
+#: Largest VLAD vector before projection (n_words * input_dim).
+MAX_AGGREGATE_INPUT = 1 << 20
+#: Largest projection (dim * n_words * input_dim elements): bounds its decoded float16 and float32 copies.
+MAX_PROJECTION_ELEMENTS = 1 << 24
+#: Longest self_check_json string.
+MAX_SELF_CHECK_BYTES = 1 << 16
+
+
+def aggregate_input_dim(descriptor_layout: str, descriptor_dim: int) -> int:
+    """Width of a local descriptor as the aggregate reads it: floats, or the bits of packed bytes."""
+    return 8 * int(descriptor_dim) if descriptor_layout == "bits-u8" else int(descriptor_dim)
+
+
+def check_routing(router: str, auto_margin: float, auto_max_visit: int, self_check_bytes: int, n_clusters: int) -> Optional[str]:
+    from .model import ROUTERS
+
+    if router not in ROUTERS:
+        return f"router {router!r} is not one of {', '.join(ROUTERS)}"
+    if not (_finite(auto_margin) and auto_margin >= 0):
+        return f"auto_margin {auto_margin} must be finite and >= 0"
+    if not 1 <= auto_max_visit <= n_clusters:
+        return f"auto_max_visit {auto_max_visit} outside 1..{n_clusters} (n_clusters)"
+    if self_check_bytes > MAX_SELF_CHECK_BYTES:
+        return f"self_check_json of {self_check_bytes} bytes, over {MAX_SELF_CHECK_BYTES}"
+    return None
+
+
+def check_aggregate(kind: str, n_words: int, input_dim: int, dim: int, want_input_dim: int) -> Optional[str]:
+    """The declared sizes of a local aggregate: known kind, each size bounded, input width the local features'."""
+    if kind not in AGGREGATE_KINDS:
+        return f"aggregate kind {kind!r} is not one of {', '.join(AGGREGATE_KINDS)}"
+    if not 1 <= n_words <= MAX_AGGREGATE_WORDS:
+        return f"aggregate n_words {n_words} outside 1..{MAX_AGGREGATE_WORDS}"
+    if not 1 <= input_dim <= MAX_AGGREGATE_INPUT_DIM:
+        return f"aggregate input_dim {input_dim} outside 1..{MAX_AGGREGATE_INPUT_DIM}"
+    if not 1 <= dim <= MAX_AGGREGATE_DIM:
+        return f"aggregate dim {dim} outside 1..{MAX_AGGREGATE_DIM}"
+    if n_words * input_dim > MAX_AGGREGATE_INPUT:
+        return f"aggregate n_words x input_dim = {n_words * input_dim}, over {MAX_AGGREGATE_INPUT}"
+    if dim * n_words * input_dim > MAX_PROJECTION_ELEMENTS:
+        return f"aggregate projection of {dim} x {n_words * input_dim} elements, over {MAX_PROJECTION_ELEMENTS}"
+    if input_dim != want_input_dim:
+        return f"aggregate input_dim {input_dim} != {want_input_dim}, the local descriptors' width"
+    return None
+
+
+def aggregate_layout(n_words: int, input_dim: int, dim: int, n_images: int) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """dtype and shape of each section of a local aggregate, from its declared sizes."""
+    return {
+        "codebook": ("<f4", (n_words, input_dim)),
+        "projection_mean": ("<f4", (n_words * input_dim,)),
+        "projection": ("<f2", (dim, n_words * input_dim)),
+        "image_descriptors": ("<f2", (n_images, dim)),
+    }

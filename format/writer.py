@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import zlib
 from dataclasses import dataclass
@@ -24,13 +25,15 @@ from .fb import Hierarchy as fbHierarchy
 from .fb import HierarchyLevel as fbLevel
 from .fb import Images as fbImages
 from .fb import InvertedFile as fbInverted
+from .fb import LocalAggregate as fbAggregate
 from .fb import LocalFeatureConfig as fbLocal
 from .fb import ModelDescriptor as fbModel
+from .fb import Routing as fbRouting
 from .fb import VerificationModel as fbVerification
 from .fb import VocabularyTree as fbTree
 from . import validate as V
 from .geometry import GEOMETRY_LAYOUT, check_geometry, encode_words, image_offsets
-from .model import MAX_LEVELS, BundleContent, ClusterGeometry, ClusterIndex, Hierarchy, VerificationModel
+from .model import MAX_LEVELS, BundleContent, ClusterGeometry, ClusterIndex, Hierarchy, Routing, VerificationModel
 from .validate import TREE_OF_LAYOUT, check_cluster_arrays, check_local_config
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -389,6 +392,72 @@ def _hierarchy(b: flatbuffers.Builder, s: _Sections, h: Hierarchy, n_images: int
     return fbHierarchy.End(b)
 
 
+def check_routing(r: Routing, n_images: int, n_clusters: int, descriptor_layout: str, descriptor_dim: int) -> dict[str, np.ndarray]:
+    """The aggregate's arrays in their stored dtypes (empty without one); InvalidContentError when the routing
+    does not fit the bundle or the reader would refuse it."""
+    text = str(r.self_check_json)
+    problem = V.check_routing(str(r.router), float(r.auto_margin), int(r.auto_max_visit), len(text.encode("utf-8")), n_clusters)
+    if problem:
+        raise InvalidContentError(f"routing: {problem}")
+    try:
+        is_object = isinstance(json.loads(text), dict)
+    except ValueError:
+        is_object = False
+    if not is_object:
+        raise InvalidContentError("routing: self_check_json must be a JSON object")
+    a = r.aggregate
+    if a is None:
+        return {}
+    cb, proj = np.asarray(a.codebook), np.asarray(a.projection)
+    if cb.ndim != 2 or proj.ndim != 2:
+        raise InvalidContentError(f"routing.aggregate: codebook {cb.shape} / projection {proj.shape} must be 2-D")
+    n_words, input_dim, dim = int(cb.shape[0]), int(cb.shape[1]), int(proj.shape[0])
+    problem = V.check_aggregate(str(a.kind), n_words, input_dim, dim, V.aggregate_input_dim(descriptor_layout, descriptor_dim))
+    if problem:
+        raise InvalidContentError(f"routing.aggregate: {problem}")
+    out = {}
+    for name, (dt, shape) in V.aggregate_layout(n_words, input_dim, dim, n_images).items():
+        arr = np.asarray(getattr(a, name))
+        if arr.shape != shape:
+            raise InvalidContentError(f"routing.aggregate.{name}: shape {arr.shape}, expected {shape}")
+        with np.errstate(over="ignore"):
+            arr = np.ascontiguousarray(arr, dtype=np.dtype(dt))  # float16 sections: a value over 65504 becomes inf, refused below
+        problem = V.check_finite(name, arr)
+        if problem:
+            raise InvalidContentError(f"routing.aggregate.{name}: {problem} (as {np.dtype(dt).name})")
+        out[name] = arr
+    return out
+
+
+def _routing(b: flatbuffers.Builder, s: _Sections, r: Routing, c: BundleContent) -> int:
+    """Sections and table of the routing (SPEC.md section 3.5)."""
+    lc = c.local_config
+    arrays = check_routing(r, len(c.images), len(c.clusters), lc.descriptor_layout, int(lc.descriptor_dim))
+    agg_off = None
+    if arrays:
+        sec = {name: s.add(f"routing.aggregate.{name}", arr, arr.dtype.str, compress=True) for name, arr in arrays.items()}
+        kind = _str(b, r.aggregate.kind)
+        fbAggregate.Start(b)
+        fbAggregate.AddKind(b, kind)
+        fbAggregate.AddNWords(b, int(arrays["codebook"].shape[0]))
+        fbAggregate.AddInputDim(b, int(arrays["codebook"].shape[1]))
+        fbAggregate.AddDim(b, int(arrays["projection"].shape[0]))
+        fbAggregate.AddCodebookSection(b, sec["codebook"])
+        fbAggregate.AddProjectionMeanSection(b, sec["projection_mean"])
+        fbAggregate.AddProjectionSection(b, sec["projection"])
+        fbAggregate.AddImageDescriptorsSection(b, sec["image_descriptors"])
+        agg_off = fbAggregate.End(b)
+    router, report = _str(b, r.router), _str(b, r.self_check_json)
+    fbRouting.Start(b)
+    fbRouting.AddRouter(b, router)
+    if agg_off is not None:
+        fbRouting.AddAggregate(b, agg_off)
+    fbRouting.AddAutoMargin(b, float(r.auto_margin))
+    fbRouting.AddAutoMaxVisit(b, int(r.auto_max_visit))
+    fbRouting.AddSelfCheckJson(b, report)
+    return fbRouting.End(b)
+
+
 def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes, list[_PlannedSection]]:
     """The metadata flatbuffer and the planned data sections (in file order)."""
     c = content
@@ -475,6 +544,7 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
     images_off = _images(b, s, c)
     desc = s.add("image_descriptors", np.asarray(c.image_descriptors), "<f2")
     hier_off = _hierarchy(b, s, c.hierarchy, len(c.images)) if c.hierarchy is not None else None
+    routing_off = _routing(b, s, c.routing, c) if c.routing is not None else None
 
     producer = _str(b, c.producer)
     report = _str(b, c.build_report_json)
@@ -496,6 +566,8 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
         fbBundle.AddVerification(b, verification)
     if hier_off is not None:
         fbBundle.AddHierarchy(b, hier_off)
+    if routing_off is not None:
+        fbBundle.AddRouting(b, routing_off)
     root = fbBundle.End(b)
     b.Finish(root, file_identifier=L.FILE_IDENTIFIER)
     return bytes(b.Output()), s.items

@@ -88,7 +88,7 @@ def test_three_level_columns_round_trip_through_bundle(built_columns, decks):
     _, rows = decks
     truth = {r["image"]: (r["site"], r["deck"], r["area"]) for r in rows}
     with open_bundle(out) as b:
-        assert b.header.version == (1, 1)
+        assert b.header.version >= (1, 1)
         b.verify()
         h = b.hierarchy
         assert h.level_names == ("site", "deck", "area")

@@ -172,8 +172,19 @@ class Bundle(object):
             return obj
         return None
 
+    # Bundle
+    def Routing(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(32))
+        if o != 0:
+            x = self._tab.Indirect(o + self._tab.Pos)
+            from vforest.format.fb.Routing import Routing
+            obj = Routing()
+            obj.Init(self._tab.Bytes, x)
+            return obj
+        return None
+
 def BundleStart(builder):
-    builder.StartObject(14)
+    builder.StartObject(15)
 
 def Start(builder):
     BundleStart(builder)
@@ -267,6 +278,12 @@ def BundleAddHierarchy(builder, hierarchy):
 
 def AddHierarchy(builder, hierarchy):
     BundleAddHierarchy(builder, hierarchy)
+
+def BundleAddRouting(builder, routing):
+    builder.PrependUOffsetTRelativeSlot(14, flatbuffers.number_types.UOffsetTFlags.py_type(routing), 0)
+
+def AddRouting(builder, routing):
+    BundleAddRouting(builder, routing)
 
 def BundleEnd(builder):
     return builder.EndObject()
