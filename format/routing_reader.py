@@ -69,11 +69,12 @@ def _aggregate(b: "Bundle", a: Any) -> LocalAggregate:
         arr = b.array(sec.index, where, dtype=dt, ndim=len(shape))
         if arr.shape != shape:
             raise CorruptBundleError(f"{b.path}: {where}: shape {arr.shape}, expected {shape}")
+        if name == "projection":  # stored float16, used as float32 (checked after the conversion: cheaper)
+            arr = arr.astype(np.float32)
+            arr.flags.writeable = False
         b._fail(where, V.check_finite(name, arr))
         arrays[name] = arr
-    proj = arrays["projection"].astype(np.float32)  # stored float16, used as float32
-    proj.flags.writeable = False
-    return LocalAggregate(kind, arrays["codebook"], arrays["projection_mean"], proj, arrays["image_descriptors"])
+    return LocalAggregate(kind, arrays["codebook"], arrays["projection_mean"], arrays["projection"], arrays["image_descriptors"])
 
 
 def read_routing(b: "Bundle") -> Optional[Routing]:

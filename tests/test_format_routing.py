@@ -249,3 +249,18 @@ def test_inspect_without_routing(tmp_path, capsys):
     write_bundle(tmp_path / "p.vfb", make_synthetic_content(n_images=8, n_clusters=2, dim=8, seed=1))
     assert main([str(tmp_path / "p.vfb"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["routing"] is None
+
+
+def test_orb_bundle_aggregates_unpacked_bits(tmp_path):
+    from test_binary_vocabulary import orb_content  # noqa: E402
+
+    c = orb_content(2)
+    c.routing = make_routing(30, 2, seed=2, input_dim=128)
+    with pytest.raises(InvalidContentError, match="input_dim 128 != 256"):
+        write_bundle(tmp_path / "orb.vfb", c)
+    c.routing = make_routing(30, 2, seed=2, input_dim=256, n_words=4)
+    write_bundle(tmp_path / "orb.vfb", c)
+    with open_bundle(tmp_path / "orb.vfb") as b:
+        assert b.local_config.descriptor_layout == "bits-u8"
+        assert b.routing.aggregate.codebook.shape == (4, 256)
+        b.verify()
