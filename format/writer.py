@@ -392,7 +392,7 @@ def _hierarchy(b: flatbuffers.Builder, s: _Sections, h: Hierarchy, n_images: int
     return fbHierarchy.End(b)
 
 
-def check_routing(r: Routing, n_images: int, n_clusters: int, descriptor_layout: str, descriptor_dim: int) -> dict[str, np.ndarray]:
+def check_routing_content(r: Routing, n_images: int, n_clusters: int, descriptor_layout: str, descriptor_dim: int) -> dict[str, np.ndarray]:
     """The aggregate's arrays in their stored dtypes (empty without one); InvalidContentError when the routing
     does not fit the bundle or the reader would refuse it."""
     text = str(r.self_check_json)
@@ -432,7 +432,7 @@ def check_routing(r: Routing, n_images: int, n_clusters: int, descriptor_layout:
 def _routing(b: flatbuffers.Builder, s: _Sections, r: Routing, c: BundleContent) -> int:
     """Sections and table of the routing (SPEC.md section 3.5)."""
     lc = c.local_config
-    arrays = check_routing(r, len(c.images), len(c.clusters), lc.descriptor_layout, int(lc.descriptor_dim))
+    arrays = check_routing_content(r, len(c.images), len(c.clusters), lc.descriptor_layout, int(lc.descriptor_dim))
     agg_off = None
     if arrays:
         sec = {name: s.add(f"routing.aggregate.{name}", arr, arr.dtype.str, compress=True) for name, arr in arrays.items()}
