@@ -60,17 +60,11 @@ def learn_global_config(
         if notes is not None:
             notes.append(f"PCA-whitening skipped: {n} images < {MIN_IMAGES_FOR_WHITENING}")
         return GlobalDescriptorConfig(preset="compact", distance="l2", l2_normalize=True, dim=int(dim))
-    x = raw.astype(np.float64)
-    mean = x.mean(axis=0)
-    xc = x - mean
-    _, s, vt = np.linalg.svd(xc, full_matrices=False)
-    lam = s**2 / max(1, n - 1)
-    rank = int((lam > 1e-6 * max(float(lam[0]), 1e-30)).sum()) if lam.size else 0
-    rank = min(rank, n - 1)
     want = int(whiten_dim) if whiten_dim else max(32, n // 8)
     if want < 1:
         raise BuildError(f"whitening dimension must be >= 1, got {whiten_dim}")
-    d = min(want, rank, dim)
+    mean, w, rank = pca_whitening(raw, want, shrink)
+    d = int(w.shape[0])
     if d < 1:
         if notes is not None:
             notes.append("PCA-whitening skipped: the global descriptors have no variance")
@@ -78,20 +72,38 @@ def learn_global_config(
     if notes is not None:
         why = "" if d == want else f" (limited by the rank of {n} database descriptors)" if d == rank else ""
         notes.append(f"PCA-whitening: {dim}-D -> {d}-D{why}")
-    v = vt[:d].copy()
-    flip = np.sign(v[np.arange(d), np.abs(v).argmax(axis=1)])
-    flip[flip == 0] = 1.0
-    v *= flip[:, None]
-    eps = shrink * float(lam[:d].mean())
-    w = v / np.sqrt(lam[:d] + eps)[:, None]
     return GlobalDescriptorConfig(
         preset="compact",
         distance="l2",
         l2_normalize=True,
         dim=int(d),
-        whitening_mean=mean.astype(np.float32),
-        whitening_matrix=np.ascontiguousarray(w, np.float32),
+        whitening_mean=mean,
+        whitening_matrix=w,
     )
+
+
+def pca_whitening(x: np.ndarray, want: int, shrink: float) -> tuple[np.ndarray, np.ndarray, int]:
+    """PCA-whitening of the rows of ``x`` to at most ``want`` dimensions (the module docstring's recipe).
+
+    Returns ``(mean, w, rank)``: float32 ``mean`` (D,) and ``w`` (d, D) with ``d = min(want, rank, D)``
+    (``d`` may be 0 when the rows have no variance), so that ``(row - mean) @ w.T`` is the whitened row.
+    """
+    x = np.asarray(x, np.float64)
+    n, dim = x.shape
+    mean = x.mean(axis=0)
+    xc = x - mean
+    _, s, vt = np.linalg.svd(xc, full_matrices=False)
+    lam = s**2 / max(1, n - 1)
+    rank = int((lam > 1e-6 * max(float(lam[0]), 1e-30)).sum()) if lam.size else 0
+    rank = min(rank, n - 1)
+    d = max(0, min(int(want), rank, dim))
+    v = vt[:d].copy()
+    flip = np.sign(v[np.arange(d), np.abs(v).argmax(axis=1)]) if d else np.ones(0)
+    flip[flip == 0] = 1.0
+    v *= flip[:, None]
+    eps = shrink * float(lam[:d].mean()) if d else 0.0
+    w = v / np.sqrt(lam[:d] + eps)[:, None]
+    return mean.astype(np.float32), np.ascontiguousarray(w, np.float32), rank
 
 
 def apply_global_config(raw: np.ndarray, config: GlobalDescriptorConfig) -> np.ndarray:
