@@ -3,17 +3,17 @@
 The vectors themselves come from :mod:`vforest.sdk.aggregate` (``raw_vlad`` and ``project``), the code the
 runtime runs on a query, so a gallery image described here and the same image described by the SDK agree.
 
-* codebook: k-means (scikit-learn ``KMeans``, k-means++, one init, seeded) on a seeded sample of at most
-  ``max_train_descriptors`` rows drawn from every image; ``bits-u8`` rows are unpacked to 0/1 first, so the
-  codebook lives in bit space.  ``KMeans`` rather than ``MiniBatchKMeans``: at the default sample size it
-  takes a few seconds once per build and gives a lower distortion (measured, see the report of issue 12).
+* codebook: k-means (scikit-learn ``MiniBatchKMeans``, k-means++, one init, seeded) on a seeded sample of
+  at most ``max_train_descriptors`` rows drawn from every image; ``bits-u8`` rows are unpacked to 0/1 first,
+  so the codebook lives in bit space.  Mini-batch rather than full ``KMeans``: at the default sample size it
+  is several times faster for a distortion within a few percent (measured in the report of issue 12).
 * projection: the raw VLAD vectors of the gallery are PCA-whitened with :func:`globaldesc.pca_whitening`,
-  the recipe the CNN descriptor uses (eigenvalues shrunk by ``shrink`` times their mean, so directions of
-  near-zero variance do not amplify noise).  ``projection`` is ``w`` itself: ``projection @ (v - mean)``
-  is the whitened vector.  Its dimension is at most ``dim``, the rank (so at most the gallery's size minus
-  one) and ``max(MIN_CAP_DIM, n_images // 8)``: as for the CNN descriptor, whitening to about as many
-  dimensions as images maps the gallery to a near-regular simplex (measured on vprbench_corridor, 111
-  images: R@1 0.31 whitened to 110-D, 0.47 to 32-D).
+  the recipe the CNN descriptor uses: ``projection @ (v - mean)`` is the whitened vector, of dimension
+  ``min(dim, rank)`` (so at most the gallery's size minus one).  Each eigenvalue is shrunk by ``shrink``
+  times the mean of the kept ones; the default is much larger than the CNN's, a gentle whitening close to
+  plain PCA.  Fitted on a small gallery, full whitening maps it to a near-regular simplex and loses the
+  neighbours; a shrink near plain PCA keeps them (benchmarks/aggregate_knn.py, and the sweep in the
+  report of issue 12: vprbench_corridor and ukbench_subset, RootSIFT and ORB).
 * galleries too small to whiten (fewer than ``MIN_IMAGES_FOR_PCA`` images, or no variance): no PCA; the
   projection is a seeded random orthonormal one to ``min(dim, n_words * input_dim)`` dimensions with a zero
   mean, which keeps cosines approximately (an identity would store n_words * input_dim squared floats).
@@ -32,8 +32,8 @@ from .errors import BuildError
 from .globaldesc import pca_whitening
 
 MIN_IMAGES_FOR_PCA = 3
-MIN_CAP_DIM = 32  # the whitened dimension is capped at max(MIN_CAP_DIM, n_images // 8)
-DEFAULT_SHRINK = 0.1  # as the CNN descriptor's whitening
+MINIBATCH = 4096  # rows per k-means mini-batch
+DEFAULT_SHRINK = 10.0  # eigenvalue shrinkage, in units of the mean kept eigenvalue (module docstring)
 
 
 def _checked_rows(descriptors: Sequence[np.ndarray], layout: str) -> tuple[list[np.ndarray], int]:
@@ -71,9 +71,9 @@ def _sample(descriptors: list[np.ndarray], layout: str, input_dim: int, cap: int
 
 
 def _codebook(sample: np.ndarray, n_words: int, seed: int) -> np.ndarray:
-    from sklearn.cluster import KMeans
+    from sklearn.cluster import MiniBatchKMeans
 
-    km = KMeans(n_clusters=n_words, init="k-means++", n_init=1, random_state=seed)
+    km = MiniBatchKMeans(n_clusters=n_words, init="k-means++", n_init=1, batch_size=MINIBATCH, random_state=seed)
     km.fit(sample)
     return np.ascontiguousarray(km.cluster_centers_, np.float32)
 
@@ -117,9 +117,7 @@ def train_local_aggregate(
     full = raw.shape[1]
     w = np.zeros((0, full), np.float32)
     if len(descriptors) >= MIN_IMAGES_FOR_PCA:
-        n = len(descriptors)
-        want = min(int(dim), max(MIN_CAP_DIM, n // 8), n - 1, full)
-        mean, w, _ = pca_whitening(raw, want, shrink)
+        mean, w, _ = pca_whitening(raw, min(int(dim), len(descriptors) - 1, full), shrink)
     if w.shape[0] == 0:
         if notes is not None:
             notes.append(f"local aggregate: no PCA ({len(descriptors)} images); random orthonormal projection")

@@ -70,8 +70,6 @@ def test_same_seed_same_model_and_a_different_seed_differs():
     assert not np.array_equal(a.codebook, c.codebook)
     assert a.kind == "vlad" and a.codebook.dtype == np.float32 and a.image_descriptors.dtype == np.float16
     assert a.dim == 11 and a.image_descriptors.shape == (12, 11)  # min(dim, n_images - 1, ...)
-    big = train_local_aggregate(_random_descs(np.random.default_rng(0), 60, "float32"), "float32", n_words=8, dim=64, seed=0)
-    assert big.dim == 32  # capped at max(32, n_images // 8)
 
 
 @pytest.mark.parametrize("layout", ["float32", "bits-u8"])
