@@ -184,11 +184,11 @@ def markdown(data: dict, meta: dict) -> str:
         L.append(f"| {r['dataset']} | {r['protocol']} | {r['k']} | {r['visit']} | {100 * r['recall@1']:.1f} | "
                  f"{100 * r['reach']:.1f} | {r['mean_visited']:.2f} | {r['search_ms_p50']:.2f} | {r['search_ms_mean']:.2f} | {r['n_queries']} |")
     L += ["", "## Self-check (build time, held-out gallery frames, leave-one-out) vs measured", "",
-          "| dataset | k | self-check reach@1 | auto margin | auto max visit | self-check R@1 |", "|---|---:|---:|---:|---:|---:|"]
+          "| dataset | k | self-check reach@1 | auto images | auto max visit | self-check R@1 |", "|---|---:|---:|---:|---:|---:|"]
     for name, b in data["builds"].items():
         r = b["forest"]["routing"] or {}
         sc = r.get("self_check", {})
-        L.append(f"| {name} | {b['forest']['k']} | {100 * sc.get('reach_at_1', float('nan')):.1f} | {r.get('auto_margin', float('nan')):.3g} | "
+        L.append(f"| {name} | {b['forest']['k']} | {100 * sc.get('reach_at_1', float('nan')):.1f} | {r.get('auto_images', '-')} | "
                  f"{r.get('auto_max_visit', '-')} | {100 * sc.get('r_at_1', float('nan')):.1f} |")
     return "\n".join(L) + "\n"
 

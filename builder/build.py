@@ -298,7 +298,7 @@ class BuildReport:
             agg = r.get("aggregate")
             sc = r.get("self_check", {})
             lines.append(f"routing     {r['router']} (CNN" + (f" + {agg['kind']} {agg['words']} words -> {agg['dim']}-D" if agg else "")
-                         + f"); auto: margin {r['auto_margin']:.3g}, at most {r['auto_max_visit']} clusters")
+                         + f"); auto: the clusters of the best {r['auto_images']} images, at most {r['auto_max_visit']}")
             if sc.get("queries"):
                 r1 = f", R@1 {100 * sc['r_at_1']:.1f}" if "r_at_1" in sc else ""
                 lines.append(f"self-check  {sc['queries']} held-out frames: reach@1 {100 * sc['reach_at_1']:.1f}, auto reach "

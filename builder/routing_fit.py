@@ -5,8 +5,8 @@ Held-out gallery frames are routed with themselves excluded, through the runtime
 holds another image of its place.  From their routes:
 
 * ``reach_at_1``: how often the first cluster holds the answer (the self-check, stored and printed);
-* ``auto_margin``: the smallest margin (fused-score units) under which "auto" visiting reaches the answer for
-  :data:`AUTO_REACH` of the frames that have one, and ``auto_max_visit``, the most clusters that took;
+* ``auto_images``: the fewest best-ranked images whose clusters hold the answer for :data:`AUTO_REACH` of the
+  frames that have one ("auto" visits those clusters), and ``auto_max_visit``, the most clusters that took;
 * the reach and mean clusters visited that this margin gives on the same frames.
 
 The frames keep their neighbours in the gallery (leave-one-out), so on a query set from new walks or a new
@@ -22,18 +22,30 @@ from typing import Optional, Sequence
 import numpy as np
 
 from vforest.format.model import LocalAggregate, Routing
-from vforest.sdk.routing import ImageRouter, auto_visit_count, nearest_first
+from vforest.sdk.routing import ImageRouter, auto_visit_count, kth_best, nearest_first
 
 AUTO_REACH = 0.99  # "auto" visits enough clusters to reach the answer for this share of held-out frames
+TOP_IMAGES = 2048  # best image scores kept per held-out frame (auto_images is fitted below this)
 WEAK_REACH = 0.80  # below this self-check reach@1 the build warns
 
 
 @dataclass
 class RouteSample:
-    """One held-out frame's route: cluster scores in route order and the rank of the first right cluster."""
+    """One held-out frame's route: cluster scores in route order, the rank of the first right cluster, and its
+    best image scores."""
 
     ordered_scores: np.ndarray  # (m,) float32
     right_rank: Optional[int]  # None: no other image of its place in any cluster
+    top_images: np.ndarray = None  # (<= TOP_IMAGES,) float32, best first
+
+    def visits(self, auto_images: int, max_visit: int) -> int:
+        return auto_visit_count(self.ordered_scores, kth_best(self.top_images, auto_images), max_visit)
+
+    def images_needed(self) -> Optional[int]:
+        """The fewest best-ranked images whose clusters include the right one (None: not reachable)."""
+        if self.right_rank is None:
+            return None
+        return int(np.count_nonzero(self.top_images >= self.ordered_scores[self.right_rank])) or 1
 
 
 def route_samples(router: ImageRouter, signals: Sequence[np.ndarray], places: Sequence[str], held_out: Sequence[int]) -> list[RouteSample]:
@@ -43,39 +55,37 @@ def route_samples(router: ImageRouter, signals: Sequence[np.ndarray], places: Se
     for j, p in enumerate(places):
         by_place.setdefault(p, []).append(j)
     out = []
-    mask = np.ones(len(places), bool)
     for i in held_out:
         i = int(i)
         scores, _ = router.image_scores([np.asarray(s[i], np.float32) for s in signals])
-        mask[i] = False
-        cs = router.cluster_scores(scores, mask)
-        mask[i] = True
+        scores[i] = -np.inf
+        cs = router.cluster_scores(scores)
+        top = -np.sort(-scores[np.isfinite(scores)])[:TOP_IMAGES]
         order = nearest_first(-cs)
         order = order[np.isfinite(cs[order])]
         right = {int(image_cluster[j]) for j in by_place[places[i]] if j != i}
         rank = next((r for r, c in enumerate(order) if int(c) in right), None)
-        out.append(RouteSample(cs[order], rank))
+        out.append(RouteSample(cs[order], rank, top.astype(np.float32)))
     return out
 
 
-def fit_auto(samples: Sequence[RouteSample], n_clusters: int, target: float = AUTO_REACH) -> tuple[float, int]:
-    """(auto_margin, auto_max_visit): the smallest margin that reaches ``target`` of the reachable frames."""
-    gaps = np.array([float(s.ordered_scores[0] - s.ordered_scores[s.right_rank]) for s in samples
-                     if s.right_rank is not None], np.float64)
-    if gaps.size == 0 or n_clusters <= 1:
-        return 0.0, 1
-    need_n = max(1, int(np.ceil(target * gaps.size - 1e-9)))  # frames whose gap the margin must cover
-    margin = float(np.sort(gaps)[need_n - 1])
-    need = [auto_visit_count(s.ordered_scores, margin, n_clusters) for s in samples]
-    return margin, int(max(need))
+def fit_auto(samples: Sequence[RouteSample], n_clusters: int, target: float = AUTO_REACH) -> tuple[int, int]:
+    """(auto_images, auto_max_visit): the fewest best-ranked images whose clusters reach ``target`` of the
+    reachable frames, and the most clusters any frame then visits."""
+    need = np.array([s.images_needed() for s in samples if s.right_rank is not None], np.int64)
+    if need.size == 0 or n_clusters <= 1:
+        return 1, 1
+    covered = max(1, int(np.ceil(target * need.size - 1e-9)))  # frames the choice must reach
+    m = int(np.sort(need)[covered - 1])
+    return m, int(max(s.visits(m, n_clusters) for s in samples))
 
 
-def self_check(samples: Sequence[RouteSample], margin: float, max_visit: int) -> dict:
+def self_check(samples: Sequence[RouteSample], auto_images: int, max_visit: int) -> dict:
     """reach@1, and the reach and mean clusters of "auto" visiting, over the frames that have an answer."""
     ok = [s for s in samples if s.right_rank is not None]
     if not ok:
         return {"queries": 0}
-    visits = [auto_visit_count(s.ordered_scores, margin, max_visit) for s in ok]
+    visits = [s.visits(auto_images, max_visit) for s in ok]
     return {
         "queries": len(ok),
         "reach_at_1": float(np.mean([s.right_rank == 0 for s in ok])),
@@ -113,9 +123,9 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
     router = ImageRouter(starts, list(zip(signals, kinds)))
     k = len(starts) - 1
     samples = route_samples(router, signals, places, held_out)
-    margin, max_visit = fit_auto(samples, k)
-    check = self_check(samples, margin, max_visit)
-    report.update(auto_margin=margin, auto_max_visit=max_visit, self_check=check)
-    routing = Routing(router="images", aggregate=agg, auto_margin=margin, auto_max_visit=max(1, min(max_visit, k)),
+    auto_images, max_visit = fit_auto(samples, k)
+    check = self_check(samples, auto_images, max_visit)
+    report.update(auto_images=auto_images, auto_max_visit=max_visit, self_check=check)
+    routing = Routing(router="images", aggregate=agg, auto_images=auto_images, auto_max_visit=max(1, min(max_visit, k)),
                       self_check_json=json.dumps(check, sort_keys=True, separators=(",", ":")))
     return routing, report

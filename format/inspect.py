@@ -110,7 +110,7 @@ def _routing_info(b: Bundle) -> Optional[dict[str, Any]]:
         "router": r.router,
         "aggregate": None if a is None else {"kind": a.kind, "n_words": int(a.codebook.shape[0]),
                                              "input_dim": int(a.codebook.shape[1]), "dim": a.dim},
-        "auto_margin": r.auto_margin,
+        "auto_images": r.auto_images,
         "auto_max_visit": r.auto_max_visit,
         "self_check": {k: check[k] for k in SELF_CHECK_KEYS if k in check},
     }
@@ -178,7 +178,7 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
         a = ro["aggregate"]
         agg = "none (CNN only)" if a is None else f"{a['kind']} {a['n_words']} words x {a['input_dim']} -> dim {a['dim']}"
         check = " ".join(f"{k}={v}" for k, v in ro["self_check"].items()) or "none"
-        p(f"routing       router={ro['router']} aggregate={agg} auto_margin={ro['auto_margin']:g} "
+        p(f"routing       router={ro['router']} aggregate={agg} auto_images={ro['auto_images']} "
           f"auto_max_visit={ro['auto_max_visit']}; self-check {check}")
     p("sections")
     p(f"  {'#':>4} {'name':<34} {'offset':>12} {'stored':>11} {'codec':<5} {'decoded':>11} {'dtype':<4} {'shape':<16} crc32")

@@ -242,13 +242,14 @@ class Routing:
 
     ``router`` "images" ranks database images by the evidence-weighted fusion of the CNN and (when
     present) the local-aggregate similarities and visits the clusters of the best-ranked images first.
-    ``auto_margin`` / ``auto_max_visit`` drive ``visit="auto"`` (fitted at build time, SPEC.md).
+    ``visit="auto"`` visits the clusters that hold any of the ``auto_images`` best-ranked images, in route
+    order, at most ``auto_max_visit`` of them (both fitted at build time, SPEC.md).
     ``self_check_json``: the build's held-out self-check (reach@1, R@1, ...).
     """
 
     router: str = "images"
     aggregate: Optional[LocalAggregate] = None
-    auto_margin: float = 0.0
+    auto_images: int = 1
     auto_max_visit: int = 1
     self_check_json: str = "{}"
 

@@ -35,7 +35,7 @@ def check_routing_at_open(b: "Bundle") -> None:
     if r is None:
         return
     raw = r.SelfCheckJson()
-    b._fail("routing", V.check_routing(b._text(r.Router(), "routing.router"), float(r.AutoMargin()), int(r.AutoMaxVisit()),
+    b._fail("routing", V.check_routing(b._text(r.Router(), "routing.router"), int(r.AutoImages()), int(r.AutoMaxVisit()),
                                        len(raw or b""), b.n_clusters))
     b._text(raw, "routing.self_check_json")
     a = r.Aggregate()
@@ -86,7 +86,7 @@ def read_routing(b: "Bundle") -> Optional[Routing]:
     return Routing(
         router=b._text(r.Router(), "routing.router"),
         aggregate=_aggregate(b, a) if a is not None else None,
-        auto_margin=float(r.AutoMargin()),
+        auto_images=int(r.AutoImages()),
         auto_max_visit=int(r.AutoMaxVisit()),
         self_check_json=_self_check(b, r.SelfCheckJson()),
     )

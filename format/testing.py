@@ -117,7 +117,7 @@ def make_routing(n_images: int, n_clusters: int, seed: int = 0, *, input_dim: in
     agg = LocalAggregate(kind="vlad", codebook=codebook, projection_mean=(0.01 * rng.standard_normal(d)).astype(np.float32),
                          projection=proj, image_descriptors=desc.astype(np.float16))
     check = {"queries": 40, "reach_at_1": 0.9, "r_at_1": 0.85, "synthetic": True}
-    return Routing(router=router, aggregate=agg, auto_margin=0.05, auto_max_visit=min(2, n_clusters),
+    return Routing(router=router, aggregate=agg, auto_images=3, auto_max_visit=min(2, n_clusters),
                    self_check_json=json.dumps(check, sort_keys=True))
 
 
@@ -242,7 +242,7 @@ SCHEMA: dict[str, list[tuple[str, int, str]]] = {
                ("local_config", 6, "LocalFeatureConfig"), ("decomposition", 7, "Decomposition"), ("clusters", 8, "[Cluster]"),
                ("images", 9, "Images"), ("image_descriptors_section", 10, "<i"), ("build_report_json", 11, "str"),
                ("routing", 14, "Routing")],
-    "Routing": [("router", 0, "str"), ("aggregate", 1, "LocalAggregate"), ("auto_margin", 2, "<d"), ("auto_max_visit", 3, "<I"),
+    "Routing": [("router", 0, "str"), ("aggregate", 1, "LocalAggregate"), ("auto_images", 2, "<I"), ("auto_max_visit", 3, "<I"),
                 ("self_check_json", 4, "str")],
     "LocalAggregate": [("kind", 0, "str"), ("n_words", 1, "<I"), ("input_dim", 2, "<I"), ("dim", 3, "<I"),
                        ("codebook_section", 4, "<i"), ("projection_mean_section", 5, "<i"), ("projection_section", 6, "<i"),

@@ -348,13 +348,16 @@ def aggregate_input_dim(descriptor_layout: str, descriptor_dim: int) -> int:
     return 8 * int(descriptor_dim) if descriptor_layout == "bits-u8" else int(descriptor_dim)
 
 
-def check_routing(router: str, auto_margin: float, auto_max_visit: int, self_check_bytes: int, n_clusters: int) -> Optional[str]:
+MAX_AUTO_IMAGES = 1 << 20
+
+
+def check_routing(router: str, auto_images: int, auto_max_visit: int, self_check_bytes: int, n_clusters: int) -> Optional[str]:
     from .model import ROUTERS
 
     if router not in ROUTERS:
         return f"router {router!r} is not one of {', '.join(ROUTERS)}"
-    if not (_finite(auto_margin) and auto_margin >= 0):
-        return f"auto_margin {auto_margin} must be finite and >= 0"
+    if not 1 <= auto_images <= MAX_AUTO_IMAGES:
+        return f"auto_images {auto_images} outside 1..{MAX_AUTO_IMAGES}"
     if not 1 <= auto_max_visit <= n_clusters:
         return f"auto_max_visit {auto_max_visit} outside 1..{n_clusters} (n_clusters)"
     if self_check_bytes > MAX_SELF_CHECK_BYTES:

@@ -396,7 +396,7 @@ def check_routing_content(r: Routing, n_images: int, n_clusters: int, descriptor
     """The aggregate's arrays in their stored dtypes (empty without one); InvalidContentError when the routing
     does not fit the bundle or the reader would refuse it."""
     text = str(r.self_check_json)
-    problem = V.check_routing(str(r.router), float(r.auto_margin), int(r.auto_max_visit), len(text.encode("utf-8")), n_clusters)
+    problem = V.check_routing(str(r.router), int(r.auto_images), int(r.auto_max_visit), len(text.encode("utf-8")), n_clusters)
     if problem:
         raise InvalidContentError(f"routing: {problem}")
     try:
@@ -452,7 +452,7 @@ def _routing(b: flatbuffers.Builder, s: _Sections, r: Routing, c: BundleContent)
     fbRouting.AddRouter(b, router)
     if agg_off is not None:
         fbRouting.AddAggregate(b, agg_off)
-    fbRouting.AddAutoMargin(b, float(r.auto_margin))
+    fbRouting.AddAutoImages(b, int(r.auto_images))
     fbRouting.AddAutoMaxVisit(b, int(r.auto_max_visit))
     fbRouting.AddSelfCheckJson(b, report)
     return fbRouting.End(b)

@@ -48,7 +48,7 @@ from vforest.sdk.query import (
 from vforest.sdk.fusion import FusionModel, evidence_of, fuse, global_similarity
 from vforest.sdk.result import Hit, QueryResult, StageTimings
 from vforest.sdk.verify import BundleGeometry, Verification, VerifyConfig, VerifyQuery, verify
-from vforest.sdk.routing import ImageRouter, auto_visit_count, distances_to, nearest_first
+from vforest.sdk.routing import ImageRouter, auto_visit_count, distances_to, kth_best, nearest_first
 from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, hybrid_merge
 from vforest.sdk.vocabulary import bow_vector, prepare_tree, quantize, score_cluster
 
@@ -535,16 +535,18 @@ class Index:
                 mask = np.ones(self._n_images, bool) if filt is None else filt.image_mask.copy()
                 if exclude is not None:
                     mask[exclude] = False
-            scores = router.cluster_scores(image_scores, mask)
+            if mask is not None:
+                image_scores = np.where(mask, image_scores, -np.inf).astype(np.float32)
+            scores = router.cluster_scores(image_scores)
             order = nearest_first(-scores)
             order = order[np.isfinite(scores[order])]
         if filt is not None:
             order = order[filt.cluster_any[order]]
-        if routing is None:
+        if router is None:
             return Route(order=order, scores=scores)
-        n_auto = auto_visit_count(scores[order], routing.auto_margin, routing.auto_max_visit)
-        why = (f"auto: {n_auto} cluster(s) within the fitted margin {routing.auto_margin:.3g} of the best "
-               f"(at most {routing.auto_max_visit})")
+        n_auto = auto_visit_count(scores[order], kth_best(image_scores, routing.auto_images), routing.auto_max_visit)
+        why = (f"auto: the {n_auto} cluster(s) holding the {routing.auto_images} best-ranked images "
+               f"(fitted; at most {routing.auto_max_visit})")
         return Route(order=order, scores=scores, router=routing.router, auto_visit=n_auto, auto_reason=why)
 
     def _visit(self, features: QueryFeatures, route: Route, options: SearchOptions, budget: Budget,
@@ -559,7 +561,7 @@ class Index:
         elif route.auto_visit is not None:
             why = route.auto_reason
         else:
-            why = ("this bundle has no fitted routing (format < 1.2): "
+            why = ("this bundle has no fitted auto visiting (format < 1.2, or router 'centroids'): "
                    + ("as many clusters as the budget allows" if options.budget_ms is not None and options.visit is None
                       else f"the default {limit} nearest clusters"))
         if not nearest:

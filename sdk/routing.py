@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["ROUTING_DISTANCES", "ImageRouter", "auto_visit_count", "cluster_best", "distances_to", "fuse_by_evidence", "image_similarities",
+__all__ = ["ROUTING_DISTANCES", "ImageRouter", "auto_visit_count", "kth_best", "cluster_best", "distances_to", "fuse_by_evidence", "image_similarities",
            "nearest_first", "standardised"]
 
 ROUTING_DISTANCES = ("l1", "l2")
@@ -101,14 +101,24 @@ def cluster_best(image_scores: np.ndarray, starts: np.ndarray) -> np.ndarray:
     return out
 
 
-def auto_visit_count(ordered_scores: np.ndarray, margin: float, max_visit: int) -> int:
-    """Clusters "auto" visiting takes: the first, then each next one (route order) whose best image scores
-    within ``margin`` of the first's, at most ``max_visit``."""
+def kth_best(image_scores: np.ndarray, k: int) -> float:
+    """The ``k``-th best finite score (-inf when fewer are finite): O(n), by partition."""
+    s = np.asarray(image_scores)
+    s = s[np.isfinite(s)]
+    if s.size == 0:
+        return -np.inf
+    k = min(max(1, int(k)), s.size)
+    return float(np.partition(s, s.size - k)[s.size - k])
+
+
+def auto_visit_count(ordered_scores: np.ndarray, kth_image_score: float, max_visit: int) -> int:
+    """Clusters "auto" visiting takes: those (route order, best first) whose best image is among the best
+    ``auto_images`` images, i.e. scores at least the ``auto_images``-th best image score; at least one, at most
+    ``max_visit``."""
     s = np.asarray(ordered_scores, np.float64)
     if s.size == 0:
         return 0
-    within = s >= s[0] - float(margin)
-    n = int(np.argmin(within)) if not within.all() else int(s.size)
+    n = int(np.count_nonzero(s >= float(kth_image_score)))
     return max(1, min(n, int(max_visit)))
 
 

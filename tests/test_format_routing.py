@@ -43,7 +43,7 @@ def test_round_trip(path, content):
     with open_bundle(path) as b:
         assert b.header.version == L.FORMAT_VERSION == (1, 2)
         r = b.routing
-        assert (r.router, r.auto_margin, r.auto_max_visit) == (want.router, want.auto_margin, want.auto_max_visit)
+        assert (r.router, r.auto_images, r.auto_max_visit) == (want.router, want.auto_images, want.auto_max_visit)
         assert json.loads(r.self_check_json) == json.loads(want.self_check_json)
         a, wa = r.aggregate, want.aggregate
         assert a.kind == "vlad" and a.dim == wa.dim
@@ -119,8 +119,8 @@ def _set_descriptor_rows(bp: BundleParts, rows: int) -> None:
     (lambda bp: bp.set_field("routing/router", b"foobar"), r"router 'foobar' is not one of centroids, images"),
     (lambda bp: bp.set_field("routing/auto_max_visit", N_CLUSTERS + 1), rf"auto_max_visit {N_CLUSTERS + 1} outside 1..{N_CLUSTERS}"),
     (lambda bp: bp.set_field("routing/auto_max_visit", 0), r"auto_max_visit 0 outside"),
-    (lambda bp: bp.set_field("routing/auto_margin", math.nan), r"auto_margin nan must be finite"),
-    (lambda bp: bp.set_field("routing/auto_margin", -0.5), r"auto_margin -0.5 must be finite and >= 0"),
+    (lambda bp: bp.set_field("routing/auto_images", 0), r"auto_images 0 outside 1\.\.1048576"),
+    (lambda bp: bp.set_field("routing/auto_images", 1 << 21), r"auto_images 2097152 outside"),
     (lambda bp: bp.set_field("routing/aggregate/kind", b"vlax"), r"aggregate kind 'vlax'"),
     (lambda bp: bp.set_field("routing/aggregate/n_words", 5000), r"n_words 5000 outside 1..4096"),
     (lambda bp: (bp.set_field("routing/aggregate/n_words", 4096), bp.set_field("routing/aggregate/input_dim", 1024)),
@@ -180,7 +180,7 @@ def test_check_aggregate_bounds_projection_size():
 @pytest.mark.parametrize("change, match", [
     (dict(router="foo"), r"routing: router 'foo'"),
     (dict(auto_max_visit=N_CLUSTERS + 1), r"auto_max_visit 4 outside 1..3"),
-    (dict(auto_margin=float("inf")), r"auto_margin inf"),
+    (dict(auto_images=0), r"auto_images 0 outside"),
 ])
 def test_writer_refuses_bad_routing(content, tmp_path, change, match):
     c = dataclasses.replace(content, routing=dataclasses.replace(content.routing, **change))
@@ -217,12 +217,12 @@ def test_inspect_shows_routing(path, capsys):
     out = capsys.readouterr().out
     line = next(x for x in out.splitlines() if x.startswith("routing "))
     assert "router=images" in line and "vlad 8 words x 128 -> dim 16" in line
-    assert "auto_margin=0.05 auto_max_visit=2" in line and "reach_at_1=0.9 r_at_1=0.85 queries=40" in line
+    assert "auto_images=3 auto_max_visit=2" in line and "reach_at_1=0.9 r_at_1=0.85 queries=40" in line
     assert "routing.aggregate.projection" in out
     assert main([str(path), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["routing"] == {"router": "images", "aggregate": {"kind": "vlad", "n_words": 8, "input_dim": 128, "dim": 16},
-                               "auto_margin": 0.05, "auto_max_visit": 2,
+                               "auto_images": 3, "auto_max_visit": 2,
                                "self_check": {"reach_at_1": 0.9, "r_at_1": 0.85, "queries": 40}}
 
 

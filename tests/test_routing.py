@@ -12,6 +12,7 @@ from vforest.sdk.routing import (
     cluster_best,
     fuse_by_evidence,
     image_similarities,
+    kth_best,
     nearest_first,
     standardised,
 )
@@ -86,24 +87,32 @@ def test_cluster_best_handles_empty_clusters_and_masks():
     assert r.cluster_scores(s, mask).tolist() == [5.0, -np.inf, 3.0]
 
 
-def test_auto_visit_count_follows_the_margin_and_the_cap():
-    s = np.array([10.0, 9.5, 8.0, 2.0])
-    assert auto_visit_count(s, 0.0, 4) == 1
-    assert auto_visit_count(s, 0.6, 4) == 2
-    assert auto_visit_count(s, 2.0, 4) == 3
-    assert auto_visit_count(s, 100.0, 4) == 4
-    assert auto_visit_count(s, 100.0, 2) == 2
-    assert auto_visit_count(np.array([3.0]), 5.0, 1) == 1
+def test_auto_visits_the_clusters_of_the_best_images_within_the_cap():
+    s = np.array([10.0, 9.5, 8.0, 2.0])  # clusters' best image scores, route order
+    images = np.array([10.0, 9.9, 9.5, 9.0, 8.0, 2.0])  # image scores: 10 and 9.9 in cluster 0, ...
+    assert auto_visit_count(s, kth_best(images, 1), 4) == 1
+    assert auto_visit_count(s, kth_best(images, 2), 4) == 1  # both best images are in the first cluster
+    assert auto_visit_count(s, kth_best(images, 3), 4) == 2
+    assert auto_visit_count(s, kth_best(images, 5), 4) == 3
+    assert auto_visit_count(s, kth_best(images, 100), 4) == 4
+    assert auto_visit_count(s, kth_best(images, 100), 2) == 2
+    assert kth_best(np.array([-np.inf, 3.0, 1.0]), 5) == 1.0 and kth_best(np.array([-np.inf]), 1) == -np.inf
 
 
-def test_fit_auto_takes_the_smallest_margin_that_reaches_the_target():
-    # gaps between the top cluster and the right one: 0 for 95 frames, 1.0 for 4 frames, 6.0 for 1 frame
-    samples = [RouteSample(np.array([5.0, 4.0]), 0)] * 95 + [RouteSample(np.array([5.0, 4.0]), 1)] * 4 \
-        + [RouteSample(np.array([9.0, 5.0, 3.0]), 2)]
-    margin, max_visit = fit_auto(samples, 3, target=0.99)
-    assert margin == pytest.approx(1.0)
+def _sample(n_images_before_right: int, right_rank: int = 1):
+    """A frame whose right cluster (route rank ``right_rank``) has its best image after that many better ones."""
+    top = np.linspace(10.0, 0.0, 50).astype(np.float32)
+    ordered = np.array([top[0]] + [top[n_images_before_right]] * right_rank + [top[-1]], np.float32)
+    return RouteSample(ordered if right_rank else ordered[:1], right_rank, top)
+
+
+def test_fit_auto_takes_the_fewest_images_that_reach_the_target():
+    samples = [RouteSample(np.array([10.0, 1.0], np.float32), 0, np.linspace(10, 0, 50).astype(np.float32))] * 95 \
+        + [_sample(3)] * 4 + [_sample(30)]
+    auto_images, max_visit = fit_auto(samples, 3, target=0.99)
+    assert auto_images == 4  # the 4th best image opens the right cluster of 4 of the 5 harder frames
     assert max_visit == 2
-    check = self_check(samples, margin, max_visit)
+    check = self_check(samples, auto_images, max_visit)
     assert check["reach_at_1"] == pytest.approx(0.95)
     assert check["reach_auto"] == pytest.approx(0.99)
     assert weak_routing_warning(check, 3) is None

@@ -47,11 +47,11 @@ class Routing(object):
         return None
 
     # Routing
-    def AutoMargin(self):
+    def AutoImages(self):
         o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(8))
         if o != 0:
-            return self._tab.Get(flatbuffers.number_types.Float64Flags, o + self._tab.Pos)
-        return 0.0
+            return self._tab.Get(flatbuffers.number_types.Uint32Flags, o + self._tab.Pos)
+        return 1
 
     # Routing
     def AutoMaxVisit(self):
@@ -85,11 +85,11 @@ def RoutingAddAggregate(builder, aggregate):
 def AddAggregate(builder, aggregate):
     RoutingAddAggregate(builder, aggregate)
 
-def RoutingAddAutoMargin(builder, autoMargin):
-    builder.PrependFloat64Slot(2, autoMargin, 0.0)
+def RoutingAddAutoImages(builder, autoImages):
+    builder.PrependUint32Slot(2, autoImages, 1)
 
-def AddAutoMargin(builder, autoMargin):
-    RoutingAddAutoMargin(builder, autoMargin)
+def AddAutoImages(builder, autoImages):
+    RoutingAddAutoImages(builder, autoImages)
 
 def RoutingAddAutoMaxVisit(builder, autoMaxVisit):
     builder.PrependUint32Slot(3, autoMaxVisit, 0)
