@@ -92,8 +92,7 @@ def pca_whitening(x: np.ndarray, want: int, shrink: float) -> tuple[np.ndarray, 
     n, dim = x.shape
     mean = x.mean(axis=0)
     xc = x - mean
-    _, s, vt = np.linalg.svd(xc, full_matrices=False)
-    lam = s**2 / max(1, n - 1)
+    lam, vt = _principal_axes(xc)
     rank = int((lam > 1e-6 * max(float(lam[0]), 1e-30)).sum()) if lam.size else 0
     rank = min(rank, n - 1)
     d = max(0, min(int(want), rank, dim))
@@ -104,6 +103,24 @@ def pca_whitening(x: np.ndarray, want: int, shrink: float) -> tuple[np.ndarray, 
     eps = shrink * float(lam[:d].mean()) if d else 0.0
     w = v / np.sqrt(lam[:d] + eps)[:, None]
     return mean.astype(np.float32), np.ascontiguousarray(w, np.float32), rank
+
+
+def _principal_axes(xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Covariance eigenvalues (descending) and the matching unit axes (rows) of centred rows ``xc``.
+
+    Rows fewer than columns (e.g. a gallery's VLAD vectors): from the eigenvectors of the small Gram matrix
+    ``xc xc^T``, many times faster than the thin SVD at the same result; otherwise the thin SVD.
+    """
+    n, dim = xc.shape
+    if n >= dim:
+        _, s, vt = np.linalg.svd(xc, full_matrices=False)
+        return s**2 / max(1, n - 1), vt
+    ev, u = np.linalg.eigh(xc @ xc.T)
+    ev, u = np.clip(ev[::-1], 0.0, None), u[:, ::-1]
+    keep = ev > 1e-12 * max(float(ev[0]), 1e-300) if ev.size else np.zeros(0, bool)
+    ev, u = ev[keep], u[:, keep]
+    vt = (xc.T @ u / np.sqrt(ev)).T
+    return ev / max(1, n - 1), vt
 
 
 def apply_global_config(raw: np.ndarray, config: GlobalDescriptorConfig) -> np.ndarray:
