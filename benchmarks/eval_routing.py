@@ -41,6 +41,7 @@ from vforest.sdk.routing import ImageRouter, distances_to, nearest_first  # noqa
 
 ROUTERS = ("centroid, CNN", "images, CNN", "images, aggregate", "images, fused")
 VISITS = (1, 2, 3, "auto")
+REUSE = False  # --reuse: bundles already in the work folder are not rebuilt
 
 
 def build(name: str, protocol: str, k, model: str, workdir: Path, cache: Path, log=print) -> tuple[str, dict]:
@@ -49,6 +50,14 @@ def build(name: str, protocol: str, k, model: str, workdir: Path, cache: Path, l
     if not csv_path.exists():
         write_build_csv(ds, csv_path)
     out = workdir / f"{name}_k{k}.vfb"
+    if REUSE and out.exists():
+        from vforest.format import open_bundle
+
+        with open_bundle(out) as b:
+            rep = json.loads(b.build_report_json)
+        log(f"reused {out.name} (--reuse)")
+        return str(out), {"k": rep["decomposition"]["k"], "routing": rep.get("routing", {}), "bytes": out.stat().st_size,
+                          "stages": {}}
     t0 = time.perf_counter()
     rep = build_bundle(ds.image_root, out, metadata_csv=csv_path, model_path=model,
                        config=BuildConfig(clusters=k, zstd_level=3), progress=False, feature_cache=cache)
@@ -201,7 +210,10 @@ def main() -> None:
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/vforest_cache/eval_routing"))
     ap.add_argument("--feature-cache", type=Path, default=Path("/tmp/vforest_cache/features"))
     ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--reuse", action="store_true", help="do not rebuild bundles already in --workdir")
     args = ap.parse_args()
+    global REUSE
+    REUSE = args.reuse
     args.workdir.mkdir(parents=True, exist_ok=True)
     import subprocess
 
