@@ -71,7 +71,8 @@ def format_result(name: str, res: QueryResult) -> str:
     lines = []
     place = res.place if res.place is not None else "(no answer)"
     lines.append(f"{name}: you are here: {place}  (confidence {res.confidence:.2f})")
-    notes = [f"clusters visited {list(res.clusters_visited)}", f"{res.n_keypoints} keypoints"]
+    notes = [f"clusters visited {list(res.clusters_visited)} ({res.visit_reason})" if res.visit_reason
+             else f"clusters visited {list(res.clusters_visited)}", f"{res.n_keypoints} keypoints"]
     if res.budget_exhausted:
         notes.append(f"budget {res.budget_ms:g} ms exhausted")
     lines.append("  " + ", ".join(notes))

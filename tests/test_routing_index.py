@@ -1,0 +1,114 @@
+"""The fitted router in a real built bundle (format 1.2): "auto" visiting, exclusion, budget, inspect, CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from vforest.sdk import Index, QueryError
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "examples" / "data"
+
+
+@pytest.fixture(scope="module")
+def routed(tmp_path_factory, vgg16_gem64):
+    from vforest.builder.build import BuildConfig, build_bundle
+
+    model, _ = vgg16_gem64
+    out = tmp_path_factory.mktemp("routing") / "site.vfb"
+    cfg = BuildConfig.preset("compact", clusters=3, depth=3, zstd_level=3, self_test_queries=60)
+    report = build_bundle(DATA / "gallery", out, metadata_csv=DATA / "gallery.csv", model_path=model, config=cfg, progress=False)
+    return out, report
+
+
+@pytest.fixture(scope="module")
+def index(routed):
+    with Index.open(routed[0], threads=2) as idx:
+        yield idx
+
+
+def _queries():
+    return [(DATA / "queries" / r["image"], r["place"]) for r in csv.DictReader(open(DATA / "queries.csv", newline=""))]
+
+
+def test_the_build_fits_and_stores_the_router(routed, index):
+    _, report = routed
+    r = index.routing
+    assert r is not None and r.router == "images" and r.aggregate is not None
+    assert r.aggregate.image_descriptors.shape == (index.n_images, r.aggregate.dim)
+    assert 1 <= r.auto_max_visit <= index.n_clusters and r.auto_images >= 1
+    check = json.loads(r.self_check_json)
+    assert check == report.routing["self_check"]
+    assert 0.0 <= check["reach_at_1"] <= check["reach_auto"] <= 1.0 and check["queries"] > 0
+    assert "r_at_1" in check  # from the verification self-test, through the shipped search
+    assert "routing     images (CNN + vlad" in report.summary()
+
+
+def test_auto_is_the_default_and_says_why_it_stopped(index):
+    for path, _ in _queries()[:6]:
+        res = index.query(path)
+        auto = index.query(path, visit="auto")
+        assert res.clusters_visited == auto.clusters_visited and res.router == "images"
+        assert res.visit_reason.startswith("auto: the ") and "best-ranked images" in res.visit_reason
+        assert 1 <= len(res.clusters_visited) <= index.routing.auto_max_visit
+        fixed = index.query(path, visit=2)
+        assert fixed.visit_reason == "visit=2" and len(fixed.clusters_visited) == 2
+        assert fixed.clusters_visited[0] == res.clusters_visited[0]  # the same route order
+
+
+def test_auto_respects_the_budget(index):
+    path, _ = _queries()[0]
+    spent = index.query(path, visit="auto", budget_ms=0.01)
+    assert spent.budget_exhausted and len(spent.clusters_visited) <= 1 and "budget" in spent.visit_reason
+    roomy = index.query(path, budget_ms=120_000)
+    assert not roomy.budget_exhausted and roomy.visit_reason.startswith("auto")
+    assert roomy.clusters_visited == index.query(path).clusters_visited
+
+
+def test_excluded_images_do_not_route(index):
+    path, _ = _queries()[3]
+    first = index.query(path, visit=1).clusters_visited[0]
+    own = [i for i in range(index.n_images) if index.image(i).cluster == first]
+    res = index.query(path, visit=99, exclude=own)
+    assert first not in res.clusters_visited  # a cluster with nothing left to return is not routed to
+    assert all(h.cluster != first for h in res.hits)
+
+
+def test_a_wrong_visit_is_a_query_error(index):
+    path, _ = _queries()[0]
+    for bad in ("all", 0, -1, 1.5, True):
+        with pytest.raises(QueryError, match="visit"):
+            index.query(path, visit=bad)
+
+
+def test_the_router_beats_chance_on_the_sample(index):
+    # six look-alike places: the first cluster visited holds the right place far more often than chance
+    reached = 0
+    qs = _queries()
+    for path, place in qs:
+        res = index.query(path, visit=1)
+        reached += any(index.image(i).place == place for i in range(index.n_images)
+                       if index.image(i).cluster == res.clusters_visited[0])
+    assert reached >= 0.8 * len(qs)
+
+
+def test_cli_visit_auto_and_inspect_show_the_router(routed, capsys):
+    from vforest.format.inspect import main as inspect_main
+    from vforest.sdk.query_cli import main as query_main
+
+    path, _ = routed
+    q, _ = _queries()[0]
+    assert query_main([str(path), str(q), "--visit", "auto", "--json"]) == 0
+    first = json.loads(capsys.readouterr().out)["results"][0]
+    assert first["router"] == "images" and first["visit_reason"].startswith("auto")
+    with pytest.raises(SystemExit):
+        query_main([str(path), str(q), "--visit", "0"])
+    assert "positive integer or 'auto'" in capsys.readouterr().err
+    assert query_main([str(path), str(q)]) == 0
+    assert "(auto: the " in capsys.readouterr().out
+    assert inspect_main([str(path)]) == 0
+    assert "router=images" in capsys.readouterr().out
