@@ -17,6 +17,9 @@ How the synthetic databases are made (same statistics as ie_tower):
 * each database is written as a real bundle (format writer, the real embedded EfficientNet
   model, random 64-D global descriptors around random centroids) and opened with
   ``vforest.sdk.Index`` with a cache that holds all of it;
+* the forests carry the shipped "images" router (format 1.2): the CNN descriptors above and a random 128-D
+  aggregate per image (the query's is computed from its real descriptors), "auto" visiting with the
+  ``auto_images`` / ``auto_max_visit`` the ie_tower k = 25 build fitted, so routing costs what it costs;
 * each query is a ``QueryFeatures`` of a real ie_tower query image's descriptors and a random
   global descriptor, answered by ``Index.search`` (``global_weight=0``: BoW alone), every
   configuration on each query in rotation, after one warm-up pass.
@@ -71,6 +74,8 @@ def synth(rng, n, counts_pool, p_word):
 
 
 GLOBAL_DIM = 64  # synthetic global descriptors (routing and the hybrid merge read them)
+# "auto" visiting of the synthetic forests: what the ie_tower k=25 build fitted (benchmarks/results/eval_routing.md)
+AUTO_IMAGES, AUTO_MAX_VISIT = 15, 11
 
 
 def local_features_sample(rng, n_gallery: int, n_queries: int):
@@ -101,7 +106,7 @@ def synthetic_bundle(path: Path, n: int, k: int, tree, p_word, rng, counts_pool,
     from vforest.builder.extract import load_model
     from vforest.format import write_bundle
     from vforest.format.model import (BundleContent, Decomposition, GlobalDescriptorConfig, ImageRecord,
-                                      LocalFeatureConfig)
+                                      LocalAggregate, LocalFeatureConfig, Routing)
 
     onnx_bytes, model = load_model(model_path)
     sizes = np.full(k, n // k)
@@ -131,6 +136,16 @@ def synthetic_bundle(path: Path, n: int, k: int, tree, p_word, rng, counts_pool,
         images=[ImageRecord(image_id=f"s{i:07d}", place=f"p{i // 4}", source=f"s{i:07d}.jpg", cluster=int(labels[i]))
                 for i in range(n)],
         image_descriptors=desc.astype(np.float16), onnx_model=onnx_bytes, build_report_json="{}")
+    if k > 1:  # the shipped router: clusters of the nearest images by CNN + a (random) 128-D VLAD aggregate
+        words, dim = 64, 128
+        codebook = rng.standard_normal((words, 128)).astype(np.float32)
+        proj = (rng.standard_normal((dim, words * 128)) / np.sqrt(words * 128)).astype(np.float32)
+        agg = rng.standard_normal((n, dim)).astype(np.float32)
+        agg /= np.linalg.norm(agg, axis=1, keepdims=True)
+        content.routing = Routing(router="images", aggregate=LocalAggregate(
+            kind="vlad", codebook=codebook, projection_mean=np.zeros(words * 128, np.float32), projection=proj,
+            image_descriptors=agg.astype(np.float16)), auto_images=AUTO_IMAGES, auto_max_visit=min(k, AUTO_MAX_VISIT),
+            self_check_json="{}")
     write_bundle(path, content, zstd_level=1)
     return clusters
 
@@ -159,7 +174,7 @@ def run(sizes, n_queries=40, seed=0, log=print, workdir: Path = Path("/tmp/vfore
     for n in sizes:
         k = int(min(1000, max(10, n // 100)))
         configs = [("flat BoW", 1, 10000, 1), ("flat BoW", 1, 1000, 1), ("DCNN-vForest", k, 1000, 1),
-                   ("DCNN-vForest", k, 1000, 3)]
+                   ("DCNN-vForest", k, 1000, 3), ("DCNN-vForest", k, 1000, "auto")]
         built = {}
         for _, kk, w, _ in configs:
             if (kk, w) not in built:
@@ -179,6 +194,7 @@ def run(sizes, n_queries=40, seed=0, log=print, workdir: Path = Path("/tmp/vfore
                                keypoints=np.zeros((len(qd), 4), np.float32), descriptors=qd, scale=1.0)
                  for qd, g in zip(queries, rng.standard_normal((len(queries), GLOBAL_DIM)).astype(np.float32))]
         ms = {c: [] for c in configs}
+        visited = {c: [] for c in configs}
         resident = {c: [] for c in configs}
         for warm in (True, False):  # a first pass decodes every cluster the queries visit
             for qi, f in enumerate(feats):
@@ -188,6 +204,7 @@ def run(sizes, n_queries=40, seed=0, log=print, workdir: Path = Path("/tmp/vfore
                     res = index.search(f, visit=cfg[3], global_weight=0.0)
                     if not warm:
                         ms[cfg].append(res.timings.search)
+                        visited[cfg].append(len(res.clusters_visited))
                         resident[cfg].append(sum(index.bundle.cluster_info(c).decoded_bytes for c in res.clusters_visited))
         for cfg in configs:
             method, kk, w, l = cfg
@@ -196,7 +213,9 @@ def run(sizes, n_queries=40, seed=0, log=print, workdir: Path = Path("/tmp/vfore
                              search_ms_p50=float(np.percentile(ms[cfg], 50)),
                              search_ms_p95=float(np.percentile(ms[cfg], 95)),
                              index_bytes=int(total), bundle_bytes=int(size),
-                             resident_bytes_per_query=int(np.mean(resident[cfg])), synth_build_s=bs, postings=postings))
+                             resident_bytes_per_query=int(np.mean(resident[cfg])), synth_build_s=bs, postings=postings,
+                             mean_visited=float(np.mean(visited[cfg])),
+                             search_ms_mean=float(np.mean(ms[cfg]))))
             log(f"n={n} {method} k={kk} W={w} l={l}: p50 {rows[-1]['search_ms_p50']:.2f} ms, "
                 f"index {rows[-1]['index_bytes'] / 1e6:.1f} MB, resident/query {rows[-1]['resident_bytes_per_query'] / 1e6:.1f} MB")
         for index, *_ in built.values():
@@ -212,7 +231,7 @@ def plot(rows, out: Path):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
-    keys = sorted({(r["method"], r["words_per_tree"], r["l"]) for r in rows})
+    keys = sorted({(r["method"], r["words_per_tree"], r["l"]) for r in rows}, key=str)
     for ax, field, yl in zip(axes, ("search_ms_p50", "index_bytes", "resident_bytes_per_query"),
                              ("search stage p50 [ms/query]", "index size [bytes]", "decoded index per query [bytes]")):
         for m, w, l in keys:
@@ -260,6 +279,13 @@ def main(argv=None) -> int:
         md.append(f"| {r['n']} | {r['method']} | {r['k']} | {r['words_per_tree']} | {r['l']} | "
                   f"{r['search_ms_p50']:.2f} | {r['search_ms_p95']:.2f} | {r['index_bytes'] / 1e6:.1f} | "
                   f"{r['resident_bytes_per_query'] / 1e6:.2f} | {r['postings']} |")
+    md += ["", "Forest search stage as a ratio to flat BoW (W = 10^4), same queries, interleaved (p50 / mean):", ""]
+    for n in sorted({r["n"] for r in rows}):
+        flat = next((r for r in rows if r["n"] == n and r["k"] == 1 and r["words_per_tree"] == 10000), None)
+        for r in (r for r in rows if r["n"] == n and r["k"] > 1):
+            if flat:
+                md.append(f"- n={n}, l={r['l']} (mean {r['mean_visited']:.2f} clusters): flat / forest = "
+                          f"{flat['search_ms_p50'] / r['search_ms_p50']:.1f}x p50, {flat['search_ms_mean'] / r['search_ms_mean']:.1f}x mean")
     (out / "eval_scale.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0
