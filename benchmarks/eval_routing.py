@@ -10,7 +10,8 @@ For each dataset in ``../shared/datasets`` (ie_tower given and cross-clip, ukben
   (what ships);
 * **R@1 and the search stage** for flat BoW and the forest at visit = 1, 2, 3 and "auto" (the default),
   interleaved query by query in one run (``evaluate_searches``), with the SDK's defaults otherwise
-  (verification on);
+  (verification on), each index with a cluster cache that holds all of it (``--cache-mb``; the decoded forest
+  is 6x the flat index, so with the SDK's default 64 MB the forest decodes clusters on most queries);
 * the build's self-check (held-out gallery frames) beside the measured reach.
 
     nice -n 5 python benchmarks/eval_routing.py --out benchmarks/results    # about 30 minutes on 2 shared cores
@@ -42,6 +43,7 @@ from vforest.sdk.routing import ImageRouter, distances_to, nearest_first  # noqa
 ROUTERS = ("centroid, CNN", "images, CNN", "images, aggregate", "images, fused")
 VISITS = (1, 2, 3, "auto")
 REUSE = False  # --reuse: bundles already in the work folder are not rebuilt
+CACHE_BYTES = 256 << 20  # every index keeps all its decoded clusters: the search stage compares search work
 
 
 def build(name: str, protocol: str, k, model: str, workdir: Path, cache: Path, log=print) -> tuple[str, dict]:
@@ -128,7 +130,7 @@ def run(out: Path, model: str, workdir: Path, cache: Path, limit: int | None, lo
                 ds = ds.limit(limit) if hasattr(ds, "limit") else ds
             curves[f"{name} {p}"] = reach_curves(ds, forest, describe_cache)
             runs = [(flat, {})] + [(forest, {"visit": v}) for v in VISITS]
-            res = evaluate_searches(ds, runs, top_k=10, describe_cache=describe_cache)
+            res = evaluate_searches(ds, runs, top_k=10, describe_cache=describe_cache, cache_bytes=CACHE_BYTES)
             for (b, kw), r in zip(runs, res):
                 s = r["latency_ms"]["search"]
                 rows.append({"dataset": name, "protocol": p, "k": r["bundle"]["n_clusters"],
@@ -193,12 +195,20 @@ def markdown(data: dict, meta: dict) -> str:
         L.append(f"| {r['dataset']} | {r['protocol']} | {r['k']} | {r['visit']} | {100 * r['recall@1']:.1f} | "
                  f"{100 * r['reach']:.1f} | {r['mean_visited']:.2f} | {r['search_ms_p50']:.2f} | {r['search_ms_mean']:.2f} | {r['n_queries']} |")
     L += ["", "## Self-check (build time, held-out gallery frames, leave-one-out) vs measured", "",
-          "| dataset | k | self-check reach@1 | auto images | auto max visit | self-check R@1 |", "|---|---:|---:|---:|---:|---:|"]
+          "| dataset | k | self-check frames | self-check reach@1 | measured reach@1 (fused, first protocol) | auto images "
+          "| auto max visit | self-check auto reach / mean visits | self-check R@1 |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+
+    def pct(d, key):
+        return f"{100 * d[key]:.1f}" if key in d else "-"
+
     for name, b in data["builds"].items():
         r = b["forest"]["routing"] or {}
         sc = r.get("self_check", {})
-        L.append(f"| {name} | {b['forest']['k']} | {100 * sc.get('reach_at_1', float('nan')):.1f} | {r.get('auto_images', '-')} | "
-                 f"{r.get('auto_max_visit', '-')} | {100 * sc.get('r_at_1', float('nan')):.1f} |")
+        first = next((c for key, c in data["reach"].items() if key.startswith(name + " ")), {})
+        measured = f"{100 * first['images, fused'][0]:.1f}" if "images, fused" in first else "-"
+        auto = f"{pct(sc, 'reach_auto')} / {sc['mean_visit_auto']:.2f}" if "mean_visit_auto" in sc else sc.get("reason", "-")
+        L.append(f"| {name} | {b['forest']['k']} | {sc.get('queries', 0)} | {pct(sc, 'reach_at_1')} | {measured} | "
+                 f"{r.get('auto_images', '-')} | {r.get('auto_max_visit', '-')} | {auto} | {pct(sc, 'r_at_1')} |")
     return "\n".join(L) + "\n"
 
 
@@ -211,9 +221,11 @@ def main() -> None:
     ap.add_argument("--feature-cache", type=Path, default=Path("/tmp/vforest_cache/features"))
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--reuse", action="store_true", help="do not rebuild bundles already in --workdir")
+    ap.add_argument("--cache-mb", type=int, default=CACHE_BYTES >> 20, help="each index's cluster cache (MB)")
     args = ap.parse_args()
-    global REUSE
+    global REUSE, CACHE_BYTES
     REUSE = args.reuse
+    CACHE_BYTES = args.cache_mb << 20
     args.workdir.mkdir(parents=True, exist_ok=True)
     import subprocess
 

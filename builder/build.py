@@ -59,6 +59,7 @@ from .errors import BuildError
 from .extract import (DEFAULT_FEATURES, FEATURE_KINDS, SKIP_KINDS, Issue, collect_inputs, extract_all,
                       load_model, local_feature_config)
 from .globaldesc import apply_global_config, learn_global_config
+from .routing_fit import AUTO_REACH
 from .hierarchy import DEFAULT_TRANSIT_PATTERN, calibrate_bundle, make_hierarchy, parse_level_names
 from .report import StageTimes, env_source_date_epoch, human_bytes, make_bar, progress_enabled
 
@@ -114,6 +115,7 @@ class BuildConfig:
     router: str = "images"  # "images": clusters of the nearest images (fitted, format 1.2) | "centroids": nearest centroid
     route_aggregate: bool = True  # images router: also route by a VLAD aggregate of the local features
     routing_self_test: int = 1000  # held-out gallery frames that fit "auto" visiting and give the self-check
+    auto_reach: float = AUTO_REACH  # "auto" visits enough clusters to reach this share of held-out frames
 
     @classmethod
     def preset_names(cls) -> tuple[str, ...]:
@@ -162,6 +164,8 @@ class BuildConfig:
         need(0 < float(self.verify_threshold_px) <= 100, f"verify_threshold_px must be in (0, 100], got {self.verify_threshold_px!r}")
         need(isinstance(self.self_test_queries, int) and self.self_test_queries >= 0, f"self_test_queries must be >= 0, got {self.self_test_queries!r}")
         need(self.router in ROUTERS, f"unknown router {self.router!r}; use one of {', '.join(ROUTERS)}")
+        need(isinstance(self.auto_reach, (int, float)) and 0.5 <= float(self.auto_reach) <= 1.0,
+             f"auto_reach must be in [0.5, 1], got {self.auto_reach!r}")
         need(isinstance(self.routing_self_test, int) and self.routing_self_test >= 0,
              f"routing_self_test must be >= 0, got {self.routing_self_test!r}")
         self.local_config()
@@ -666,7 +670,8 @@ def build_bundle(
             held = sample_held_out(places, config.routing_self_test, config.seed)
             content.routing, report.routing = fit_routing(
                 final[order], [local[i] for i in order], lcfg.descriptor_layout, starts, places, seed=config.seed,
-                held_out=held, with_aggregate=config.route_aggregate, distance=gcfg.distance)
+                held_out=held, with_aggregate=config.route_aggregate, distance=gcfg.distance,
+                auto_reach=float(config.auto_reach))
             warn = weak_routing_warning(report.routing["self_check"], dec.k)
             if warn:
                 notes.append(warn)
@@ -776,6 +781,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="images (default): visit the clusters of the nearest images, fitted 'auto' visiting; centroids: "
                         "the nearest CNN centroid (format 1.1 behaviour)")
     p.add_argument("--no-route-aggregate", action="store_true", help="images router: route by the CNN descriptor only")
+    p.add_argument("--auto-reach", type=float, default=None, metavar="R",
+                   help="visit='auto' visits enough clusters to reach the answer for this share of held-out gallery "
+                        f"frames (default {AUTO_REACH}; higher: more clusters, slower, fewer misses)")
     p.add_argument("--report", metavar="REPORT.json", help="write the full build report (with timings) here")
     p.add_argument("--feature-cache", metavar="DIR", default=None,
                    help="keep extracted features here and reuse them in later builds (same images, model, settings)")
@@ -804,6 +812,7 @@ def config_from_args(args) -> BuildConfig:
         ("transit_pattern", "transit_pattern"),
         ("level_calibration_queries", "level_calibration_queries"),
         ("router", "router"),
+        ("auto_reach", "auto_reach"),
     ):
         v = getattr(args, name, None)
         if v is not None:

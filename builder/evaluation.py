@@ -204,6 +204,7 @@ def evaluate_searches(
     progress: bool = False,
     build_report: Optional[str] = None,
     describe_cache: Optional[dict] = None,
+    cache_bytes: Optional[int] = None,
 ) -> list[dict]:
     """Score several ``(bundle, Index.search keywords)`` runs on the same queries; one result dict per run.
 
@@ -212,7 +213,8 @@ def evaluate_searches(
     runs see the same machine load.  This is the shipped query path: ``Index.query`` is
     ``search(describe(image))``.  ``describe_cache``: a dict shared between calls, so bundles that
     describe alike (:func:`describe_signature`) describe each query image once; cached features drop
-    the decoded image.  ``tracer`` records the first run's queries.
+    the decoded image.  ``tracer`` records the first run's queries.  ``cache_bytes``: each index's cluster cache
+    (default: ``Index.open``'s).
     """
     from vforest.sdk import Index
 
@@ -228,7 +230,8 @@ def evaluate_searches(
     try:
         for b in paths:
             t0 = time.perf_counter()
-            index = Index.open(b, model_path=model_path, threads=threads)
+            index = Index.open(b, model_path=model_path, threads=threads,
+                               **({} if cache_bytes is None else {"cache_bytes": int(cache_bytes)}))
             opened[b] = {"index": index, "open_ms": (time.perf_counter() - t0) * 1000.0}
             ds_b, to_gallery, place_of_label, n_matched, n_full = _match_bundle(dataset, index)
             opened[b].update(dataset=ds_b, to_gallery=to_gallery, place_of_label=place_of_label, n_matched=n_matched,

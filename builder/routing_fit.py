@@ -24,7 +24,9 @@ import numpy as np
 from vforest.format.model import LocalAggregate, Routing
 from vforest.sdk.routing import ImageRouter, auto_visit_count, kth_best, nearest_first
 
-AUTO_REACH = 0.99  # "auto" visits enough clusters to reach the answer for this share of held-out frames
+# "auto" visits enough clusters to reach the answer for this share of held-out frames: a speed/accuracy choice
+# (BuildConfig.auto_reach, `vforest build --auto-reach`); unreached queries cost at most this share of answers
+AUTO_REACH = 0.97
 TOP_IMAGES = 2048  # best image scores kept per held-out frame (auto_images is fitted below this)
 WEAK_REACH = 0.80  # below this self-check reach@1 the build warns
 
@@ -84,7 +86,7 @@ def self_check(samples: Sequence[RouteSample], auto_images: int, max_visit: int)
     """reach@1, and the reach and mean clusters of "auto" visiting, over the frames that have an answer."""
     ok = [s for s in samples if s.right_rank is not None]
     if not ok:
-        return {"queries": 0}
+        return {"queries": 0, "reason": "no held-out gallery frame has another image of its place"}
     visits = [s.visits(auto_images, max_visit) for s in ok]
     return {
         "queries": len(ok),
@@ -106,11 +108,11 @@ def weak_routing_warning(check: dict, n_clusters: int) -> Optional[str]:
 
 def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layout: str, starts: np.ndarray,
                 places: Sequence[str], *, seed: int, held_out: Sequence[int], with_aggregate: bool = True,
-                distance: str = "l2") -> tuple[Routing, dict]:
+                distance: str = "l2", auto_reach: float = AUTO_REACH) -> tuple[Routing, dict]:
     """The bundle's :class:`Routing` (images router; aggregate trained on ``local`` when ``with_aggregate``) and
     the report: aggregate size, fitted margin, self-check."""
     agg: Optional[LocalAggregate] = None
-    report: dict = {"router": "images", "held_out": len(held_out)}
+    report: dict = {"router": "images", "held_out": len(held_out), "auto_reach_target": float(auto_reach)}
     signals = [np.asarray(image_descriptors, np.float32)]
     kinds = ["l1" if distance == "l1" else "l2"]
     if with_aggregate and any(len(d) for d in local):
@@ -123,7 +125,7 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
     router = ImageRouter(starts, list(zip(signals, kinds)))
     k = len(starts) - 1
     samples = route_samples(router, signals, places, held_out)
-    auto_images, max_visit = fit_auto(samples, k)
+    auto_images, max_visit = fit_auto(samples, k, target=auto_reach)
     check = self_check(samples, auto_images, max_visit)
     report.update(auto_images=auto_images, auto_max_visit=max_visit, self_check=check)
     routing = Routing(router="images", aggregate=agg, auto_images=auto_images, auto_max_visit=max(1, min(max_visit, k)),
