@@ -213,6 +213,7 @@ def markdown(data: dict, meta: dict) -> str:
 
 
 def main() -> None:
+    global REUSE, CACHE_BYTES
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     ap.add_argument("--model", default="/tmp/vforest_cache/eval_effnet_gem.onnx",
@@ -223,7 +224,6 @@ def main() -> None:
     ap.add_argument("--reuse", action="store_true", help="do not rebuild bundles already in --workdir")
     ap.add_argument("--cache-mb", type=int, default=CACHE_BYTES >> 20, help="each index's cluster cache (MB)")
     args = ap.parse_args()
-    global REUSE, CACHE_BYTES
     REUSE = args.reuse
     CACHE_BYTES = args.cache_mb << 20
     args.workdir.mkdir(parents=True, exist_ok=True)
