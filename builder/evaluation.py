@@ -439,6 +439,10 @@ def format_table(res: dict) -> str:
         p = res["position"]
         rows.append((f"phi (d_max {p['d_max']:g})", f"{100 * p['phi']:.1f} %",
                      f"median error {p['median_error']:.2f}" if p.get("median_error") is not None else ""))
+    q = res.get("query") or {}
+    if b and b.get("n_clusters", 1) > 1 and "reach" in q:
+        rows.append(("reach", f"{100 * q['reach']:.1f} %", f"answer in a visited cluster; {q['mean_clusters_visited']:.2f} "
+                     f"of {b['n_clusters']} clusters visited on average (visit {q.get('visit') or 'default'})"))
     if "open_ms" in res:
         rows.append(("open", f"{res['open_ms']:.1f} ms", ""))
     if b and b.get("build_time_s") is not None:
