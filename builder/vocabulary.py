@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from collections import deque
 
 import numpy as np
@@ -29,11 +30,26 @@ def _sqdist(x: np.ndarray, c: np.ndarray, x2: np.ndarray) -> np.ndarray:
     return d
 
 
+def _one_blas_thread():
+    """BLAS limited to one thread: the products with few centres below are memory-bound, so threads
+    gain little, and their spin-waiting on a busy 2-core machine made tree training many times slower."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # no threadpoolctl: the library's default threads
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def kmeans(x: np.ndarray, k: int, rng: np.random.Generator, *, n_iter: int = 20, tol: float = 1e-4):
     """Lloyd k-means with k-means++ seeding.  Returns (centres (k', dim) float32, labels).
 
     ``k' <= k``: clusters that end up empty are dropped.  ``x`` float32 (n, dim), n >= k.
     """
+    with _one_blas_thread():
+        return _lloyd(x, k, rng, n_iter, tol)
+
+
+def _lloyd(x: np.ndarray, k: int, rng: np.random.Generator, n_iter: int, tol: float):
     n = x.shape[0]
     x2 = np.einsum("nd,nd->n", x, x)
     # k-means++ seeding (one candidate per step; vectorised distance updates)
