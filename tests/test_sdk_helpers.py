@@ -164,17 +164,6 @@ def ukbench_paths(root: Path) -> list[Path]:
 _MEMO: dict = {}
 
 
-def vgg64_model(workdir: Path) -> Path:
-    """A real random-init VGG16 (GeM, 64 px, fp32) from the model engineer's export_model (once per session)."""
-    if "vgg" not in _MEMO:
-        from vforest.builder.export import export_model
-
-        out = Path(workdir) / "vgg16_rand64.onnx"
-        export_model("vgg16", out, random_init_seed=0, pooling="gem", input_size=64, quantize=False, evaluate=False)
-        _MEMO["vgg"] = out
-    return _MEMO["vgg"]
-
-
 def dataset_images(workdir: Path, ukbench_root: Path | None):
     """(images_dir, csv_path, rows) where rows = [(file name, place)]: ukbench_subset, else synthetic."""
     import csv
@@ -200,8 +189,10 @@ def dataset_images(workdir: Path, ukbench_root: Path | None):
     return images_dir, csv_path, rows
 
 
-def builder_bundle(workdir: Path, ukbench_root: Path | None, *, clusters: int = 3) -> tuple[Path, Path, list]:
-    """A bundle from the builder's build_bundle (once per session): (bundle path, images dir, rows)."""
+def builder_bundle(workdir: Path, ukbench_root: Path | None, model_path: Path, *, clusters: int = 3) -> tuple[Path, Path, list]:
+    """A bundle from the builder's build_bundle (once per session): (bundle path, images dir, rows).
+
+    ``model_path``: the session's random-init VGG16 export (conftest's ``vgg16_gem64``)."""
     key = ("bundle", clusters)
     if key not in _MEMO:
         from vforest.builder.build import BuildConfig, build_bundle
@@ -211,7 +202,7 @@ def builder_bundle(workdir: Path, ukbench_root: Path | None, *, clusters: int = 
         cfg = BuildConfig.preset("compact", clusters=clusters, branching=6, depth=3, max_features=400, max_side=400,
                                  zstd_level=3, embed_model=True)
         out = workdir / f"site_k{clusters}.vfb"
-        build_bundle(images_dir, out, metadata_csv=csv_path, model_path=vgg64_model(workdir), config=cfg,
+        build_bundle(images_dir, out, metadata_csv=csv_path, model_path=Path(model_path), config=cfg,
                      progress=False)
         _MEMO[key] = (out, images_dir, rows)
     return _MEMO[key]

@@ -19,9 +19,9 @@ from test_format_roundtrip import reseal  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
+def built(tmp_path_factory, vgg16_gem64):
     root = data_root() / "ukbench_subset"
-    return H.builder_bundle(tmp_path_factory.mktemp("sdkv"), root if root.is_dir() else None, clusters=3)
+    return H.builder_bundle(tmp_path_factory.mktemp("sdkv"), root if root.is_dir() else None, vgg16_gem64[0], clusters=3)
 
 
 @pytest.fixture(scope="module")
