@@ -7,6 +7,13 @@ from pathlib import Path
 
 import pytest
 
+# One thread per math library in the test process and the commands it starts: the suite runs on 2 shared
+# cores, where OpenMP / BLAS workers spin-waiting against each other (and against the tests' own threads
+# and processes) made torch and numpy several times slower.  Set before numpy or torch is imported; an
+# explicit value in the environment wins.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
