@@ -161,7 +161,7 @@ def plot(data: dict, out: Path) -> list[str]:
         ds, p = key.split(" ", 1)
         rs = [r for r in data["rows"] if r["dataset"] == ds and r["protocol"] == p]
         flat = [r for r in rs if r["k"] == 1]
-        forest = [r for r in rs if r["k"] > 1]
+        forest = sorted((r for r in rs if r["k"] > 1), key=lambda r: r["mean_visited"])
         a2.plot([r["mean_visited"] for r in forest], [100 * r["recall@1"] for r in forest], "o-", label="forest (visit 1, 2, 3, auto)")
         for r in forest:
             a2.annotate(str(r["visit"]), (r["mean_visited"], 100 * r["recall@1"]), fontsize=8)
@@ -210,6 +210,11 @@ def markdown(data: dict, meta: dict) -> str:
         L.append(f"| {name} | {b['forest']['k']} | {sc.get('queries', 0)} | {pct(sc, 'reach_at_1')} | {measured} | "
                  f"{r.get('auto_images', '-')} | {r.get('auto_max_visit', '-')} | {auto} | {pct(sc, 'r_at_1')} |")
     return "\n".join(L) + "\n"
+
+
+def replot(results: Path) -> None:
+    """Redraw the plots from ``eval_routing.json`` (no measuring)."""
+    plot(json.loads((results / "eval_routing.json").read_text()), results)
 
 
 def main() -> None:

@@ -6,8 +6,9 @@ size bombs, tree and inverted-file edits), reassembles it with valid CRCs, and r
 ``Index.open`` + two queries (one with keypoints visiting every cluster, one without), then uses
 every cluster and image record (so every first-use check runs) and, when accepted, runs
 ``inspect``'s full verify.  Cases run in batches inside child processes under
-an address-space limit; the parent restarts a child after a hang (timeout), a crash or a case
-over the RSS threshold, so each is attributed to one case.
+an address-space limit; the parent restarts a child after a hang (a timeout, retried once in a
+child of its own before it counts), a crash or a case over the RSS threshold, so each is
+attributed to one case.
 
 Outcomes per case: ``accepted``, ``refused`` (a BundleError), ``refused_project`` (another
 vforest ValueError, e.g. the SDK's ModelMismatchError), ``foreign`` (any other exception: a
@@ -533,6 +534,7 @@ def run_fuzz(
         todo = list(range(first_case, first_case + n_cases))
         chunks = [todo[i : i + batch] for i in range(0, len(todo), batch)]
         running: list[tuple[subprocess.Popen, list[int], dict]] = []
+        timed_out_once: set[int] = set()  # a timeout is retried once, alone: a starved child is not a hang
 
         def spawn(cases: list[int]) -> tuple[subprocess.Popen, list[int], dict]:
             args = {"cases": cases, "seeds": seeds, "master_seed": master_seed, "workdir": str(wd), "limit_bytes": limit_bytes,
@@ -549,6 +551,14 @@ def run_fuzz(
             proc.wait()
             err = proc.stderr.read()[-1500:] if proc.stderr else ""
             cur = st["started"]
+            if why == "hang" and cur is not None and cur not in st["done"] and cur not in timed_out_once:
+                timed_out_once.add(cur)
+                st["done"].add(cur)  # not recorded yet: rerun below in a child of its own
+                rest = [c for c in cases if c not in st["done"]]
+                if rest:
+                    chunks.insert(0, rest)
+                chunks.insert(0, [cur])
+                return
             if why is not None and cur is not None and cur not in st["done"]:
                 rec = {"case": cur, "outcome": why, "message": f"rc {proc.returncode}; stderr: {err}"}
                 try:
