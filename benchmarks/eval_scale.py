@@ -75,7 +75,7 @@ def synth(rng, n, counts_pool, p_word):
 
 GLOBAL_DIM = 64  # synthetic global descriptors (routing and the hybrid merge read them)
 # "auto" visiting of the synthetic forests: what the ie_tower k=25 build fitted (benchmarks/results/eval_routing.md)
-AUTO_IMAGES, AUTO_MAX_VISIT = 15, 11
+AUTO_IMAGES, AUTO_MAX_VISIT = 4, 4
 
 
 def local_features_sample(rng, n_gallery: int, n_queries: int):

@@ -501,6 +501,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         args.top_k = 5 if args.protocol == "walk" else 10
     if args.top_k < 1:
         raise EvalError("--top-k must be >= 1")
+    if isinstance(args.visit, int) and args.visit < 1:
+        raise EvalError("--visit must be >= 1 or 'auto'")
     if args.json:
         jdir = os.path.dirname(os.path.abspath(args.json))
         if not os.path.isdir(jdir):

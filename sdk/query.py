@@ -101,18 +101,15 @@ def _positive_int(name: str, v) -> int:
 
 
 def visit_arg(text: str) -> Union[int, str]:
-    """argparse ``type=`` for every command's ``--visit``: a positive integer or "auto"."""
+    """argparse ``type=`` for every command's ``--visit``: "auto" or an integer (its range is the SDK's check)."""
     import argparse
 
     if text == AUTO:
         return AUTO
     try:
-        v = int(text)
+        return int(text)
     except ValueError:
-        v = 0
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer or {AUTO!r}, got {text!r}")
-    return v
+        raise argparse.ArgumentTypeError(f"must be a positive integer or {AUTO!r}, got {text!r}") from None
 
 
 VISIT_HELP = ("clusters each query visits, best first: a number, or 'auto' (the router's fitted margins decide; "

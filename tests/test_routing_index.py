@@ -105,8 +105,10 @@ def test_cli_visit_auto_and_inspect_show_the_router(routed, capsys):
     assert query_main([str(path), str(q), "--visit", "auto", "--json"]) == 0
     first = json.loads(capsys.readouterr().out)["results"][0]
     assert first["router"] == "images" and first["visit_reason"].startswith("auto")
+    assert query_main([str(path), str(q), "--visit", "0"]) == 2
+    assert "visit must be a positive integer" in capsys.readouterr().err
     with pytest.raises(SystemExit):
-        query_main([str(path), str(q), "--visit", "0"])
+        query_main([str(path), str(q), "--visit", "all"])
     assert "positive integer or 'auto'" in capsys.readouterr().err
     assert query_main([str(path), str(q)]) == 0
     assert "(auto: the " in capsys.readouterr().out
