@@ -271,7 +271,8 @@ def main(argv=None) -> int:
           "Accuracy is not measured here. Index bytes are uncompressed BoW arrays (trees, idf, inverted files, norms); "
           "resident = decoded index bytes a query needs (the index's cluster cache). Every figure is the SDK's "
           "search stage from `Index.search` on real bundles, configurations interleaved query by query; load "
-          f"average {os.getloadavg()[0]:.1f} at the end of the run.", "",
+          f"average {os.getloadavg()[0]:.1f} at the end of the run; BLAS threads "
+          f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}.", "",
           "![scale](eval_scale.png)", "",
           "| n | method | k | words/tree | l | search p50 ms | search p95 ms | index MB | resident/query MB | postings |",
           "|---|---|---|---|---|---|---|---|---|---|"]
