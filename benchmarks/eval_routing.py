@@ -8,6 +8,10 @@ For each dataset in ``../shared/datasets`` (ie_tower given and cross-clip, ukben
   the SDK's own functions (``vforest.sdk.routing``): the nearest CNN centroid (the format 1.1 router), the
   clusters of the nearest images by the CNN alone, by the aggregate alone, and by their evidence fusion
   (what ships);
+* **the paper's systems, approximated**: BoW [3] = the flat bundle ranked by BoW alone (``global_weight=0``); HDE [40]
+  = the flat bundle with the SDK's merge, SIFT BoW and the CNN descriptor in one ranking (HDE proper embeds both
+  in one Hamming index; this shares only the idea of one index over local + global evidence); DCNN-vForest = the
+  forest.  SSMV-BoW [24] (multi-scale SIFT views) needs a multi-scale extractor the SDK does not have: not run;
 * **R@1 and the search stage** for flat BoW and the forest at visit = 1, 2, 3 and "auto" (the default),
   interleaved query by query in one run (``evaluate_searches``), with the SDK's defaults otherwise
   (verification on), each index with a cluster cache that holds all of it (``--cache-mb``; the decoded forest
@@ -129,17 +133,23 @@ def run(out: Path, model: str, workdir: Path, cache: Path, limit: int | None, lo
             if limit:
                 ds = ds.limit(limit) if hasattr(ds, "limit") else ds
             curves[f"{name} {p}"] = reach_curves(ds, forest, describe_cache)
-            runs = [(flat, {})] + [(forest, {"visit": v}) for v in VISITS]
+            # flat BoW alone (the paper's BoW [3]), flat BoW + CNN in one ranking (the SDK's hybrid merge: our
+            # approximation of HDE [40]), and the forest at each visit (DCNN-vForest)
+            runs = [(flat, {"global_weight": 0.0}), (flat, {})] + [(forest, {"visit": v}) for v in VISITS]
             res = evaluate_searches(ds, runs, top_k=10, describe_cache=describe_cache, cache_bytes=CACHE_BYTES)
             for (b, kw), r in zip(runs, res):
                 s = r["latency_ms"]["search"]
-                rows.append({"dataset": name, "protocol": p, "k": r["bundle"]["n_clusters"],
+                pc = (r.get("precision_coverage") or {}).get("coverage_at_precision", {})
+                system = ("DCNN-vForest" if r["bundle"]["n_clusters"] > 1 else
+                          "BoW [3] (flat, BoW alone)" if kw.get("global_weight") == 0.0 else "HDE approx. (flat, BoW + CNN)")
+                rows.append({"dataset": name, "protocol": p, "k": r["bundle"]["n_clusters"], "system": system,
+                             "coverage_at_95": pc.get("0.95"),
                              "visit": kw.get("visit", "-") if r["bundle"]["n_clusters"] > 1 else "-",
                              "recall@1": r["recall@1"], "recall@5": r.get("recall@5"),
                              "ukbench": r.get("ukbench_score"), "reach": r["query"]["reach"],
                              "mean_visited": r["query"]["mean_clusters_visited"], "search_ms_p50": s["p50"],
                              "search_ms_mean": s["mean"], "n_queries": r["n_queries"]})
-            log(f"[{name} {p}] " + ", ".join(f"{x['visit']}: R@1 {100 * x['recall@1']:.1f}" for x in rows[-len(runs):]))
+            log(f"[{name} {p}] " + ", ".join(f"{x['system'][:5]} {x['visit']}: R@1 {100 * x['recall@1']:.1f}" for x in rows[-len(runs):]))
     return {"rows": rows, "reach": curves, "builds": builds}
 
 
@@ -160,13 +170,13 @@ def plot(data: dict, out: Path) -> list[str]:
         a1.legend(fontsize=8)
         ds, p = key.split(" ", 1)
         rs = [r for r in data["rows"] if r["dataset"] == ds and r["protocol"] == p]
-        flat = [r for r in rs if r["k"] == 1]
+        flat = [r for r in rs if r["k"] == 1 and r.get("system", "").startswith("HDE")] or [r for r in rs if r["k"] == 1]
         forest = sorted((r for r in rs if r["k"] > 1), key=lambda r: r["mean_visited"])
         a2.plot([r["mean_visited"] for r in forest], [100 * r["recall@1"] for r in forest], "o-", label="forest (visit 1, 2, 3, auto)")
         for r in forest:
             a2.annotate(str(r["visit"]), (r["mean_visited"], 100 * r["recall@1"]), fontsize=8)
         if flat:
-            a2.axhline(100 * flat[0]["recall@1"], color="k", ls="--", label="flat BoW")
+            a2.axhline(100 * flat[0]["recall@1"], color="k", ls="--", label="flat BoW (SDK merge)")
         a2.set_xlabel("mean clusters visited")
         a2.set_ylabel("R@1 (%)")
         a2.legend(fontsize=8)
@@ -189,10 +199,11 @@ def markdown(data: dict, meta: dict) -> str:
             L.append(f"| {name} | " + " | ".join(f"{100 * c[i - 1]:.1f}" if i <= len(c) else "-" for i in (1, 2, 3, 5)) + " |")
         L.append("")
     L += ["## R@1 and search stage, flat vs forest (interleaved query by query, SDK defaults, verification on)", "",
-          "| dataset | protocol | k | visit | R@1 | reach | mean visited | search ms p50 | search ms mean | queries |",
-          "|---|---|---:|---|---:|---:|---:|---:|---:|---:|"]
+          "| dataset | protocol | system | k | visit | R@1 | coverage at 95 % precision | reach | mean visited | search ms p50 | search ms mean | queries |",
+          "|---|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     for r in data["rows"]:
-        L.append(f"| {r['dataset']} | {r['protocol']} | {r['k']} | {r['visit']} | {100 * r['recall@1']:.1f} | "
+        cov = "-" if r.get("coverage_at_95") is None else f"{100 * r['coverage_at_95']:.1f}"
+        L.append(f"| {r['dataset']} | {r['protocol']} | {r.get('system', '-')} | {r['k']} | {r['visit']} | {100 * r['recall@1']:.1f} | {cov} | "
                  f"{100 * r['reach']:.1f} | {r['mean_visited']:.2f} | {r['search_ms_p50']:.2f} | {r['search_ms_mean']:.2f} | {r['n_queries']} |")
     L += ["", "## Self-check (build time, held-out gallery frames, leave-one-out) vs measured", "",
           "| dataset | k | self-check frames | self-check reach@1 | measured reach@1 (fused, first protocol) | auto images "
