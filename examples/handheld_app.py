@@ -5,7 +5,8 @@
 Each frame is queried with a latency budget (the search stops visiting clusters
 when the next one would not fit); the place estimate is smoothed over recent
 frames with an HMM (`vforest.sdk.PlaceFilter`) so that one bad frame does not
-make the "you are here" marker jump.  The walk is the sample's held-back frames
+make the "you are here" marker jump; with a calibrated bundle each frame's evidence is its fitted
+probability, and a frame below ``--min-confidence`` shows "not sure" instead of a place.  The walk is the sample's held-back frames
 in their place order, with one deliberately misleading frame (a frame of another
 place, flipped and darkened) inserted in the middle.  Without ``--bundle`` it builds the
 sample with ORB local features (binary vocabulary trees), the fast kind for phones, and it
@@ -72,6 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget-ms", type=float, default=150.0)
     ap.add_argument("--visit", type=visit_arg, default="auto", metavar="L|auto",
                     help="clusters per frame: 'auto' (default: the router's fitted margins) or at most L")
+    ap.add_argument("--min-confidence", type=float, default=0.5,
+                    help="below this calibrated confidence a frame says 'not sure' instead of a place (default 0.5)")
     ap.add_argument("--features", choices=("orb", "rootsift"), default="orb",
                     help="local features of the sample bundle built without --bundle (default orb: fast)")
     args = ap.parse_args(argv)
@@ -87,26 +90,33 @@ def main(argv: list[str] | None = None) -> int:
 
     with Index.open(bundle, threads=2) as index:
         smoother = PlaceFilter({index.image(i).place for i in range(index.n_images)})
-        raw_ok = smooth_ok = n = 0
+        raw_ok = smooth_ok = n = not_sure = 0
         busy = 0.0  # seconds spent answering frames (not reading them from disk)
         print(f"bundle {Path(bundle).name}: {index.bundle.local_config.kind} local features")
         print(f"{'frame':<46} {'raw':<24} {'smoothed':<24} {'p':>5} {'ms':>6} {'clusters':>8}")
         for name, truth, frame in walk_frames():
             t0 = time.perf_counter()
-            res = index.query(frame, top_k=5, visit=args.visit, budget_ms=args.budget_ms)
+            res = index.query(frame, top_k=5, visit=args.visit, budget_ms=args.budget_ms, min_confidence=args.min_confidence)
             busy += time.perf_counter() - t0
             est = smoother.update_from_result(res)
             n += 1
             raw_ok += res.place == truth
             smooth_ok += est.place == truth
+            not_sure += res.place is None
             cut = "*" if res.budget_exhausted else ""
-            print(f"{name:<46} {res.place:<24} {est.place:<24} {est.probability:5.2f} "
+            raw = res.place if res.place is not None else f"not sure ({res.confidence:.2f})"
+            print(f"{name:<46} {raw:<24} {est.place:<24} {est.probability:5.2f} "
                   f"{res.timings['total']:6.1f} {len(res.clusters_visited):>7}{cut}")
         print(f"\nraw single-frame answers right: {raw_ok}/{n}; smoothed: {smooth_ok}/{n}  (* = budget cut the search)")
+        print(f"'not sure' frames (confidence below {args.min_confidence:g}; the walk weighs them by that confidence): {not_sure}/{n}")
         print(f"{n / busy:.1f} frames per second ({1000.0 * busy / n:.1f} ms per frame, query only, 2 threads)")
         deck_walk(index, args.budget_ms, args.visit)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except ValueError as exc:  # the SDK's errors: one line, no traceback
+        print(f"handheld_app: error: {exc}", file=sys.stderr)
+        sys.exit(2)

@@ -114,14 +114,35 @@ class PlaceFilter:
         best = int(np.argmax(posterior))
         return SmoothedPlace(self.places[best], float(posterior[best]), raw_place)
 
+    def update_answer(self, place: Optional[str], probability: float, raw_place: str | None = None) -> SmoothedPlace:
+        """Fold one frame's calibrated answer: ``place`` is right with ``probability``, and every other place
+        shares the rest equally (the likelihood a calibrated confidence states)."""
+        n = len(self.places)
+        p = float(min(max(probability, 1e-6), 1.0 - 1e-6))
+        i = self._pos.get(place) if place is not None else None
+        evidence = np.full(n, (1.0 - p) / max(1, n - 1) if i is not None else 1.0 / n)
+        if i is not None:
+            evidence[i] = p
+        posterior = self._predict() * evidence
+        posterior /= posterior.sum()
+        self.belief = posterior
+        best = int(np.argmax(posterior))
+        return SmoothedPlace(self.places[best], float(posterior[best]), raw_place)
+
     def update_from_result(self, result, priors: Optional[Mapping[str, Mapping[str, float]]] = None) -> SmoothedPlace:
         """Fold a :class:`vforest.sdk.QueryResult`.
+
+        With a calibrated confidence (``result.calibrated``) the evidence is that probability, for the answer
+        or, for a "not sure" result, for the place it would have answered; otherwise the hits' scores.
 
         Walk model only: ``priors`` maps a level name to weights per value for this frame (an external
         floor estimate, e.g. ``{"deck": {"4": 0.6, "5": 0.4}}``; values left out get 0)."""
         if self.hierarchy is None:
             if priors:
                 raise ValueError("priors need the walk model (PlaceFilter.from_index on a bundle with --levels)")
+            if getattr(result, "calibrated", False) and result.votes:
+                answer = result.place if result.place is not None else max(result.votes, key=result.votes.get)
+                return self.update_answer(answer, result.confidence, raw_place=result.place)
             return self.update([h.place for h in result.hits], [h.score for h in result.hits], raw_place=result.place)
         return self.update_levels(result.votes, priors=priors, raw_place=result.place)
 

@@ -64,6 +64,9 @@ def test_handheld_app_smooths_a_walk(quickstart):
     assert int(m.group(2)) >= 6
     fps = re.search(r"([\d.]+) frames per second", out)
     assert fps and float(fps.group(1)) > 0, out
+    unsure = re.search(r"'not sure' frames \(confidence below 0.5; .*\): (\d+)/17", out)
+    assert unsure, out
+    assert int(unsure.group(1)) == sum("not sure (" in ln for ln in rows)
 
 
 def test_handheld_app_builds_the_fast_orb_sample_by_default(quickstart):

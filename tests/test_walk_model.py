@@ -100,3 +100,24 @@ def test_stay_probability_is_learned_from_walks():
     t = walk_transitions(ph)
     assert t.n_walks == 2 and t.n_steps == 18 and t.n_moves == 0
     assert t.stay == pytest.approx(1.0 - 1.0 / 10)  # capped: a walk may always leave
+
+
+def _result(place, confidence, calibrated, votes):
+    from vforest.sdk.result import QueryResult, StageTimings
+
+    return QueryResult(hits=(), place=place, confidence=confidence, clusters_visited=(0,), budget_exhausted=False,
+                       used_global_only=False, global_only_reason=None, timings=StageTimings(), metric="l1",
+                       n_keypoints=10, votes=votes, calibrated=calibrated)
+
+
+def test_a_calibrated_confidence_is_the_filters_evidence():
+    places = ["a", "b", "c", "d"]
+    sure, unsure = PlaceFilter(places), PlaceFilter(places)
+    s = sure.update_from_result(_result("b", 0.95, True, {"b": 0.6, "a": 0.4}))
+    u = unsure.update_from_result(_result("b", 0.30, True, {"b": 0.6, "a": 0.4}))
+    assert s.place == "b" and u.place == "b" and s.probability > u.probability
+    # from a flat prior, one frame's posterior for the answer is exactly its calibrated probability
+    assert s.probability == pytest.approx(0.95)
+    # "not sure" (place None) still counts, at its own low confidence, for the place it would have answered
+    n = PlaceFilter(places).update_from_result(_result(None, 0.30, True, {"c": 0.7, "a": 0.3}))
+    assert n.place == "c" and n.probability == pytest.approx(0.30) and n.raw_place is None
