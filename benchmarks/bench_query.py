@@ -105,7 +105,7 @@ def _timings(r) -> dict:
 
 
 def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, warmup: int, model_path=None,
-                    checkpoint=None) -> dict:
+                    checkpoint=None, cache_bytes: int | None = None) -> dict:
     """Every query through every configuration (rotating order); per configuration: stages, R@1.
 
     ``checkpoint(rows)`` is called every 10 queries with the rows so far (a run cut short keeps them)."""
@@ -115,7 +115,8 @@ def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, w
     indexes = {}
     for n in names:
         t0 = time.perf_counter()
-        indexes[n] = Index.open(configs[n], threads=threads, model_path=model_path)
+        indexes[n] = Index.open(configs[n], threads=threads, model_path=model_path,
+                                **({} if cache_bytes is None else {"cache_bytes": cache_bytes}))
         print(f"[bench] opened {n}: {configs[n]} in {(time.perf_counter() - t0) * 1000:.0f} ms, "
               f"k={indexes[n].n_clusters}, {indexes[n].bundle.local_config.kind}", flush=True)
     for src, _ in queries[:warmup]:
@@ -201,6 +202,7 @@ def main(argv=None) -> int:
     ap.add_argument("--queries", type=int, default=504, help="at most this many queries (default all 504)")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--note", default="", help="free text stored in the JSON")
+    ap.add_argument("--cache-mb", type=int, default=None, help="each index's cluster cache (default: the SDK's)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "query_features.json")
     args = ap.parse_args(argv)
 
@@ -238,7 +240,8 @@ def main(argv=None) -> int:
         return result
 
     rows = run_interleaved(configs, queries, image_root, threads=args.threads, warmup=args.warmup,
-                           model_path=args.model if given else None, checkpoint=lambda r: write(r, False))
+                           model_path=args.model if given else None, checkpoint=lambda r: write(r, False),
+                           cache_bytes=None if args.cache_mb is None else args.cache_mb << 20)
     result = write(rows, True)
     print(json.dumps(result["summary"], indent=2))
     print(f"[bench] wrote {args.out} and {args.out.with_suffix('.md')}")
