@@ -95,8 +95,9 @@ class QueryTracer(Protocol):
     * ``result`` — the :class:`QueryResult` returned to the caller;
     * ``keypoints`` — ``(n, 4)`` float32 local-feature keypoints (x, y, size, angle) in the
       original image's pixels (``n`` may be 0);
-    * ``centroid_similarity`` — ``(k,)`` float32, the negated routing distance from the
-      query's global descriptor to each centroid (higher = closer), in cluster order;
+    * ``centroid_similarity`` — ``(k,)`` float32, each cluster's routing score in cluster order (higher =
+      closer): the negated distance to its centroid, or with the "images" router its best image's fused
+      score (``Route.scores``);
     * ``index`` — the :class:`Index` (for ``index.bundle``, ``index.image(i)``, ...).
 
     With no tracer the query path does no extra work.
