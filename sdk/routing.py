@@ -125,7 +125,7 @@ def auto_visit_count(ordered_scores: np.ndarray, kth_image_score: float, max_vis
 class ImageRouter:
     """The "images" router over one bundle: each signal is (database rows (n, d), similarity kind), images
     contiguous per cluster at ``starts`` (k + 1,).  Rows are held as float32, converted once on the index's first
-    query: n x (CNN dim + aggregate dim) x 4 bytes (about 4 MB for 2,373 images)."""
+    query: n x (CNN dim + aggregate dim) x 4 bytes."""
 
     def __init__(self, starts: np.ndarray, signals: list[tuple[np.ndarray, str]]):
         self.starts = np.asarray(starts, np.int64)
