@@ -114,3 +114,15 @@ def test_cli_visit_auto_and_inspect_show_the_router(routed, capsys):
     assert "(auto: the " in capsys.readouterr().out
     assert inspect_main([str(path)]) == 0
     assert "router=images" in capsys.readouterr().out
+
+
+def test_threads_sharing_the_routed_index_answer_as_serial(routed):
+    from concurrent.futures import ThreadPoolExecutor
+
+    paths = [p for p, _ in _queries()] * 2
+    with Index.open(routed[0], threads=1) as fresh:  # the router is built by whichever thread queries first
+        with ThreadPoolExecutor(max_workers=4) as pool:
+            parallel = list(pool.map(lambda p: fresh.query(p), paths))
+        serial = [fresh.query(p) for p in paths]
+    key = [(r.place, r.clusters_visited, tuple(h.image_index for h in r.hits)) for r in serial]
+    assert [(r.place, r.clusters_visited, tuple(h.image_index for h in r.hits)) for r in parallel] == key
