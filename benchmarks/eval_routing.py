@@ -71,6 +71,19 @@ def build(name: str, protocol: str, k, model: str, workdir: Path, cache: Path, l
     return str(out), {"k": rep.k, "routing": rep.routing, "bytes": rep.bundle_bytes, "stages": rep.stages}
 
 
+def centroid_twin(forest: str) -> str:
+    """The same forest with its fitted routing removed: it routes by the nearest CNN centroid (format 1.1's router)."""
+    from vforest.format import open_bundle, write_bundle
+
+    out = forest.replace(".vfb", "_centroids.vfb")
+    if not (REUSE and os.path.exists(out)):
+        with open_bundle(forest) as b:
+            content = b.to_content()
+        content.routing = None
+        write_bundle(out, content, zstd_level=3)
+    return out
+
+
 def reach_curves(ds, bundle: str, describe_cache: dict) -> dict:
     """reach@l (l = 1..k) of each router over the dataset's queries, through the SDK's routing functions."""
     from vforest.sdk.aggregate import aggregate
@@ -127,6 +140,7 @@ def run(out: Path, model: str, workdir: Path, cache: Path, limit: int | None, lo
     for name, protocols, k in sets:
         flat, flat_info = build(name, protocols[0], 1, model, workdir, cache, log)
         forest, forest_info = build(name, protocols[0], k, model, workdir, cache, log)
+        twin = centroid_twin(forest) if forest_info["k"] > 1 else None
         builds[name] = {"flat": flat_info, "forest": forest_info}
         for p in protocols:
             ds = load_dataset(name, os.environ.get("VFOREST_DATA", str(ROOT.parent / "shared" / "datasets")), protocol=p)
@@ -136,11 +150,13 @@ def run(out: Path, model: str, workdir: Path, cache: Path, limit: int | None, lo
             # flat BoW alone (the paper's BoW [3]), flat BoW + CNN in one ranking (the SDK's hybrid merge: our
             # approximation of HDE [40]), and the forest at each visit (DCNN-vForest)
             runs = [(flat, {"global_weight": 0.0}), (flat, {})] + [(forest, {"visit": v}) for v in VISITS]
+            if twin is not None:  # the same trees routed by the nearest centroid
+                runs += [(twin, {"visit": v}) for v in VISITS if v != "auto" and v <= forest_info["k"]]
             res = evaluate_searches(ds, runs, top_k=10, describe_cache=describe_cache, cache_bytes=CACHE_BYTES)
             for (b, kw), r in zip(runs, res):
                 s = r["latency_ms"]["search"]
                 pc = (r.get("precision_coverage") or {}).get("coverage_at_precision", {})
-                system = ("DCNN-vForest" if r["bundle"]["n_clusters"] > 1 else
+                system = ("DCNN-vForest, centroid router" if b == twin else "DCNN-vForest" if r["bundle"]["n_clusters"] > 1 else
                           "BoW [3] (flat, BoW alone)" if kw.get("global_weight") == 0.0 else "HDE approx. (flat, BoW + CNN)")
                 rows.append({"dataset": name, "protocol": p, "k": r["bundle"]["n_clusters"], "system": system,
                              "coverage_at_95": pc.get("0.95"),
@@ -171,10 +187,15 @@ def plot(data: dict, out: Path) -> list[str]:
         ds, p = key.split(" ", 1)
         rs = [r for r in data["rows"] if r["dataset"] == ds and r["protocol"] == p]
         flat = [r for r in rs if r["k"] == 1 and r.get("system", "").startswith("HDE")] or [r for r in rs if r["k"] == 1]
-        forest = sorted((r for r in rs if r["k"] > 1), key=lambda r: r["mean_visited"])
-        a2.plot([r["mean_visited"] for r in forest], [100 * r["recall@1"] for r in forest], "o-", label="forest (visit 1, 2, 3, auto)")
-        for r in forest:
-            a2.annotate(str(r["visit"]), (r["mean_visited"], 100 * r["recall@1"]), fontsize=8)
+        for system, label in (("DCNN-vForest", "forest, images router (visit 1, 2, 3, auto)"),
+                              ("DCNN-vForest, centroid router", "forest, centroid router (visit 1, 2, 3)")):
+            forest = sorted((r for r in rs if r.get("system", "DCNN-vForest") == system and r["k"] > 1),
+                            key=lambda r: r["mean_visited"])
+            if not forest:
+                continue
+            a2.plot([r["mean_visited"] for r in forest], [100 * r["recall@1"] for r in forest], "o-", label=label)
+            for r in forest:
+                a2.annotate(str(r["visit"]), (r["mean_visited"], 100 * r["recall@1"]), fontsize=8)
         if flat:
             a2.axhline(100 * flat[0]["recall@1"], color="k", ls="--", label="flat BoW (SDK merge)")
         a2.set_xlabel("mean clusters visited")
