@@ -177,7 +177,7 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
     if ro:
         a = ro["aggregate"]
         agg = "none (CNN only)" if a is None else f"{a['kind']} {a['n_words']} words x {a['input_dim']} -> dim {a['dim']}"
-        check = " ".join(f"{k}={v}" for k, v in ro["self_check"].items()) or "none"
+        check = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in ro["self_check"].items()) or "none"
         p(f"routing       router={ro['router']} aggregate={agg} auto_images={ro['auto_images']} "
           f"auto_max_visit={ro['auto_max_visit']}; self-check {check}")
     p("sections")
