@@ -122,10 +122,7 @@ def reach_curves(ds, bundle: str, describe_cache: dict) -> dict:
                          "images, fused": [f.global_descriptor, a]}[name]
                 if any(v is None for v in sig_q) and name == "images, aggregate":
                     sig_q = [np.zeros(agg_rows.shape[1], np.float32)]
-                s, _ = r.image_scores(sig_q)
-                cs = r.cluster_scores(s, mask)
-                o = nearest_first(-cs)
-                orders[name] = o[np.isfinite(cs[o])]
+                orders[name] = r.route(sig_q, mask).order
             for name, o in orders.items():
                 ranks[name].append(next((i for i, c in enumerate(o) if int(c) in right), k))
         return {name: [float(np.mean(np.array(rs) < l)) for l in range(1, k + 1)] for name, rs in ranks.items() if rs}

@@ -22,7 +22,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from vforest.format.model import LocalAggregate, Routing
-from vforest.sdk.routing import ImageRouter, auto_visit_count, kth_best, nearest_first
+from vforest.sdk.routing import ImageRouter, auto_visit_count, kth_best
 
 # "auto" visits enough clusters to reach the answer for this share of held-out frames: a speed/accuracy choice
 # (BuildConfig.auto_reach, `vforest build --auto-reach`); unreached queries cost at most this share of answers
@@ -50,24 +50,23 @@ class RouteSample:
         return int(np.count_nonzero(self.top_images >= self.ordered_scores[self.right_rank])) or 1
 
 
-def route_samples(router: ImageRouter, signals: Sequence[np.ndarray], places: Sequence[str], held_out: Sequence[int]) -> list[RouteSample]:
+def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence[int]) -> list[RouteSample]:
     """Route each held-out frame (its own stored signals stand in for a photo) with itself excluded."""
     image_cluster = np.repeat(np.arange(len(router.starts) - 1), np.diff(router.starts))
     by_place: dict[str, list[int]] = {}
     for j, p in enumerate(places):
         by_place.setdefault(p, []).append(j)
     out = []
+    mask = np.ones(len(places), bool)
     for i in held_out:
         i = int(i)
-        scores, _ = router.image_scores([np.asarray(s[i], np.float32) for s in signals])
-        scores[i] = -np.inf
-        cs = router.cluster_scores(scores)
-        top = -np.sort(-scores[np.isfinite(scores)])[:TOP_IMAGES]
-        order = nearest_first(-cs)
-        order = order[np.isfinite(cs[order])]
+        mask[i] = False
+        r = router.route(router.rows_of(i), mask)
+        mask[i] = True
+        top = -np.sort(-r.image_scores[np.isfinite(r.image_scores)])[:TOP_IMAGES]
         right = {int(image_cluster[j]) for j in by_place[places[i]] if j != i}
-        rank = next((r for r, c in enumerate(order) if int(c) in right), None)
-        out.append(RouteSample(cs[order], rank, top.astype(np.float32)))
+        rank = next((k for k, c in enumerate(r.order) if int(c) in right), None)
+        out.append(RouteSample(r.cluster_scores[r.order], rank, top.astype(np.float32)))
     return out
 
 
@@ -124,7 +123,7 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
         report["aggregate"] = {"kind": agg.kind, "words": int(agg.codebook.shape[0]), "dim": agg.dim}
     router = ImageRouter(starts, list(zip(signals, kinds)))
     k = len(starts) - 1
-    samples = route_samples(router, signals, places, held_out)
+    samples = route_samples(router, places, held_out)
     auto_images, max_visit = fit_auto(samples, k, target=auto_reach)
     check = self_check(samples, auto_images, max_visit)
     report.update(auto_images=auto_images, auto_max_visit=max_visit, self_check=check)

@@ -530,22 +530,18 @@ class Index:
                 from vforest.sdk.aggregate import aggregate
 
                 queries[1] = aggregate(routing.aggregate, features.descriptors, self._local_config.descriptor_layout)
-            image_scores, _ = router.image_scores(queries[:router.n_signals])
             mask = None
             if filt is not None or (exclude is not None and len(exclude)):
                 mask = np.ones(self._n_images, bool) if filt is None else filt.image_mask.copy()
                 if exclude is not None:
                     mask[exclude] = False
-            if mask is not None:
-                image_scores = np.where(mask, image_scores, -np.inf).astype(np.float32)
-            scores = router.cluster_scores(image_scores)
-            order = nearest_first(-scores)
-            order = order[np.isfinite(scores[order])]
+            routed = router.route(queries[:router.n_signals], mask)
+            scores, order = routed.cluster_scores, routed.order
         if filt is not None:
             order = order[filt.cluster_any[order]]
         if router is None:
             return Route(order=order, scores=scores)
-        n_auto = auto_visit_count(scores[order], kth_best(image_scores, routing.auto_images), routing.auto_max_visit)
+        n_auto = auto_visit_count(scores[order], kth_best(routed.image_scores, routing.auto_images), routing.auto_max_visit)
         why = (f"auto: the {n_auto} cluster(s) holding the {routing.auto_images} best-ranked images "
                f"(fitted; at most {routing.auto_max_visit})")
         return Route(order=order, scores=scores, router=routing.router, auto_visit=n_auto, auto_reason=why)

@@ -3,9 +3,12 @@ used by the runtime's router and by the builder's decomposition."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Optional
+
 import numpy as np
 
-__all__ = ["ROUTING_DISTANCES", "ImageRouter", "auto_visit_count", "kth_best", "cluster_best", "distances_to", "fuse_by_evidence", "image_similarities",
+__all__ = ["ROUTING_DISTANCES", "ImageRoute", "ImageRouter", "auto_visit_count", "kth_best", "cluster_best", "distances_to", "fuse_by_evidence", "image_similarities",
            "nearest_first", "standardised"]
 
 ROUTING_DISTANCES = ("l1", "l2")
@@ -122,6 +125,15 @@ def auto_visit_count(ordered_scores: np.ndarray, kth_image_score: float, max_vis
     return max(1, min(n, int(max_visit)))
 
 
+@dataclass(frozen=True)
+class ImageRoute:
+    """One query's route under the "images" router."""
+
+    image_scores: np.ndarray  # (n,) float32 fused scores, -inf for images the mask leaves out
+    cluster_scores: np.ndarray  # (k,) float32, each cluster's best image score
+    order: np.ndarray  # (m,) int64 clusters best first, those with no allowed image dropped
+
+
 class ImageRouter:
     """The "images" router over one bundle: each signal is (database rows (n, d), similarity kind), images
     contiguous per cluster at ``starts`` (k + 1,).  Rows are held as float32, converted once on the index's first
@@ -138,6 +150,19 @@ class ImageRouter:
     @property
     def n_signals(self) -> int:
         return len(self._signals)
+
+    def rows_of(self, i: int) -> list[np.ndarray]:
+        """Database image ``i``'s stored row of every signal (the builder's self-test queries with them)."""
+        return [rows[i] for rows, _, _ in self._signals]
+
+    def route(self, queries: list[Optional[np.ndarray]], image_mask: Optional[np.ndarray] = None) -> ImageRoute:
+        """Score the images, rank the clusters by their best allowed image (ties to the lower index)."""
+        scores, _ = self.image_scores(queries)
+        if image_mask is not None:
+            scores = np.where(image_mask, scores, -np.inf).astype(np.float32)
+        cs = cluster_best(scores, self.starts)
+        order = nearest_first(-cs)
+        return ImageRoute(scores, cs, order[np.isfinite(cs[order])])
 
     def image_scores(self, queries: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """(n,) fused image scores for one query (one vector per signal, ``None`` = signal unavailable) and the

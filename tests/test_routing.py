@@ -127,5 +127,5 @@ def test_route_samples_exclude_the_frame_itself():
     rows = _unit(np.array([[1, 0], [0, 1], [1, 0.05], [0.05, 1]], np.float32))
     places = ["a", "b", "a", "b"]
     r = ImageRouter(starts, [(rows, "l2")])
-    out = route_samples(r, [rows], places, [0, 1])
+    out = route_samples(r, places, [0, 1])
     assert [s.right_rank for s in out] == [0, 0]
