@@ -108,6 +108,10 @@ class PlaceFilter:
                     i = self._pos.get(place)
                     if i is not None:
                         evidence[i] += s
+        return self._fold(evidence, raw_place)
+
+    def _fold(self, evidence: np.ndarray, raw_place: str | None) -> SmoothedPlace:
+        """One HMM step: the predicted belief times this frame's evidence, normalised."""
         posterior = self._predict() * evidence
         posterior /= posterior.sum()
         self.belief = posterior
@@ -123,11 +127,7 @@ class PlaceFilter:
         evidence = np.full(n, (1.0 - p) / max(1, n - 1) if i is not None else 1.0 / n)
         if i is not None:
             evidence[i] = p
-        posterior = self._predict() * evidence
-        posterior /= posterior.sum()
-        self.belief = posterior
-        best = int(np.argmax(posterior))
-        return SmoothedPlace(self.places[best], float(posterior[best]), raw_place)
+        return self._fold(evidence, raw_place)
 
     def update_from_result(self, result, priors: Optional[Mapping[str, Mapping[str, float]]] = None) -> SmoothedPlace:
         """Fold a :class:`vforest.sdk.QueryResult`.
