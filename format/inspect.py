@@ -125,6 +125,7 @@ def _hierarchy_info(b: Bundle) -> Optional[dict[str, Any]]:
                    for n, v, r in zip(hi.level_names, hi.values, hi.reliabilities())],
         "transit_images": int((hi.image_flags & 1).sum()),
         "walks": len(hi.walk_names),
+        "walk_evidence_exponent": float(hi.walk_evidence_exponent),
     }
 
 
@@ -172,7 +173,8 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
     if hi:
         p("levels        " + " / ".join(f"{lv['name']} ({lv['values']} values, reliability {lv['reliability']:.2f})"
                                          for lv in hi["levels"])
-          + f"; {hi['transit_images']} transit images; {hi['walks']} walks")
+          + f"; {hi['transit_images']} transit images; {hi['walks']} walks; "
+          f"walk evidence exponent {hi['walk_evidence_exponent']:.2f}")
     ro = info.get("routing")
     if ro:
         a = ro["aggregate"]

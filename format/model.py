@@ -196,6 +196,9 @@ class Hierarchy:
     value v is ``reliability * vote(v) + (1 - reliability) * gallery_share(v)``, fitted at build time
     on held-out gallery frames.  Walks are the capture videos of the gallery: ``image_walk[i] =
     (walk id or -1, step)``; the walk model learns place transitions from them.
+    ``walk_evidence_exponent`` in (0, 1] (format 1.3): the walk model raises each frame's evidence to this
+    power, so the correlated frames of one walk are not counted as independent; fitted at build time on
+    held-out gallery walks.
     """
 
     level_names: tuple[str, ...]
@@ -205,6 +208,7 @@ class Hierarchy:
     walk_names: tuple[str, ...] = ()
     image_walk: Optional[np.ndarray] = None  # (n_images, 2) int32; None = no walks (all -1)
     reliability: tuple[float, ...] = ()  # per level; () = 1.0 each
+    walk_evidence_exponent: float = 1.0
 
     @property
     def n_levels(self) -> int:

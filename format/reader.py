@@ -1176,7 +1176,10 @@ class Bundle:
             raise CorruptBundleError(f"{self.path}: hierarchy.image_walk: shape {iw.shape}, expected ({n}, 2)")
         if n and (int(iw[:, 0].min()) < -1 or int(iw[:, 0].max()) >= len(walks)):
             raise CorruptBundleError(f"{self.path}: hierarchy.image_walk: walk id outside -1..{len(walks) - 1}")
-        return Hierarchy(tuple(names), tuple(values), iv, fl, walks, iw, tuple(rel))
+        alpha = float(h.WalkEvidenceExponent())  # 1.0 in bundles before 1.3
+        if not 0.0 < alpha <= 1.0:  # also NaN
+            raise CorruptBundleError(f"{self.path}: hierarchy: walk_evidence_exponent {alpha} outside (0, 1]")
+        return Hierarchy(tuple(names), tuple(values), iv, fl, walks, iw, tuple(rel), alpha)
 
     # --------------------------------------------------------------- routing
     @property

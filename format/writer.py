@@ -348,6 +348,8 @@ def check_hierarchy(h: Hierarchy, n_images: int) -> None:
     rel = h.reliabilities()
     if len(rel) != nl or not all(0.0 <= float(r) <= 1.0 for r in rel):
         raise InvalidContentError(f"hierarchy: reliability must be {nl} values in [0, 1], got {list(rel)}")
+    if not 0.0 < float(h.walk_evidence_exponent) <= 1.0:
+        raise InvalidContentError(f"hierarchy: walk_evidence_exponent must be in (0, 1], got {h.walk_evidence_exponent}")
     if h.image_walk is not None:
         w = np.asarray(h.image_walk)
         if w.shape != (n_images, 2):
@@ -389,6 +391,7 @@ def _hierarchy(b: flatbuffers.Builder, s: _Sections, h: Hierarchy, n_images: int
     fbHierarchy.AddWalkOffsetsSection(b, wo)
     fbHierarchy.AddWalkDataSection(b, wd)
     fbHierarchy.AddImageWalkSection(b, iw)
+    fbHierarchy.AddWalkEvidenceExponent(b, float(h.walk_evidence_exponent))
     return fbHierarchy.End(b)
 
 

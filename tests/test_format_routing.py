@@ -41,7 +41,7 @@ def _crafted(path, tmp_path, edit) -> str:
 def test_round_trip(path, content):
     want = content.routing
     with open_bundle(path) as b:
-        assert b.header.version == L.FORMAT_VERSION == (1, 2)
+        assert b.header.version == L.FORMAT_VERSION and L.FORMAT_VERSION >= (1, 2)
         r = b.routing
         assert (r.router, r.auto_images, r.auto_max_visit) == (want.router, want.auto_images, want.auto_max_visit)
         assert json.loads(r.self_check_json) == json.loads(want.self_check_json)
@@ -103,10 +103,10 @@ def test_older_bundles_open_without_routing(tmp_path, monkeypatch, version):
         b.verify()
 
 
-def test_a_bundle_without_routing_is_still_1_2_and_reads_none(tmp_path):
+def test_a_bundle_without_routing_has_the_current_version_and_reads_none(tmp_path):
     write_bundle(tmp_path / "plain.vfb", make_synthetic_content(n_images=12, n_clusters=2, dim=8, seed=3))
     with open_bundle(tmp_path / "plain.vfb") as b:
-        assert b.header.version == (1, 2) and b.routing is None
+        assert b.header.version == L.FORMAT_VERSION and b.routing is None
 
 
 # ------------------------------------------------------------------ open-time checks of crafted bundles

@@ -88,8 +88,15 @@ class Hierarchy(object):
             return self._tab.Get(flatbuffers.number_types.Int32Flags, o + self._tab.Pos)
         return -1
 
+    # Hierarchy
+    def WalkEvidenceExponent(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(16))
+        if o != 0:
+            return self._tab.Get(flatbuffers.number_types.Float64Flags, o + self._tab.Pos)
+        return 1.0
+
 def HierarchyStart(builder):
-    builder.StartObject(6)
+    builder.StartObject(7)
 
 def Start(builder):
     HierarchyStart(builder)
@@ -135,6 +142,12 @@ def HierarchyAddImageWalkSection(builder, imageWalkSection):
 
 def AddImageWalkSection(builder, imageWalkSection):
     HierarchyAddImageWalkSection(builder, imageWalkSection)
+
+def HierarchyAddWalkEvidenceExponent(builder, walkEvidenceExponent):
+    builder.PrependFloat64Slot(6, walkEvidenceExponent, 1.0)
+
+def AddWalkEvidenceExponent(builder, walkEvidenceExponent):
+    HierarchyAddWalkEvidenceExponent(builder, walkEvidenceExponent)
 
 def HierarchyEnd(builder):
     return builder.EndObject()
