@@ -111,7 +111,7 @@ class BuildConfig:
     self_test_queries: int = 300  # held-out gallery frames that fit fusion + confidence (0: do not fit)
     levels: tuple = ()  # place hierarchy level names, coarse to fine (e.g. ("site", "deck", "area")); () = flat places
     transit_pattern: str = DEFAULT_TRANSIT_PATTERN  # finest-level values where coarser levels may change (no transit column)
-    level_calibration_queries: int = 120  # held-out gallery frames queried to calibrate the per-level probabilities
+    level_calibration_queries: int = 240  # held-out gallery frames (walk segments) queried to calibrate the per-level probabilities and the walk model
     router: str = "images"  # "images": clusters of the nearest images (fitted, format 1.2) | "centroids": nearest centroid
     route_aggregate: bool = True  # images router: also route by a VLAD aggregate of the local features
     routing_self_test: int = 1000  # held-out gallery frames that fit "auto" visiting and give the self-check
@@ -315,6 +315,9 @@ class BuildReport:
             c = self.level_calibration
             lines.append(f"calibration per-level reliability {c['reliability']} from {c['queries']} held-out gallery frames "
                          f"(their walk excluded); held-out top-1 {c['held_out_top1']}")
+            if "walk_evidence_exponent" in c:
+                lines.append(f"walk model  evidence exponent {c['walk_evidence_exponent']} fitted on {c['walk_segments']} "
+                             "held-out gallery walk segments (1 = every frame counts as independent evidence)")
         if self.stages:
             lines.append("stages      " + ", ".join(f"{k} {v['seconds']:.2f}s" for k, v in self.stages.items()))
         for i in self.skipped[:10]:
@@ -776,7 +779,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="finest-level values where a walk may change the coarser levels (stairs, lifts) when the CSV has "
                         f"no transit column (default {DEFAULT_TRANSIT_PATTERN!r})")
     p.add_argument("--level-calibration-queries", type=int, default=None, metavar="N",
-                   help="held-out gallery frames queried to calibrate the per-level probabilities (default 120)")
+                   help="held-out gallery frames (runs of walk frames) queried to calibrate the per-level probabilities and the "
+                        "walk model's evidence exponent (default 240)")
     p.add_argument("--router", choices=ROUTERS, default=None,
                    help="images (default): visit the clusters of the nearest images, fitted 'auto' visiting; centroids: "
                         "the nearest CNN centroid (format 1.1 behaviour)")

@@ -141,14 +141,70 @@ def fit_reliability(votes: Sequence[np.ndarray], truth: Sequence[int], share: np
     return float(grid[int(np.argmax(ll))])
 
 
-def calibration_sample(hier: Hierarchy, max_queries: int, seed: int = 0) -> list[int]:
-    """Bundle image indices to hold out for calibration: spread over walks (seeded), at most ``max_queries``."""
+#: consecutive frames per held-out walk segment: long enough for the walk model to settle or not
+CALIBRATION_SEGMENT = 12
+#: candidate walk evidence exponents (1 = every frame counts as independent evidence)
+EXPONENT_GRID = (1.0, 0.7, 0.5, 0.35, 0.25, 0.18, 0.12, 0.08, 0.05)
+
+
+def calibration_segments(hier: Hierarchy, max_queries: int, seed: int = 0,
+                         segment: int = CALIBRATION_SEGMENT) -> list[list[int]]:
+    """Bundle image indices to hold out for calibration, as runs of consecutive frames: walks in a seeded
+    random order, from each a run of at most ``segment`` frames (seeded start) in walk order; images
+    without a walk come as single frames.  At most ``max_queries`` frames in all."""
     n = hier.image_values.shape[0]
     if n < 2 or max_queries < 1:
         return []
     rng = np.random.default_rng([int(seed), 15])
-    pick = np.sort(rng.choice(n, size=min(max_queries, n), replace=False))
-    return [int(i) for i in pick]
+    walk = hier.image_walk[:, 0] if hier.image_walk is not None else np.full(n, -1)
+    units = []
+    for w in np.unique(walk[walk >= 0]):
+        members = np.flatnonzero(walk == w)
+        units.append(members[np.argsort(hier.image_walk[members, 1], kind="stable")])
+    units += [np.array([i]) for i in np.flatnonzero(walk < 0)]
+    out, total = [], 0
+    for u in rng.permutation(len(units)):
+        run = units[int(u)]
+        if len(run) > segment:
+            s = int(rng.integers(0, len(run) - segment + 1))
+            run = run[s:s + segment]
+        run = run[:max_queries - total]
+        out.append([int(i) for i in run])
+        total += len(run)
+        if total >= max_queries:
+            break
+    return out
+
+
+def fit_walk_evidence_exponent(ph, segments: Sequence[tuple[Optional[str], Sequence[Mapping[str, float]], Sequence[str]]]
+                               ) -> tuple[float, dict[float, float]]:
+    """The exponent of :data:`EXPONENT_GRID` maximising the mean log filtered probability of the true place.
+
+    ``segments``: (walk name or None, each frame's ``QueryResult.votes``, each frame's true place), frames in
+    walk order, each queried with its own walk excluded.  The walk model of a segment learns nothing from its
+    own walk, as in use.  Log-likelihood is a proper score, so the fitted filter's probabilities stay honest:
+    frames that repeat one wrong answer push the exponent down.  Ties go to the larger exponent.
+    """
+    from vforest.sdk.smoothing import PlaceFilter
+
+    runs = [(w, v, t) for w, v, t in segments if len(v) >= 2]
+    if not runs:
+        return 1.0, {}
+    filters = [PlaceFilter.from_hierarchy(ph, exclude_walks=[w] if w else (), evidence_exponent=1.0) for w, _, _ in runs]
+    scores = {}
+    for a in EXPONENT_GRID:
+        total, count = 0.0, 0
+        for f, (_, votes, truths) in zip(filters, runs):
+            f.reset()
+            f.evidence_exponent = a
+            pos = {p: i for i, p in enumerate(f.places)}
+            for v, t in zip(votes, truths):
+                f.update_levels(v)
+                total += float(np.log(max(f.belief[pos[t]], 1e-12)))
+                count += 1
+        scores[a] = total / count
+    best = max(EXPONENT_GRID, key=lambda a: (round(scores[a], 9), a))
+    return float(best), scores
 
 
 def held_out_exclusion(hier: Hierarchy, i: int) -> np.ndarray:
@@ -159,10 +215,11 @@ def held_out_exclusion(hier: Hierarchy, i: int) -> np.ndarray:
     return np.flatnonzero(hier.image_walk[:, 0] == w).astype(np.int64)
 
 
-def calibrate_bundle(bundle_path, image_paths: Sequence[str], *, max_queries: int = 120, seed: int = 0,
+def calibrate_bundle(bundle_path, image_paths: Sequence[str], *, max_queries: int = 240, seed: int = 0,
                      model_path=None, progress=None) -> tuple[tuple[float, ...], dict]:
-    """Fit each level's reliability by querying held-out gallery frames through the SDK (``Index.query``,
-    the frame's own walk excluded) and rewrite the bundle with it.  Returns (reliabilities, report)."""
+    """Fit each level's reliability, then the walk model's evidence exponent, by querying held-out gallery
+    walk segments through the SDK (``Index.query``, the frame's own walk excluded), and rewrite the bundle
+    with them.  Returns (reliabilities, report)."""
     import dataclasses
 
     from vforest.format import open_bundle, write_bundle
@@ -174,24 +231,36 @@ def calibrate_bundle(bundle_path, image_paths: Sequence[str], *, max_queries: in
         if hier is None:
             raise MetadataError(f"{bundle_path}: the bundle has no place hierarchy to calibrate")
         ph = PlaceHierarchy.from_bundle(index.bundle)
-        sample = calibration_sample(hier, max_queries, seed)
+        places = [r.place for r in index.images]
+        segments = calibration_segments(hier, max_queries, seed)
+        sample = [i for run in segments for i in run]
         votes: list[list[np.ndarray]] = [[] for _ in range(hier.n_levels)]
         truth: list[list[int]] = [[] for _ in range(hier.n_levels)]
-        for k, i in enumerate(sample):
-            res = index.query(image_paths[i], exclude=held_out_exclusion(hier, i).tolist())
-            raw = ph.level_votes(res.votes)
-            for lv in range(hier.n_levels):
-                votes[lv].append(raw[lv])
-                truth[lv].append(int(hier.image_values[i, lv]))
-            if progress is not None:
-                progress(k + 1, len(sample))
+        runs = []
+        for run in segments:
+            w = int(hier.image_walk[run[0], 0]) if hier.image_walk is not None else -1
+            run_votes = []
+            for i in run:
+                res = index.query(image_paths[i], exclude=held_out_exclusion(hier, i).tolist())
+                run_votes.append(dict(res.votes))
+                raw = ph.level_votes(res.votes)
+                for lv in range(hier.n_levels):
+                    votes[lv].append(raw[lv])
+                    truth[lv].append(int(hier.image_values[i, lv]))
+                if progress is not None:
+                    progress(len(truth[0]), len(sample))
+            runs.append((hier.walk_names[w] if w >= 0 else None, run_votes, [places[i] for i in run]))
     rel = tuple(fit_reliability(votes[lv], truth[lv], ph.shares[lv]) for lv in range(hier.n_levels))
+    ph.reliability = np.asarray(rel, np.float64)  # this builder-local copy: the exponent is fitted on calibrated votes
+    alpha, alpha_scores = fit_walk_evidence_exponent(ph, runs)
     acc = [float(np.mean([np.argmax(v) == t for v, t in zip(votes[lv], truth[lv])])) if sample else None
            for lv in range(hier.n_levels)]
     with open_bundle(bundle_path) as b:
         content = b.to_content()
-    content.hierarchy = dataclasses.replace(content.hierarchy, reliability=rel)
+    content.hierarchy = dataclasses.replace(content.hierarchy, reliability=rel, walk_evidence_exponent=alpha)
     write_bundle(bundle_path, content)
     report = {"queries": len(sample), "reliability": dict(zip(hier.level_names, rel)),
-              "held_out_top1": dict(zip(hier.level_names, acc))}
+              "held_out_top1": dict(zip(hier.level_names, acc)),
+              "walk_segments": sum(len(r[1]) >= 2 for r in runs), "walk_evidence_exponent": alpha,
+              "walk_log_likelihood": {str(a): round(s, 4) for a, s in alpha_scores.items()}}
     return rel, report

@@ -154,7 +154,8 @@ def evaluate_walks(dataset: Dataset, bundle_path: str | os.PathLike, *, top_k: i
                 print(f"  walk {wi + 1}/{len(walks)} {clip}: {len(frames)} frames", file=sys.stderr, flush=True)
         out = {"dataset": dataset.name, "bundle": os.fspath(bundle_path), "levels": names,
                "filter_level": filter_level, "n_walks": len(walks), "n_frames": n_frames, "top_k": top_k,
-               "visit": visit, "reliability": dict(zip(names, [float(x) for x in ph.reliability])), "modes": {}}
+               "visit": visit, "reliability": dict(zip(names, [float(x) for x in ph.reliability])),
+               "walk_evidence_exponent": ph.walk_evidence_exponent, "modes": {}}
         for m in modes:
             r = rec[m]
             per = {}
@@ -195,7 +196,8 @@ def evaluate_walks(dataset: Dataset, bundle_path: str | os.PathLike, *, top_k: i
 def format_walk_table(res: dict) -> str:
     names = ["place"] + list(res["levels"])
     lines = [f"walk protocol: {res['dataset']}, {res['n_walks']} walks, {res['n_frames']} frames; bundle {res['bundle']}",
-             f"  per-level reliability (build-time calibration): {res['reliability']}"]
+             f"  per-level reliability (build-time calibration): {res['reliability']}; walk evidence exponent "
+             f"{res.get('walk_evidence_exponent', 1.0)}"]
     for m, r in res["modes"].items():
         label = "no hint" if m == "none" else f"{res['filter_level']} given as filter"
         lines.append(f"  [{label}]")

@@ -56,6 +56,7 @@ class PlaceHierarchy:
         self.image_flags = np.asarray(h.image_flags, dtype=np.uint8)
         self.transit = (self.image_flags & FLAG_TRANSIT) != 0
         self.reliability = np.asarray(h.reliabilities(), dtype=np.float64)
+        self.walk_evidence_exponent = float(h.walk_evidence_exponent)  # the walk model's, fitted at build time
         self.walk_names: tuple[str, ...] = tuple(h.walk_names)
         n = self.image_values.shape[0]
         self.image_walk = (np.asarray(h.image_walk, dtype=np.int64) if h.image_walk is not None
@@ -90,6 +91,22 @@ class PlaceHierarchy:
     def value_index(self, level: int, value: str) -> int:
         """Position of a value in a level; KeyError when unknown."""
         return self._value_pos[level][value]
+
+    def shares_given(self, priors: Optional[Sequence[Optional[np.ndarray]]]) -> list[np.ndarray]:
+        """Each level's value shares among the gallery images whose values the priors allow (weight > 0): what
+        a search filtered by those priors could return.  No restricting prior: the gallery shares."""
+        mask = None
+        for j, p in enumerate(priors or ()):
+            if p is not None and (p <= 0).any():
+                m = p[self.image_values[:, j]] > 0
+                mask = m if mask is None else mask & m
+        if mask is None or not mask.any():
+            return self.shares
+        out = []
+        for j, vals in enumerate(self.values):
+            c = np.bincount(self.image_values[mask, j], minlength=len(vals)).astype(np.float64)
+            out.append(c / c.sum())
+        return out
 
     def level_votes(self, votes: Mapping[str, float]) -> list[np.ndarray]:
         """A result's place vote (label -> share) summed per level value: one distribution per level

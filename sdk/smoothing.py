@@ -14,10 +14,13 @@ filter over place labels.
   (another area of the same deck) is possible, weighted by the moves seen in
   the gallery walks; the coarser levels (the deck) change only between transit
   places (stairs, lifts) or where a gallery walk crossed them.  The evidence of
-  a frame is its calibrated per-level probabilities (likelihood ratios against
-  the gallery share) times an optional per-frame prior from the app (e.g. a
-  barometer floor estimate); a level is reported unknown until its posterior
-  reaches ``settle_probability``.
+  a frame is its calibrated per-level probabilities as likelihood ratios
+  against the share of the gallery images its priors allow (all of them, or
+  one deck when the app filters by deck), raised to the bundle's ``walk_evidence_exponent``
+  (consecutive frames of a walk are correlated, so each counts for less than an
+  independent observation; fitted at build time), times an optional per-frame
+  prior from the app (e.g. a barometer floor estimate); a level is reported
+  unknown until its posterior reaches ``settle_probability``.
 """
 
 from __future__ import annotations
@@ -81,11 +84,13 @@ class PlaceFilter:
         self.settle = DEFAULT_SETTLE_PROBABILITY
         self.walk: Optional["WalkTransitions"] = None  # walk model: what the transitions were learned from
         self._levels: Optional[np.ndarray] = None  # walk model: (n_places, n_levels) value indices
+        self.evidence_exponent = 1.0  # walk model: a frame's likelihood ratios are raised to this power
+        self.initial: Optional[np.ndarray] = None  # walk model: the gallery's place shares, else uniform
         self.reset()
 
     def reset(self) -> None:
         n = len(self.places)
-        self.belief = np.full(n, 1.0 / n)
+        self.belief = self.initial.copy() if self.initial is not None else np.full(n, 1.0 / n)
 
     def _predict(self) -> np.ndarray:
         if self.transition is not None:
@@ -149,31 +154,39 @@ class PlaceFilter:
     # ------------------------------------------------------------------ walk model
     @classmethod
     def from_index(cls, index, *, exclude_walks: Iterable[str] = (), settle_probability: float = DEFAULT_SETTLE_PROBABILITY,
-                   stay_probability: Optional[float] = None) -> "PlaceFilter":
+                   stay_probability: Optional[float] = None, evidence_exponent: Optional[float] = None) -> "PlaceFilter":
         """The walk model of ``index``'s bundle (needs a place hierarchy: build with ``--levels``).
 
         ``exclude_walks``: gallery walks (video names) not to learn from, e.g. the walk under evaluation.
-        ``stay_probability``: None learns it from the gallery walks."""
+        ``stay_probability``: None learns it from the gallery walks.
+        ``evidence_exponent``: None takes the bundle's (fitted at build time; 1.0 before format 1.3)."""
         ph = getattr(index, "hierarchy", None)
         if ph is None:
             ph = PlaceHierarchy.from_bundle(index.bundle)
         if ph is None:
             raise ValueError("the bundle has no place hierarchy (build it with --levels); use PlaceFilter(places)")
         return cls.from_hierarchy(ph, exclude_walks=exclude_walks, settle_probability=settle_probability,
-                                  stay_probability=stay_probability)
+                                  stay_probability=stay_probability, evidence_exponent=evidence_exponent)
 
     @classmethod
     def from_hierarchy(cls, ph: PlaceHierarchy, *, exclude_walks: Iterable[str] = (),
                        settle_probability: float = DEFAULT_SETTLE_PROBABILITY,
-                       stay_probability: Optional[float] = None) -> "PlaceFilter":
+                       stay_probability: Optional[float] = None,
+                       evidence_exponent: Optional[float] = None) -> "PlaceFilter":
         if not 0.0 < settle_probability <= 1.0:
             raise ValueError(f"settle_probability must be in (0, 1], got {settle_probability}")
+        alpha = ph.walk_evidence_exponent if evidence_exponent is None else float(evidence_exponent)
+        if not 0.0 < alpha <= 1.0:
+            raise ValueError(f"evidence_exponent must be in (0, 1], got {alpha}")
         model = walk_transitions(ph, exclude_walks=exclude_walks, stay_probability=stay_probability)
         f = cls(model.places, stay_probability=model.stay)
         order = [model.places.index(p) for p in f.places]  # PlaceFilter keeps places sorted
         f.transition = model.matrix[np.ix_(order, order)]
+        f.initial = model.share[order]
+        f.reset()
         f.hierarchy = ph
         f.settle = float(settle_probability)
+        f.evidence_exponent = alpha
         f._levels = np.stack([ph.place_levels[p] for p in f.places])  # (n_places, n_levels) value indices
         f.walk = model
         return f
@@ -185,14 +198,21 @@ class PlaceFilter:
         if ph is None:
             raise ValueError("update_levels needs the walk model (PlaceFilter.from_index)")
         level_priors = prior_vectors(ph, priors)
-        probs = ph.calibrated(votes, None)
+        # a search the priors restrict (where=) votes among the images they allow: its likelihood ratios are
+        # against the shares of those images, not of the whole gallery
+        shares = ph.shares_given(level_priors)
+        raw = ph.level_votes(votes)
         evidence = np.ones(len(self.places))
         for lv in range(ph.n_levels):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                ratio = np.where(ph.shares[lv] > 0, probs[lv] / ph.shares[lv], 0.0)
-            if level_priors[lv] is not None:
-                ratio = ratio * level_priors[lv]
+            r = ph.reliability[lv] if raw[lv].sum() > 0 else 0.0
+            with np.errstate(divide="ignore", invalid="ignore"):  # calibrated probability / share, simplified
+                ratio = np.where(shares[lv] > 0, r * raw[lv] / shares[lv] + (1.0 - r), 0.0)
             evidence *= ratio[self._levels[:, lv]]
+        if self.evidence_exponent != 1.0:  # the image's evidence is tempered; the app's priors are not
+            evidence = evidence ** self.evidence_exponent
+        for lv in range(ph.n_levels):
+            if level_priors[lv] is not None:
+                evidence *= level_priors[lv][self._levels[:, lv]]
         posterior = self._predict() * evidence
         total = posterior.sum()
         if not np.isfinite(total) or total <= 0:  # the evidence ruled out every place: keep the prediction
@@ -249,6 +269,7 @@ class WalkTransitions:
     n_moves: int  # pairs that changed place
     n_level_crossings: int  # pairs that changed a coarser level (learned crossings)
     transit_places: int
+    share: np.ndarray  # (n,) each place's share of the gallery images: the walk's prior before any frame
 
 
 def walk_transitions(ph: PlaceHierarchy, *, exclude_walks: Iterable[str] = (),
@@ -257,9 +278,11 @@ def walk_transitions(ph: PlaceHierarchy, *, exclude_walks: Iterable[str] = (),
 
     * stay: learned from consecutive gallery frames, ``(stays + 1) / (pairs + 2)``, capped at
       ``1 - 1 / mean walk length`` so a walk may always leave a place; 0.9 without walks.
-    * move (1 - stay) to place b: weight ``1 + learned moves a -> b`` when b shares a's coarser levels,
-      or when a and b are both transit places (stairs, lifts), or when a gallery walk went from a to b;
-      every other move has weight 0 (no deck change outside stairs and lifts).
+    * move (1 - stay) to place b: weight ``(1 + learned moves a -> b) * share(b)`` when b shares a's
+      coarser levels, or when a and b are both transit places (stairs, lifts), or when a gallery walk went
+      from a to b; every other move has weight 0 (no deck change outside stairs and lifts).  ``share(b)``
+      is b's share of the gallery images, which is also the walk's prior before its first frame, so a
+      walk with no evidence keeps the gallery's own place distribution.
     """
     places = sorted(ph.place_levels)
     pos = {p: i for i, p in enumerate(places)}
@@ -305,11 +328,14 @@ def walk_transitions(ph: PlaceHierarchy, *, exclude_walks: Iterable[str] = (),
         coarse_same &= lv[:, j][:, None] == lv[:, j][None, :]
     allowed = coarse_same | (transit[:, None] & transit[None, :]) | (moves > 0)
     np.fill_diagonal(allowed, False)
-    weight = np.where(allowed, 1.0 + moves, 0.0)
+    share = np.bincount(img_place[img_place >= 0], minlength=n).astype(np.float64)
+    share /= max(share.sum(), 1.0)
+    weight = np.where(allowed, (1.0 + moves) * share[None, :], 0.0)
     rows = weight.sum(axis=1, keepdims=True)
     m = np.divide(weight, rows, out=np.zeros_like(weight), where=rows > 0)
     matrix = (1.0 - stay) * m
     # a place with nowhere to go keeps its whole mass
     matrix[np.arange(n), np.arange(n)] = 1.0 - matrix.sum(axis=1)
     crossings = int((moves[~coarse_same]).sum()) if lv.shape[1] > 1 else 0
-    return WalkTransitions(places, matrix, float(stay), n_walks, n_steps, int(moves.sum()), crossings, int(transit.sum()))
+    return WalkTransitions(places, matrix, float(stay), n_walks, n_steps, int(moves.sum()), crossings, int(transit.sum()),
+                           share)

@@ -329,3 +329,29 @@ def test_walk_protocol_runs_through_the_sdk(built_columns, decks, tmp_path):
     # with the deck given, the deck answer is right on every frame
     assert res["modes"]["filter"]["per_level"]["deck"]["smoothed_r1"] == 1.0
     assert "filtered / unfiltered" in format_walk_table(res)
+
+
+def test_walk_evidence_exponent_is_fitted_stored_and_bounded(built_columns, tmp_path, monkeypatch):
+    import dataclasses
+
+    from vforest.builder.hierarchy import EXPONENT_GRID
+    from vforest.format import writer as W
+
+    out, report = built_columns
+    cal = report.level_calibration
+    assert cal["walk_segments"] >= 1 and cal["walk_evidence_exponent"] in EXPONENT_GRID
+    with open_bundle(out) as b:
+        assert b.hierarchy.walk_evidence_exponent == pytest.approx(cal["walk_evidence_exponent"])
+        content = b.to_content()
+    h = content.hierarchy
+    content.hierarchy = dataclasses.replace(h, walk_evidence_exponent=0.0)
+    with pytest.raises(InvalidContentError, match="walk_evidence_exponent"):
+        write_bundle(tmp_path / "bad.vfb", content)
+    # crafted past the writer's check: the reader refuses it at first use of the hierarchy
+    monkeypatch.setattr(W, "check_hierarchy", lambda h, n: None)
+    for bad in (0.0, 1.5, float("nan")):
+        content.hierarchy = dataclasses.replace(h, walk_evidence_exponent=bad)
+        write_bundle(tmp_path / "crafted.vfb", content)
+        with open_bundle(tmp_path / "crafted.vfb") as b:
+            with pytest.raises(CorruptBundleError, match="walk_evidence_exponent"):
+                b.hierarchy

@@ -121,3 +121,76 @@ def test_a_calibrated_confidence_is_the_filters_evidence():
     # "not sure" (place None) still counts, at its own low confidence, for the place it would have answered
     n = PlaceFilter(places).update_from_result(_result(None, 0.30, True, {"c": 0.7, "a": 0.3}))
     assert n.place == "c" and n.probability == pytest.approx(0.30) and n.raw_place is None
+
+
+# ------------------------------------------------------------------ evidence exponent (format 1.3)
+def _walk_hierarchy(alpha: float = 1.0) -> PlaceHierarchy:
+    """Four walks through deck 4: two in the mess, two in the pump room (12 frames each)."""
+    ph = _hierarchy([[("4", "mess")] * 12, [("4", "mess")] * 12, [("4", "pump room")] * 12,
+                     [("4", "pump room")] * 12], reliability=(0.5, 0.5))
+    ph.walk_evidence_exponent = alpha
+    return ph
+
+
+def test_a_tempered_walk_settles_later_on_the_same_evidence():
+    ph = _walk_hierarchy()
+    full = PlaceFilter.from_hierarchy(ph, evidence_exponent=1.0, stay_probability=0.97)
+    tempered = PlaceFilter.from_hierarchy(ph, evidence_exponent=0.5, stay_probability=0.97)
+    settled_after = {}
+    for name, f in (("full", full), ("tempered", tempered)):
+        for k in range(1, 30):
+            est = f.update_levels(_votes("4/mess"))
+            if est.settled[1]:
+                settled_after[name] = k
+                break
+    assert settled_after["full"] < settled_after["tempered"] < 30
+
+
+def test_the_bundle_exponent_is_the_default_and_priors_are_not_tempered():
+    ph = _walk_hierarchy(alpha=0.3)
+    assert PlaceFilter.from_hierarchy(ph).evidence_exponent == pytest.approx(0.3)
+    assert PlaceFilter.from_hierarchy(ph, evidence_exponent=0.8).evidence_exponent == pytest.approx(0.8)
+    with pytest.raises(ValueError, match="evidence_exponent"):
+        PlaceFilter.from_hierarchy(ph, evidence_exponent=0.0)
+    # an app prior of 0 still rules a deck out however tempered the image evidence is
+    f = PlaceFilter.from_hierarchy(ph)
+    est = f.update_levels(_votes("5/mess"), priors={"deck": {"4": 1.0}})
+    assert est.levels[0].value == "4" and est.levels[0].probability == pytest.approx(1.0)
+
+
+def test_fitted_exponent_is_low_when_a_walk_repeats_one_wrong_answer():
+    from vforest.builder.hierarchy import EXPONENT_GRID, fit_walk_evidence_exponent
+
+    ph = _walk_hierarchy()
+    # each held-out walk's frames all vote for the other area: correlated, wrong evidence
+    wrong = [(f"walk{w}", [_votes("4/pump room" if w < 2 else "4/mess")] * 12, [("4/mess" if w < 2 else "4/pump room")] * 12)
+             for w in range(4)]
+    a_wrong, scores = fit_walk_evidence_exponent(ph, wrong)
+    assert a_wrong == min(EXPONENT_GRID) and set(scores) == set(EXPONENT_GRID)
+    right = [(f"walk{w}", [_votes("4/mess" if w < 2 else "4/pump room")] * 12, [("4/mess" if w < 2 else "4/pump room")] * 12)
+             for w in range(4)]
+    assert fit_walk_evidence_exponent(ph, right)[0] == 1.0
+    assert fit_walk_evidence_exponent(ph, [])[0] == 1.0  # nothing to fit on: every frame counts
+
+
+def test_a_filtered_vote_is_weighed_against_the_shares_the_filter_allows():
+    # "mess" is common on deck 5, so globally common; on deck 4 every area has two images
+    ph = _hierarchy([[("5", "mess")] * 8])
+    hint = {"deck": {"4": 1.0}}
+    # a deck-4 search whose vote is exactly deck 4's own shares says no more about the area than no vote
+    est = PlaceFilter.from_hierarchy(ph, evidence_exponent=1.0).update_levels(
+        {"4/mess": 1 / 3, "4/pump room": 1 / 3, "4/stairs": 1 / 3}, priors=hint)
+    blank = PlaceFilter.from_hierarchy(ph, evidence_exponent=1.0).update_levels({}, priors=hint)
+    assert est.levels[0].value == "4"
+    assert dict(est.levels[1].distribution) == pytest.approx(dict(blank.levels[1].distribution))
+
+
+def test_a_walk_starts_from_the_gallery_place_shares():
+    ph = _hierarchy([[("5", "mess")] * 8])  # deck 5's mess: 10 of the 20 images
+    f = PlaceFilter.from_hierarchy(ph)
+    share = dict(zip(f.places, f.belief))
+    assert share["5/mess"] == pytest.approx(10 / 20) and share["4/mess"] == pytest.approx(2 / 20)
+    est = f.update_levels({})  # a frame without evidence: the prior still leans to the photographed place
+    assert est.place == "5/mess"
+    f.reset()
+    assert f.belief == pytest.approx(np.array([share[p] for p in f.places]))
