@@ -95,6 +95,8 @@ def _session(data: bytes, threads: int):
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.log_severity_level = 3  # errors only; we raise our own
     so.add_session_config_entry("session.load_model_format", "ONNX")  # never the ORT flatbuffer format
+    # idle intra-op threads would spin on the cores the next stages need (benchmarks/results/query_features.md)
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(data, sess_options=so, providers=["CPUExecutionProvider"])
     except MemoryError:
