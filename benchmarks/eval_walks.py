@@ -44,6 +44,34 @@ def attach_levels(base: str, out: str, dataset, *, queries: int, seed: int = 0) 
     return rep
 
 
+def ceilings(dataset, limit_walks=None) -> dict:
+    """Per level (and the place), the fraction of walk frames whose value is in another video of the gallery:
+    with the whole video held out, no search can answer the others."""
+    from collections import defaultdict
+
+    from vforest.builder.walk_eval import dataset_walks
+
+    walks = dataset_walks(dataset)
+    if limit_walks is not None and limit_walks < len(walks):
+        import numpy as np
+
+        walks = [walks[i] for i in np.unique(np.linspace(0, len(walks) - 1, limit_walks).round().astype(int))]
+    names = list(dataset.level_names)
+    keys = {"place": lambda lv: tuple(lv), **{n: (lambda j: lambda lv: lv[j])(j) for j, n in enumerate(names)}}
+    clips = {k: defaultdict(set) for k in keys}
+    for it in dataset.gallery:
+        for k, f in keys.items():
+            clips[k][f(it.levels)].add(it.clip)
+    hit = {k: 0 for k in keys}
+    n = 0
+    for clip, frames in walks:
+        for it in frames:
+            n += 1
+            for k, f in keys.items():
+                hit[k] += bool(clips[k][f(it.levels)] - {clip})
+    return {k: hit[k] / max(n, 1) for k in keys}
+
+
 def markdown(res: dict, command: str) -> str:
     """The results file: what was run, when, under which load, each target met or missed."""
     m = res["measured"]
@@ -54,6 +82,13 @@ def markdown(res: dict, command: str) -> str:
     def verdict(ok: bool) -> str:
         return "met" if ok else "**missed**"
 
+    from vforest.format import open_bundle
+
+    with open_bundle(res["bundle"]) as b:
+        c0 = b.cluster_info(0)
+        shape = (f"{b.n_images:,} frames; k = {b.n_clusters} clusters, B{c0.branching} L{c0.depth} trees, "
+                 f"{b.local_config.kind} features, router {b.routing.router if b.routing else 'centroids'}, "
+                 f"verification {'on' if b.verification is not None else 'off'}")
     lines = [
         "# ie_tower walks: hierarchical places, filtered search, the walk model (issue 15)",
         "",
@@ -64,12 +99,13 @@ def markdown(res: dict, command: str) -> str:
         "",
         f"Command: `{command}`",
         "",
-        f"* Bundle: {res['bundle']} (ie_tower gallery, 2,373 frames; levels {', '.join(res['levels'])}; "
-        f"k = 10 clusters, B10 L3 trees, EfficientNet-Lite0 int8); the SDK's default visit and top_k {res['top_k']}.",
+        f"* Bundle: {res['bundle']} (ie_tower gallery, {shape}; levels {', '.join(res['levels'])}; "
+        f"EfficientNet-Lite0 int8); the SDK's default visit and top_k {res['top_k']}.",
         f"* Walks: {res['n_walks']} videos that hold query frames, every frame of each (gallery and query split, "
         f"{res['n_frames']} frames), in frame order; the video's own images are excluded from the ranking and from "
         "the walk model's learned transitions.",
-        f"* Per-level reliability fitted at build time on held-out gallery frames: {res['reliability']}.",
+        f"* Per-level reliability fitted at build time on held-out gallery frames: {res['reliability']}; the walk "
+        f"model's evidence exponent fitted on held-out gallery walk segments: {res['walk_evidence_exponent']}.",
     ]
     if res.get("calibration"):
         c = res["calibration"]
@@ -82,6 +118,10 @@ def markdown(res: dict, command: str) -> str:
             p = res["modes"][mode]["per_level"][k]
             lines.append(f"| {label} | {k} | {100 * p['raw_r1']:.1f} % | {100 * p['smoothed_r1']:.1f} % | "
                          f"{100 * p['settled_fraction']:.1f} % | {100 * p['settled_wrong_fraction']:.1f} % |")
+    if res.get("ceilings"):
+        c = res["ceilings"]
+        lines += ["", "Ceiling (the frame's value is in another video of the gallery; no search can answer the others): "
+                  + ", ".join(f"{k} {100 * v:.1f} %" for k, v in c.items()) + "."]
     lines += ["", "## Frames to a correct settled answer (place: every level settled and right)", ""]
     for mode in ("none", "filter"):
         r = res["modes"][mode]
@@ -118,7 +158,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bundle", required=True)
     ap.add_argument("--attach-to", default=None, metavar="BASE.vfb")
-    ap.add_argument("--calibration-queries", type=int, default=120)
+    ap.add_argument("--calibration-queries", type=int, default=240)
     ap.add_argument("--limit-walks", type=int, default=None)
     ap.add_argument("--visit", type=int, default=None)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
@@ -140,6 +180,7 @@ def main(argv=None) -> int:
     res["measured"] = {"started": started, "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
                        "cpu_count": os.cpu_count()}
     res["calibration"] = calib
+    res["ceilings"] = ceilings(ds, args.limit_walks)
     table = format_walk_table(res)
     print(table)
     out = Path(args.out)
