@@ -80,7 +80,7 @@ class BuildConfig:
     """All the knobs of a build. ``BuildConfig.preset("compact" | "paper", **overrides)``."""
 
     global_preset: str = "compact"  # global descriptor: "compact" (GeM + whitening, L2) | "paper" (raw pool5, L1)
-    clusters: Union[int, str] = "auto"  # k, or "auto" (elbow of distortion with a balance floor)
+    clusters: Union[int, str] = "auto"  # k, or "auto" (measured reach and images searched; elbow for the centroid router)
     algorithm: str = "kmeans++"  # "kmeans" (random init) | "kmeans++" | "minibatch"
     branching: int = 10  # vocabulary tree branching factor
     depth: int = 4  # vocabulary tree depth (<= branching**depth words per tree)
@@ -544,6 +544,13 @@ def build_bundle(
 
             n_sweep = len(auto_range(n, k_min=config.k_min, k_max=config.k_max, k_step=config.k_step, min_cluster_images=config.min_cluster_images))
         bar = make_bar(n_sweep, "choose k", bars and n_sweep > 0, unit="k")
+        reach_check = {}
+        if k_req == "auto" and config.router == "images" and config.routing_self_test > 0:
+            from .fit_verification import sample_held_out
+
+            input_places = [e.place for e in kept_entries]
+            reach_check = dict(places=input_places, auto_reach=float(config.auto_reach),
+                               held_out=sample_held_out(input_places, config.routing_self_test, config.seed))
         try:
             dres = run_decomposition(
                 final,
@@ -557,6 +564,7 @@ def build_bundle(
                 min_cluster_images=config.min_cluster_images,
                 balance_floor=config.balance_floor,
                 progress=bar,
+                **reach_check,
             )
         finally:
             bar.close()

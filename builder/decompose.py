@@ -56,9 +56,11 @@ class SweepPoint:
     balance: float
     seconds: float
     n_nonempty: int
+    labels: Optional[np.ndarray] = field(default=None, repr=False, compare=False)  # kept for the reach check
+    reach: Optional[dict] = None  # routing self-check of this partition (builder.routing_fit.partition_reach)
 
     def to_dict(self) -> dict:
-        return {
+        out = {
             "k": self.k,
             "algorithm": self.algorithm,
             "distortion": self.distortion,
@@ -66,6 +68,9 @@ class SweepPoint:
             "seconds": round(self.seconds, 4),
             "n_nonempty": self.n_nonempty,
         }
+        if self.reach is not None:
+            out["reach"] = self.reach
+        return out
 
 
 @dataclass
@@ -169,8 +174,10 @@ def sweep(
     *,
     seed: int = 0,
     progress=None,
+    keep_labels: bool = False,
 ) -> list[SweepPoint]:
-    """Distortion and balance of every (algorithm, k) pair (the paper's Fig. 5)."""
+    """Distortion and balance of every (algorithm, k) pair (the paper's Fig. 5); ``keep_labels`` keeps each
+    partition on its point."""
     x = _check_input(x)
     points: list[SweepPoint] = []
     for algorithm in algorithms:
@@ -186,6 +193,7 @@ def sweep(
                     balance=balance_of(sizes[sizes > 0]) if (sizes > 0).any() else 0.0,
                     seconds=time.perf_counter() - t0,
                     n_nonempty=int((sizes > 0).sum()),
+                    labels=labels if keep_labels else None,
                 )
             )
             if progress is not None:
@@ -246,8 +254,15 @@ def run_decomposition(
     min_cluster_images: int = 20,
     balance_floor: float = 0.25,
     progress=None,
+    places: Optional[Sequence[str]] = None,
+    held_out: Optional[Sequence[int]] = None,
+    auto_reach: Optional[float] = None,
 ) -> DecompositionResult:
-    """Cluster the rows of ``x`` (n, dim) into k groups; k may be an int or ``"auto"``."""
+    """Cluster the rows of ``x`` (n, dim) into k groups; k may be an int or ``"auto"``.
+
+    ``"auto"`` with ``places`` and ``held_out`` (input indices) chooses k by measured reach and speed
+    (:func:`vforest.builder.routing_fit.choose_k_by_reach`); without them, or when no held-out frame has another
+    image of its place, by the elbow of distortion with the balance floor."""
     x = _check_input(x)
     if algorithm not in ALGORITHMS:
         raise DecompositionError(f"unknown decomposition algorithm {algorithm!r}; use one of {', '.join(ALGORITHMS)}")
@@ -267,8 +282,18 @@ def run_decomposition(
                 "flat baseline k=1"
             )
         else:
-            points = sweep(x, ks, [algorithm], seed=seed, progress=progress)
-            k_final, rule = choose_k(points, balance_floor=balance_floor)
+            by_reach = places is not None and held_out is not None and len(held_out) > 0
+            points = sweep(x, ks, [algorithm], seed=seed, progress=progress, keep_labels=by_reach)
+            chosen = None
+            if by_reach:
+                from .routing_fit import AUTO_REACH, choose_k_by_reach, partition_reach
+
+                target = AUTO_REACH if auto_reach is None else float(auto_reach)
+                for p in points:
+                    p.reach = partition_reach(x, p.labels, places, held_out, distance=distance, target=target)
+                    p.labels = None
+                chosen = choose_k_by_reach(points, target)
+            k_final, rule = chosen if chosen is not None else choose_k(points, balance_floor=balance_floor)
             rule = f"auto over k={ks[0]}..{ks[-1]} step {max(1, k_step)}: " + rule
     else:
         k_final, rule = int(k), f"fixed k={int(k)}"

@@ -39,6 +39,7 @@ class RouteSample:
     ordered_scores: np.ndarray  # (m,) float32
     right_rank: Optional[int]  # None: no other image of its place in any cluster
     top_images: np.ndarray = None  # (<= TOP_IMAGES,) float32, best first
+    clusters: np.ndarray = None  # (m,) the route's cluster ids, in route order
 
     def visits(self, auto_images: int, max_visit: int) -> int:
         return auto_visit_count(self.ordered_scores, kth_best(self.top_images, auto_images), max_visit)
@@ -66,7 +67,7 @@ def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence
         top = -np.sort(-r.image_scores[np.isfinite(r.image_scores)])[:TOP_IMAGES]
         right = {int(image_cluster[j]) for j in by_place[places[i]] if j != i}
         rank = next((k for k, c in enumerate(r.order) if int(c) in right), None)
-        out.append(RouteSample(r.cluster_scores[r.order], rank, top.astype(np.float32)))
+        out.append(RouteSample(r.cluster_scores[r.order], rank, top.astype(np.float32), np.asarray(r.order)))
     return out
 
 
@@ -94,6 +95,46 @@ def self_check(samples: Sequence[RouteSample], auto_images: int, max_visit: int)
         "reach_auto": float(np.mean([s.right_rank < v for s, v in zip(ok, visits)])),
         "mean_visit_auto": float(np.mean(visits)),
     }
+
+
+def partition_reach(x: np.ndarray, labels: np.ndarray, places: Sequence[str], held_out: Sequence[int], *,
+                    distance: str = "l2", target: float = AUTO_REACH) -> dict:
+    """The routing self-check of one partition of the gallery, with the CNN descriptor alone (the local aggregate is
+    trained later, on the chosen partition): reach@1, the fitted "auto" rule, and the clusters and images a query
+    searches under it.  ``x``, ``labels``, ``places`` in input order; ``held_out`` input indices."""
+    labels = np.asarray(labels, np.int64)
+    k = int(labels.max()) + 1 if labels.size else 1
+    order = np.lexsort((np.arange(labels.size), labels))
+    pos = np.empty_like(order)
+    pos[order] = np.arange(order.size)
+    sizes = np.bincount(labels, minlength=k)
+    starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    router = ImageRouter(starts, [(np.asarray(x, np.float32)[order], "l1" if distance == "l1" else "l2")])
+    samples = route_samples(router, [places[int(i)] for i in order], [int(pos[int(i)]) for i in held_out])
+    auto_images, max_visit = fit_auto(samples, k, target=target)
+    check = self_check(samples, auto_images, max_visit)
+    ok = [s for s in samples if s.right_rank is not None]
+    if ok:
+        searched = [int(sizes[s.clusters[:s.visits(auto_images, max_visit)]].sum()) for s in ok]
+        check["mean_images_auto"] = float(np.mean(searched))
+    check["auto_images"] = int(auto_images)
+    return check
+
+
+def choose_k_by_reach(points, target: float = AUTO_REACH) -> Optional[tuple[int, str]]:
+    """The sweep point whose router searches the fewest images per query at its fitted "auto" rule (which reaches
+    ``target`` of the held-out frames at every k); within 5 % of that, the one visiting fewest clusters (each visit
+    costs a tree descent), then the smaller k.  None when no point has a reach check."""
+    ok = [p for p in points if p.reach and p.reach.get("queries") and "mean_images_auto" in p.reach]
+    if not ok:
+        return None
+    least = min(p.reach["mean_images_auto"] for p in ok)
+    near = [p for p in ok if p.reach["mean_images_auto"] <= 1.05 * least]
+    best = min(near, key=lambda p: (p.reach["mean_visit_auto"], p.k))
+    r = best.reach
+    return best.k, (f"fewest images searched at {100 * target:.0f} % reach: k={best.k} (self-check reach@1 "
+                    f"{r['reach_at_1']:.3f}, auto {r['mean_visit_auto']:.2f} clusters and {r['mean_images_auto']:.0f} "
+                    f"images per query, CNN router over {r['queries']} held-out frames)")
 
 
 def weak_routing_warning(check: dict, n_clusters: int) -> Optional[str]:

@@ -1,9 +1,12 @@
-"""`vforest sweep`: distortion and balance of the decomposition over k for the three algorithms.
+"""`vforest sweep`: distortion, balance and routing reach of the decomposition over k for the three algorithms.
 
 The paper's Fig. 5: for k = k_min..k_max (step k_step) and each of k-means (random init), k-means++ and
 mini-batch k-means, the k-means distortion (inertia, in the final global-descriptor space) and the balance
 n / (k * largest cluster).  Writes a PNG (matplotlib, Agg) and a JSON file with the numbers (``--json``,
 default: the PNG's name with ``.json``), plus the k that ``--clusters auto`` would pick for each algorithm.
+When places are known (``--metadata``), each k also gets the routing self-check of its partition (held-out
+gallery frames, CNN descriptor, images router: reach@1 and the images a query searches at the fitted "auto"
+rule), and ``--clusters auto`` picks by it, as the build does.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from .build import PRESETS, BuildConfig, write_text_atomic
 from .decompose import ALGORITHMS, choose_k, sweep
 from .errors import BuildError
 from .extract import SKIP_KINDS, collect_inputs, extract_all, load_model
+from .routing_fit import choose_k_by_reach
 from .globaldesc import apply_global_config, learn_global_config
 from .report import make_bar, progress_enabled
 
@@ -31,8 +35,9 @@ def global_descriptors(
     metadata_csv=None,
     config: Optional[BuildConfig] = None,
     progress: bool = True,
-) -> tuple[np.ndarray, list[str], list]:
-    """Final (float16-rounded, as in a bundle) global descriptors of the usable images: (X, sources, issues)."""
+) -> tuple[np.ndarray, list[str], list, list[str], str]:
+    """Final (float16-rounded, as in a bundle) global descriptors of the usable images: (X, sources, issues, places,
+    routing distance)."""
     config = config or BuildConfig()
     onnx_bytes, model = load_model(Path(model_path))
     inputs = collect_inputs(Path(images_dir), Path(metadata_csv) if metadata_csv else None)
@@ -53,22 +58,39 @@ def global_descriptors(
     raw = np.stack([r.global_raw for r in kept])
     gcfg = learn_global_config(raw, model, config.global_preset, whiten=config.whiten, whiten_dim=config.whiten_dim, shrink=config.whiten_shrink)
     x = apply_global_config(raw, gcfg).astype(np.float16).astype(np.float32)
-    return x, [inputs.entries[r.index].source for r in kept], issues
+    return (x, [inputs.entries[r.index].source for r in kept], issues,
+            [inputs.entries[r.index].place for r in kept], gcfg.distance)
 
 
-def run_sweep(x: np.ndarray, ks: Sequence[int], algorithms: Sequence[str] = ALGORITHMS, *, seed: int = 0, balance_floor: float = 0.25, progress: bool = True) -> dict:
+def run_sweep(x: np.ndarray, ks: Sequence[int], algorithms: Sequence[str] = ALGORITHMS, *, seed: int = 0, balance_floor: float = 0.25,
+              progress: bool = True, places: Optional[Sequence[str]] = None, distance: str = "l2",
+              held_out_queries: int = 1000) -> dict:
     n = x.shape[0]
     ks = [int(k) for k in ks if 1 <= int(k) <= n]
     if not ks:
         raise BuildError(f"no k in the requested range fits {n} images (k must be <= {n})")
     bar = make_bar(len(ks) * len(algorithms), "sweep", progress_enabled(progress), unit="fit")
+    held = None
+    if places is not None:
+        from .fit_verification import sample_held_out
+
+        held = sample_held_out(places, held_out_queries, seed)
+        held = held if len(held) else None
     try:
-        points = sweep(x, ks, algorithms, seed=seed, progress=bar)
+        points = sweep(x, ks, algorithms, seed=seed, progress=bar, keep_labels=held is not None)
     finally:
         bar.close()
+    if held is not None:
+        from .routing_fit import partition_reach
+
+        for p in points:
+            p.reach = partition_reach(x, p.labels, places, held, distance=distance)
+            p.labels = None
     chosen = {}
     for a in algorithms:
-        k, rule = choose_k([p for p in points if p.algorithm == a], balance_floor=balance_floor)
+        pts = [p for p in points if p.algorithm == a]
+        by_reach = choose_k_by_reach(pts) if held is not None else None
+        k, rule = by_reach if by_reach is not None else choose_k(pts, balance_floor=balance_floor)
         chosen[a] = {"k": k, "rule": rule}
     return {"n_images": n, "dim": int(x.shape[1]), "ks": ks, "seed": seed, "points": [p.to_dict() for p in points], "auto_k": chosen}
 
@@ -79,7 +101,9 @@ def plot_sweep(result: dict, png_path: Path, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2), dpi=110)
+    with_reach = any("reach" in p for p in result["points"])
+    fig, axes = plt.subplots(1, 3 if with_reach else 2, figsize=(16.5 if with_reach else 11, 4.2), dpi=110)
+    ax1, ax2 = axes[0], axes[1]
     styles = {"kmeans": ("tab:blue", "o"), "kmeans++": ("tab:orange", "s"), "minibatch": ("tab:green", "^")}
     for a in dict.fromkeys(p["algorithm"] for p in result["points"]):
         pts = sorted((p for p in result["points"] if p["algorithm"] == a), key=lambda p: p["k"])
@@ -87,6 +111,10 @@ def plot_sweep(result: dict, png_path: Path, title: str = "") -> None:
         ks = [p["k"] for p in pts]
         ax1.plot(ks, [p["distortion"] for p in pts], marker=marker, ms=3, color=color, label=a)
         ax2.plot(ks, [p["balance"] for p in pts], marker=marker, ms=3, color=color, label=a)
+        if with_reach:
+            axes[2].plot(ks, [p["reach"].get("reach_at_1", np.nan) for p in pts], marker=marker, ms=3, color=color, label=a)
+            share = [p["reach"].get("mean_images_auto", np.nan) / result["n_images"] for p in pts]
+            axes[2].plot(ks, share, ls="--", marker=marker, ms=2, color=color, label=f"{a}: share of images searched (auto)")
         ka = result["auto_k"].get(a, {}).get("k")
         if ka is not None:
             ax1.axvline(ka, color=color, ls=":", lw=1)
@@ -99,7 +127,11 @@ def plot_sweep(result: dict, png_path: Path, title: str = "") -> None:
     ax2.set_title("balance vs k")
     from matplotlib.ticker import MaxNLocator
 
-    for ax in (ax1, ax2):
+    if with_reach:
+        axes[2].set_xlabel("k (clusters)")
+        axes[2].set_ylim(0, 1.05)
+        axes[2].set_title("routing self-check: reach@1 (solid), images searched (dashed)")
+    for ax in axes:
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.grid(alpha=0.3)
         ax.legend()
@@ -150,9 +182,11 @@ def main(argv: Optional[list[str]] = None) -> int:
         over["whiten"] = False
     config = BuildConfig.preset(args.preset, **over)
     config.validate()
-    x, sources, issues = global_descriptors(args.images, model_path=args.model, metadata_csv=args.metadata, config=config, progress=not args.quiet)
+    x, sources, issues, places, distance = global_descriptors(args.images, model_path=args.model, metadata_csv=args.metadata, config=config, progress=not args.quiet)
     ks = list(range(args.k_min, args.k_max + 1, args.k_step))
-    result = run_sweep(x, ks, algorithms, seed=args.seed, balance_floor=args.balance_floor, progress=not args.quiet)
+    with_places = args.metadata is not None and len(set(places)) < len(places)
+    result = run_sweep(x, ks, algorithms, seed=args.seed, balance_floor=args.balance_floor, progress=not args.quiet,
+                       places=places if with_places else None, distance=distance)
     result["preset"] = args.preset
     result["skipped"] = [i.to_dict() for i in issues if i.kind in SKIP_KINDS]
     plot_sweep(result, out)

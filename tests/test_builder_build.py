@@ -330,6 +330,15 @@ def test_cli_sweep_writes_png_and_json(tmp_path, vgg_model, synth_dataset):
     assert len(data["points"]) == 15
     assert all(0 < p["balance"] <= 1 and p["distortion"] >= 0 for p in data["points"])
     assert set(data["auto_k"]) == {"kmeans", "kmeans++", "minibatch"}
+    assert all("reach" not in p for p in data["points"])  # no places without a CSV: every image its own place
+    # with places, every k gets its routing self-check and auto picks by it
+    png2 = tmp_path / "sweep_places.png"
+    rc = vforest(["sweep", str(root), "--model", str(vgg_model), "--metadata", str(csv_path), "--k-min", "2", "--k-max", "4",
+                  "--algorithms", "kmeans++", "-o", str(png2), "--quiet"])
+    assert rc == 0
+    data = json.loads(png2.with_suffix(".json").read_text())
+    assert all(0 <= p["reach"]["reach_at_1"] <= 1 and p["reach"]["mean_images_auto"] > 0 for p in data["points"])
+    assert "fewest images searched" in data["auto_k"]["kmeans++"]["rule"]
 
 
 @pytest.mark.slow

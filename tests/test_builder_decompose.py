@@ -159,3 +159,32 @@ def test_paper_preset_is_raw_l1():
     cfg = learn_global_config(raw, _md(12), "paper")
     assert (cfg.preset, cfg.distance, cfg.l2_normalize, cfg.dim, cfg.whitening_matrix) == ("paper", "l1", False, 12, None)
     np.testing.assert_array_equal(apply_global_config(raw, cfg), raw)
+
+
+def test_auto_with_places_chooses_k_by_reach_and_images_searched():
+    x, blob = blobs(k=5, per=40)
+    places = [f"p{b}" for b in blob]
+    held = np.arange(0, 200, 4)
+    res = run_decomposition(x, "auto", algorithm="kmeans++", k_min=2, k_max=10, min_cluster_images=10,
+                            places=places, held_out=held)
+    assert "fewest images searched" in res.rule
+    chosen = next(p for p in res.sweep if p.k == res.decomposition.k)
+    least = min(p.reach["mean_images_auto"] for p in res.sweep)
+    assert chosen.reach["mean_images_auto"] <= 1.05 * least and chosen.reach["reach_auto"] >= 0.97
+    # merging blobs only makes a query search more images: never chosen
+    assert res.decomposition.k >= 5
+    assert all(p.labels is None and "reach_at_1" in p.to_dict()["reach"] for p in res.sweep)
+
+
+def test_choose_k_by_reach_prefers_fewer_visits_among_near_ties():
+    from vforest.builder.routing_fit import choose_k_by_reach
+
+    def point(k, images, visits):
+        p = SweepPoint(k=k, algorithm="kmeans++", distortion=1.0, balance=0.5, seconds=0.0, n_nonempty=k)
+        p.reach = {"queries": 10, "reach_at_1": 0.9, "mean_visit_auto": visits, "mean_images_auto": images}
+        return p
+
+    k, rule = choose_k_by_reach([point(8, 300.0, 1.2), point(20, 290.0, 2.5), point(30, 400.0, 1.0)])
+    assert k == 8 and "k=8" in rule  # within 5 % of the fewest images, and one cluster fewer per query
+    assert choose_k_by_reach([point(8, 400.0, 1.2), point(20, 290.0, 2.5)])[0] == 20
+    assert choose_k_by_reach([]) is None
