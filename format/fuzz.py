@@ -40,7 +40,8 @@ from .testing import BundleParts, zstd_rle_frame
 
 # --------------------------------------------------------------------------- seeds
 SEED_SPECS = {  # name -> make_queryable_content kwargs; k3 carries a format 1.2 Routing (k1, k4b2 none: 1.2 without one)
-    "k3": dict(n_images=24, n_clusters=3, dim=16, seed=11, branching=4, depth=3, words_per_image=30, routing=True),
+    "k3": dict(n_images=24, n_clusters=3, dim=16, seed=11, branching=4, depth=3, words_per_image=30, routing=True,
+               hierarchy=True),
     "k1": dict(n_images=10, n_clusters=1, dim=8, seed=12, branching=3, depth=2, words_per_image=12),
     "k4b2": dict(n_images=20, n_clusters=4, dim=8, seed=13, branching=2, depth=4, words_per_image=10),
 }

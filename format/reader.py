@@ -1131,6 +1131,14 @@ class Bundle:
         return self._memo["hierarchy"]
 
     def _strings(self, off_ref: int, data_ref: int, where: str, max_count: int) -> tuple[str, ...]:
+        # declared sizes first: a crafted table must not make the reader decode gigabytes to refuse it
+        s_off = self._declared(off_ref, f"{where} offsets", "<u8", (None,))
+        if not 1 <= s_off.uncompressed_length // 8 <= max_count + 1:
+            raise CorruptBundleError(f"{self.path}: {where}: {s_off.uncompressed_length // 8 - 1} strings, expected 0..{max_count}")
+        s_data = self._declared(data_ref, f"{where} data", "|u1", (None,))
+        if s_data.uncompressed_length > max(max_count, 1) * V.MAX_IMAGE_STRING_BYTES:
+            raise CorruptBundleError(f"{self.path}: {where}: {s_data.uncompressed_length} bytes for at most {max_count} "
+                                     f"strings, over {V.MAX_IMAGE_STRING_BYTES} bytes per string")
         off = self.array(self._sec_index(off_ref, f"{where} offsets"), f"{where} offsets", dtype="<u8", ndim=1)
         data = self.array(self._sec_index(data_ref, f"{where} data"), f"{where} data", dtype="|u1", ndim=1)
         if off.shape[0] < 1 or off.shape[0] - 1 > max_count:
@@ -1161,6 +1169,10 @@ class Bundle:
             rel.append(r)
         if len(set(names)) != nl or not all(names):
             raise CorruptBundleError(f"{self.path}: hierarchy: level names must be distinct and non-empty")
+        # every per-image section's declared shape is checked before a byte of it is decoded
+        self._declared(h.ImageValuesSection(), "hierarchy.image_values", "<u4", (n, nl))
+        self._declared(h.ImageFlagsSection(), "hierarchy.image_flags", "|u1", (n,))
+        self._declared(h.ImageWalkSection(), "hierarchy.image_walk", "<i4", (n, 2))
         iv = self.array(self._sec_index(h.ImageValuesSection(), "hierarchy.image_values_section"), "hierarchy.image_values", dtype="<u4", ndim=2)
         if iv.shape != (n, nl):
             raise CorruptBundleError(f"{self.path}: hierarchy.image_values: shape {iv.shape}, expected ({n}, {nl})")

@@ -21,6 +21,7 @@ from .model import (
     ClusterIndex,
     Decomposition,
     GlobalDescriptorConfig,
+    Hierarchy,
     ImageRecord,
     InvertedFile,
     LocalAggregate,
@@ -121,6 +122,21 @@ def make_routing(n_images: int, n_clusters: int, seed: int = 0, *, input_dim: in
                    self_check_json=json.dumps(check, sort_keys=True))
 
 
+def make_hierarchy(n_images: int, walk_frames: int = 4) -> Hierarchy:
+    """A valid two-level hierarchy (deck, area) for the synthetic images: ``place{i // 4}`` is area i // 4 of deck
+    (i // 4) % 2; every ``walk_frames`` consecutive images are one walk; area 0 is transit.  Reliability and the
+    walk evidence exponent are not their defaults, so FlatBuffers stores them (and a fuzzer can reach them)."""
+    areas = [i // 4 for i in range(n_images)]
+    decks = tuple(sorted({str(a % 2) for a in areas}))
+    area_values = tuple(sorted({f"area{a:05d}" for a in areas}))
+    iv = np.array([[decks.index(str(a % 2)), area_values.index(f"area{a:05d}")] for a in areas], np.uint32).reshape(n_images, 2)
+    flags = np.array([1 if a == 0 else 0 for a in areas], np.uint8)
+    n_walks = (n_images + walk_frames - 1) // walk_frames
+    walk = np.stack([np.arange(n_images) // walk_frames, np.arange(n_images) % walk_frames], axis=1).astype(np.int32)
+    return Hierarchy(("deck", "area"), (decks, area_values), iv, flags, tuple(f"walk{w:03d}" for w in range(n_walks)), walk,
+                     (0.3, 0.7), walk_evidence_exponent=0.5)
+
+
 def make_synthetic_content(
     n_images: int = 40,
     n_clusters: int = 3,
@@ -135,12 +151,14 @@ def make_synthetic_content(
     random_init: bool = True,
     geometry: bool = True,
     routing: bool = False,
+    hierarchy: bool = False,
 ) -> BundleContent:
     """A valid, deterministic (given ``seed``) BundleContent.
 
     ``onnx_model`` is embedded verbatim (its sha256 goes into the model
     descriptor); it is not a runnable model unless you pass real ONNX bytes.
-    ``routing`` adds a format 1.2 :func:`make_routing` (SIFT-width aggregate).
+    ``routing`` adds a format 1.2 :func:`make_routing` (SIFT-width aggregate); ``hierarchy`` a
+    :func:`make_hierarchy` (format 1.3 fields set).
     """
     if n_clusters < 1 or n_images < n_clusters:
         raise ValueError("need n_clusters >= 1 and n_images >= n_clusters")
@@ -227,6 +245,7 @@ def make_synthetic_content(
             confidence_features=("probability",), confidence_coefficients=(-2.0, 4.0), report_json='{"synthetic": true}',
         ) if geometry else None,
         routing=make_routing(n_images, n_clusters, seed) if routing else None,
+        hierarchy=make_hierarchy(n_images) if hierarchy else None,
     )
 
 
@@ -241,7 +260,12 @@ SCHEMA: dict[str, list[tuple[str, int, str]]] = {
                ("model", 4, "ModelDescriptor"), ("global_config", 5, "GlobalDescriptorConfig"),
                ("local_config", 6, "LocalFeatureConfig"), ("decomposition", 7, "Decomposition"), ("clusters", 8, "[Cluster]"),
                ("images", 9, "Images"), ("image_descriptors_section", 10, "<i"), ("build_report_json", 11, "str"),
-               ("routing", 14, "Routing")],
+               ("hierarchy", 13, "Hierarchy"), ("routing", 14, "Routing")],
+    "Hierarchy": [("levels", 0, "[HierarchyLevel]"), ("image_values_section", 1, "<i"), ("image_flags_section", 2, "<i"),
+                  ("walk_offsets_section", 3, "<i"), ("walk_data_section", 4, "<i"), ("image_walk_section", 5, "<i"),
+                  ("walk_evidence_exponent", 6, "<d")],
+    "HierarchyLevel": [("name", 0, "str"), ("value_offsets_section", 1, "<i"), ("value_data_section", 2, "<i"),
+                       ("reliability", 3, "<d")],
     "Routing": [("router", 0, "str"), ("aggregate", 1, "LocalAggregate"), ("auto_images", 2, "<I"), ("auto_max_visit", 3, "<I"),
                 ("self_check_json", 4, "str")],
     "LocalAggregate": [("kind", 0, "str"), ("n_words", 1, "<I"), ("input_dim", 2, "<I"), ("dim", 3, "<I"),

@@ -343,6 +343,9 @@ def check_hierarchy(h: Hierarchy, n_images: int) -> None:
             raise InvalidContentError(f"hierarchy level {h.level_names[lv]!r}: values must be distinct, sorted, at most one per image")
         if n_images and (iv[:, lv].min() < 0 or iv[:, lv].max() >= len(vals)):
             raise InvalidContentError(f"hierarchy level {h.level_names[lv]!r}: image value index outside 0..{len(vals) - 1}")
+    long = [v for vals in (*h.values, h.walk_names) for v in vals if len(str(v).encode("utf-8")) > V.MAX_IMAGE_STRING_BYTES]
+    if long:
+        raise InvalidContentError(f"hierarchy: value or walk name {str(long[0])[:40]!r}... is over {V.MAX_IMAGE_STRING_BYTES} bytes")
     if np.asarray(h.image_flags).shape != (n_images,):
         raise InvalidContentError(f"hierarchy: image_flags shape {np.asarray(h.image_flags).shape}, expected ({n_images},)")
     rel = h.reliabilities()

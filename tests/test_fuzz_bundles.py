@@ -48,3 +48,13 @@ def test_long_run_case_30683_geometry_counts_bomb_stays_under_512_mb(tmp_path):
                    limit_bytes=4 << 30, rss_limit_mb=512.0)
     assert one.cases == 1 and one.counts.get("refused", 0) == 1, one.counts
     assert not one.over_rss, one.over_rss
+
+
+@pytest.mark.parametrize("master_seed,case", [(1315, 2694), (1316, 284), (1316, 2838)])
+def test_hierarchy_section_bombs_stay_under_512_mb(tmp_path, master_seed, case):
+    # Found once the k3 seed carried a hierarchy: a level's value offsets declaring 255M strings (2 GB), and the
+    # image_values / image_walk sections declaring 2 GB / 1 GB, were decoded before their shapes were checked.
+    one = run_fuzz(1, workdir=tmp_path, master_seed=master_seed, first_case=case, batch=1, workers=1, timeout_s=30.0,
+                   limit_bytes=4 << 30, rss_limit_mb=512.0)
+    assert one.cases == 1 and one.counts.get("refused", 0) == 1, one.counts
+    assert not one.over_rss, one.over_rss
