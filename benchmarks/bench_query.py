@@ -2,6 +2,8 @@
 
     nice -n 10 python benchmarks/bench_query.py --model effnet-int8.onnx [--features rootsift,orb]
     python benchmarks/bench_query.py --bundle orb=forest.vfb --bundle orb:flat=flat.vfb ...
+    python benchmarks/bench_query.py --features rootsift --bundle rootsift=k25.vfb --bundle rootsift:flat=k1.vfb \
+        --bundle rootsift:k21=k21.vfb    (a name other than KIND[:flat] adds a configuration)
 
 * Queries: ie_tower ``split == "query"`` (504 frames); a query is correct at rank 1 when the top
   hit shares its place (label, area).
@@ -229,6 +231,8 @@ def main(argv=None) -> int:
             configs[name] = build(args.workdir, args.data, args.model, kind=k, k=kk, branching=args.branching,
                                   depth=args.depth, workers=args.workers,
                                   name=f"{k}_{shape}_k{kk}_B{args.branching}L{args.depth}")
+    for name, path in given.items():  # any other named bundle is one more configuration
+        configs.setdefault(name, path)
     started = dt.datetime.now().isoformat(timespec="seconds")
     load0 = os.getloadavg()
 
