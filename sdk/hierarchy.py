@@ -66,6 +66,7 @@ class PlaceHierarchy:
             c = np.bincount(self.image_values[:, lv], minlength=len(vals)).astype(np.float64)
             self.shares.append(c / max(c.sum(), 1.0))
         self._level_pos = {name: i for i, name in enumerate(self.level_names)}
+        self._shares_within: dict[tuple, list[np.ndarray]] = {}  # shares_given, per allowed value set
         self._value_pos = [{v: i for i, v in enumerate(vals)} for vals in self.values]
         # place label -> value index per level (the label of every image of a place has the same levels)
         self.place_levels: dict[str, np.ndarray] = {}
@@ -95,17 +96,22 @@ class PlaceHierarchy:
     def shares_given(self, priors: Optional[Sequence[Optional[np.ndarray]]]) -> list[np.ndarray]:
         """Each level's value shares among the gallery images whose values the priors allow (weight > 0): what
         a search filtered by those priors could return.  No restricting prior: the gallery shares."""
-        mask = None
-        for j, p in enumerate(priors or ()):
-            if p is not None and (p <= 0).any():
-                m = p[self.image_values[:, j]] > 0
-                mask = m if mask is None else mask & m
-        if mask is None or not mask.any():
+        key = tuple((j, (p > 0).tobytes()) for j, p in enumerate(priors or ()) if p is not None and (p <= 0).any())
+        if not key:
             return self.shares
-        out = []
-        for j, vals in enumerate(self.values):
-            c = np.bincount(self.image_values[mask, j], minlength=len(vals)).astype(np.float64)
-            out.append(c / c.sum())
+        out = self._shares_within.get(key)
+        if out is None:  # once per allowed value set: a walk passes the same hint frame after frame
+            mask = np.ones(self.image_values.shape[0], bool)
+            for j, p in enumerate(priors):
+                if p is not None and (p <= 0).any():
+                    mask &= p[self.image_values[:, j]] > 0
+            out = self.shares
+            if mask.any():
+                out = [np.bincount(self.image_values[mask, j], minlength=len(vals)).astype(np.float64) / mask.sum()
+                       for j, vals in enumerate(self.values)]
+            if len(self._shares_within) >= 64:  # bounded: an app may pass many different hints
+                self._shares_within.clear()
+            self._shares_within[key] = out
         return out
 
     def level_votes(self, votes: Mapping[str, float]) -> list[np.ndarray]:
@@ -124,14 +130,30 @@ class PlaceHierarchy:
                 out[j] /= s
         return out
 
+    def _calibrate(self, j: int, raw: np.ndarray, share: np.ndarray) -> np.ndarray:
+        """Level j's calibrated probability of each value: ``r * vote + (1 - r) * share`` (no vote: the share)."""
+        r = self.reliability[j] if raw.sum() > 0 else 0.0
+        return r * raw + (1.0 - r) * share
+
+    def likelihood_ratios(self, votes: Mapping[str, float], priors: Optional[Sequence[Optional[np.ndarray]]] = None
+                          ) -> list[np.ndarray]:
+        """Per level, each value's calibrated probability over its share, among the images the priors allow (a search
+        filtered by them votes among those); 0 for values they rule out.  The walk model's evidence of a frame."""
+        raw = self.level_votes(votes)
+        shares = self.shares_given(priors)
+        out = []
+        for j in range(self.n_levels):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                out.append(np.where(shares[j] > 0, self._calibrate(j, raw[j], shares[j]) / shares[j], 0.0))
+        return out
+
     def calibrated(self, votes: Mapping[str, float], priors: Optional[Sequence[Optional[np.ndarray]]] = None
                    ) -> list[np.ndarray]:
         """Calibrated per-level distributions; ``priors[l]`` (or None) an app prior over level l's values."""
         raw = self.level_votes(votes)
         out = []
         for j in range(self.n_levels):
-            r = self.reliability[j] if raw[j].sum() > 0 else 0.0
-            p = r * raw[j] + (1.0 - r) * self.shares[j]
+            p = self._calibrate(j, raw[j], self.shares[j])
             if priors is not None and priors[j] is not None:
                 # the gallery share is the prior already inside p; replace it by the app's prior
                 with np.errstate(divide="ignore", invalid="ignore"):

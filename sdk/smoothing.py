@@ -198,15 +198,8 @@ class PlaceFilter:
         if ph is None:
             raise ValueError("update_levels needs the walk model (PlaceFilter.from_index)")
         level_priors = prior_vectors(ph, priors)
-        # a search the priors restrict (where=) votes among the images they allow: its likelihood ratios are
-        # against the shares of those images, not of the whole gallery
-        shares = ph.shares_given(level_priors)
-        raw = ph.level_votes(votes)
         evidence = np.ones(len(self.places))
-        for lv in range(ph.n_levels):
-            r = ph.reliability[lv] if raw[lv].sum() > 0 else 0.0
-            with np.errstate(divide="ignore", invalid="ignore"):  # calibrated probability / share, simplified
-                ratio = np.where(shares[lv] > 0, r * raw[lv] / shares[lv] + (1.0 - r), 0.0)
+        for lv, ratio in enumerate(ph.likelihood_ratios(votes, level_priors)):
             evidence *= ratio[self._levels[:, lv]]
         if self.evidence_exponent != 1.0:  # the image's evidence is tempered; the app's priors are not
             evidence = evidence ** self.evidence_exponent
