@@ -1139,10 +1139,8 @@ class Bundle:
         if s_data.uncompressed_length > max(max_count, 1) * V.MAX_IMAGE_STRING_BYTES:
             raise CorruptBundleError(f"{self.path}: {where}: {s_data.uncompressed_length} bytes for at most {max_count} "
                                      f"strings, over {V.MAX_IMAGE_STRING_BYTES} bytes per string")
-        off = self.array(self._sec_index(off_ref, f"{where} offsets"), f"{where} offsets", dtype="<u8", ndim=1)
-        data = self.array(self._sec_index(data_ref, f"{where} data"), f"{where} data", dtype="|u1", ndim=1)
-        if off.shape[0] < 1 or off.shape[0] - 1 > max_count:
-            raise CorruptBundleError(f"{self.path}: {where}: {off.shape[0] - 1} strings, expected 0..{max_count}")
+        off = self.array(s_off.index, f"{where} offsets", dtype="<u8", ndim=1)
+        data = self.array(s_data.index, f"{where} data", dtype="|u1", ndim=1)
         o = off.astype(np.int64, copy=False) if int(off.max(initial=0)) < (1 << 62) else None
         if o is None or o[0] != 0 or (np.diff(o) < 0).any() or int(o[-1]) > data.size:
             raise CorruptBundleError(f"{self.path}: {where}: string offsets not rising from 0 within the {data.size}-byte pool")
@@ -1170,22 +1168,16 @@ class Bundle:
         if len(set(names)) != nl or not all(names):
             raise CorruptBundleError(f"{self.path}: hierarchy: level names must be distinct and non-empty")
         # every per-image section's declared shape is checked before a byte of it is decoded
-        self._declared(h.ImageValuesSection(), "hierarchy.image_values", "<u4", (n, nl))
-        self._declared(h.ImageFlagsSection(), "hierarchy.image_flags", "|u1", (n,))
-        self._declared(h.ImageWalkSection(), "hierarchy.image_walk", "<i4", (n, 2))
-        iv = self.array(self._sec_index(h.ImageValuesSection(), "hierarchy.image_values_section"), "hierarchy.image_values", dtype="<u4", ndim=2)
-        if iv.shape != (n, nl):
-            raise CorruptBundleError(f"{self.path}: hierarchy.image_values: shape {iv.shape}, expected ({n}, {nl})")
+        s_iv = self._declared(h.ImageValuesSection(), "hierarchy.image_values", "<u4", (n, nl))
+        s_fl = self._declared(h.ImageFlagsSection(), "hierarchy.image_flags", "|u1", (n,))
+        s_iw = self._declared(h.ImageWalkSection(), "hierarchy.image_walk", "<i4", (n, 2))
+        iv = self.array(s_iv.index, "hierarchy.image_values", dtype="<u4", ndim=2)
         for lv in range(nl):
             if n and int(iv[:, lv].max()) >= len(values[lv]):
                 raise CorruptBundleError(f"{self.path}: hierarchy.image_values: level {lv} index outside 0..{len(values[lv]) - 1}")
-        fl = self.array(self._sec_index(h.ImageFlagsSection(), "hierarchy.image_flags_section"), "hierarchy.image_flags", dtype="|u1", ndim=1)
-        if fl.shape != (n,):
-            raise CorruptBundleError(f"{self.path}: hierarchy.image_flags: shape {fl.shape}, expected ({n},)")
+        fl = self.array(s_fl.index, "hierarchy.image_flags", dtype="|u1", ndim=1)
         walks = self._strings(h.WalkOffsetsSection(), h.WalkDataSection(), "hierarchy walks", max(n, 1))
-        iw = self.array(self._sec_index(h.ImageWalkSection(), "hierarchy.image_walk_section"), "hierarchy.image_walk", dtype="<i4", ndim=2)
-        if iw.shape != (n, 2):
-            raise CorruptBundleError(f"{self.path}: hierarchy.image_walk: shape {iw.shape}, expected ({n}, 2)")
+        iw = self.array(s_iw.index, "hierarchy.image_walk", dtype="<i4", ndim=2)
         if n and (int(iw[:, 0].min()) < -1 or int(iw[:, 0].max()) >= len(walks)):
             raise CorruptBundleError(f"{self.path}: hierarchy.image_walk: walk id outside -1..{len(walks) - 1}")
         alpha = float(h.WalkEvidenceExponent())  # 1.0 in bundles before 1.3
