@@ -4,8 +4,8 @@
 
 The build's self-test (``builder.fit_verification.run_self_test``) excludes only the held-out frame itself, so its
 neighbours from the same video stay in the gallery. Here the same 300 held-out frames (``sample_held_out``) are
-described from their image files and searched with ``exclude=`` their whole walk (``walk``) or themselves
-(``self``). ``fit_verification`` then fits on them, and OUT is BUNDLE with that VerificationModel. Score OUT with
+described from their image files and searched through the build's ``run_self_test`` with ``exclude=`` their whole
+walk (``walk``) or themselves (``self``). ``fit_verification`` then fits on them, and OUT is BUNDLE with that VerificationModel. Score OUT with
 ``vforest eval --dataset ie_tower --bundle OUT --protocol given|cross-clip``. Results:
 ``benchmarks/results/fit_walk_exclusion.md``. Not the build's code path: an experiment to decide whether it should
 be.
@@ -16,12 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from vforest.builder.fit_verification import SelfTestQuery, fit_verification, sample_held_out
+from vforest.builder.fit_verification import fit_verification, run_self_test, sample_held_out
 from vforest.builder.hierarchy import walk_of
 from vforest.format import open_bundle, write_bundle
 from vforest.sdk import Index
-from vforest.sdk.fusion import evidence_of, global_similarity
-from vforest.sdk.verify import VerifyConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "datasets" / "ie_tower" / "data"
@@ -36,25 +34,10 @@ def main(argv=None) -> int:
     members: dict = {}
     for i, w in enumerate(walks):
         members.setdefault(w, []).append(i)
-    qs, t0 = [], time.time()
-    maxf = int(ix.bundle.local_config.max_features)
-    for i in sample_held_out(places, 300, 0):
-        i = int(i)
-        f = ix.describe(str(DATA / recs[i].source))
-        excl = members[walks[i]] if (mode == "walk" and walks[i]) else [i]
-        per, cand = {}, None
-        for m in ("homography", "fundamental"):
-            res = ix.search(f, top_k=10, exclude=excl, verify_config=VerifyConfig(top_n=10, model=m, threshold_px=4.0), fuse=False)
-            cand = cand or res
-            per[m] = np.array([h.inliers or 0 for h in res.hits[:10]], np.float64)
-        if not cand.hits:
-            continue
-        idx = np.array([h.image_index for h in cand.hits], np.int64)
-        qs.append(SelfTestQuery(place=places[i], candidate_places=[h.place for h in cand.hits],
-                                merged=np.array([h.score for h in cand.hits]),
-                                global_sim=global_similarity(f.global_descriptor, ix.bundle.image_descriptors, idx),
-                                inliers=per, n_verified=min(10, len(cand.hits)) if cand.verification is not None else 0,
-                                evidence=evidence_of(len(f.keypoints), maxf)))
+    t0 = time.time()
+    qs = run_self_test(ix, lambda i: ix.describe(str(DATA / recs[i].source)), sample_held_out(places, 300, 0), places,
+                       top_n=10, threshold_px=4.0,
+                       exclusions=(lambda i: members[walks[i]] if walks[i] else [i]) if mode == "walk" else None)
     print("self-test", len(qs), round(time.time() - t0), "s; R@1", np.mean([q.candidate_places[0] == q.place for q in qs]))
     vm, rep = fit_verification(qs, top_n=10, threshold_px=4.0)
     print({k: v for k, v in rep.items() if not isinstance(v, (list, dict))})

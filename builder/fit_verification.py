@@ -200,9 +200,10 @@ def sample_held_out(places: Sequence[str], max_queries: int, seed: int) -> np.nd
 
 
 def run_self_test(index, features_of, held_out: Sequence[int], places: Sequence[str], *, top_n: int,
-                  threshold_px: float, models: Sequence[str] = ("homography", "fundamental")) -> list[SelfTestQuery]:
-    """Query each held-out image (``features_of(i) -> QueryFeatures``) with itself excluded, once per geometric
-    model, through ``Index.search``; collect what the fit needs."""
+                  threshold_px: float, models: Sequence[str] = ("homography", "fundamental"),
+                  exclusions=None) -> list[SelfTestQuery]:
+    """Query each held-out image (``features_of(i) -> QueryFeatures``) with itself excluded (or the images
+    ``exclusions(i)`` lists), once per geometric model, through ``Index.search``; collect what the fit needs."""
     from vforest.sdk.fusion import evidence_of, global_similarity
     from vforest.sdk.verify import VerifyConfig
 
@@ -210,10 +211,11 @@ def run_self_test(index, features_of, held_out: Sequence[int], places: Sequence[
     max_features = int(index.bundle.local_config.max_features)
     for i in held_out:
         f = features_of(int(i))
+        excl = [int(i)] if exclusions is None else list(exclusions(int(i)))
         per_model = {}
         cand = None
         for m in models:
-            res = index.search(f, top_k=top_n, exclude=[int(i)], verify_config=VerifyConfig(top_n=top_n, model=m, threshold_px=threshold_px),
+            res = index.search(f, top_k=top_n, exclude=excl, verify_config=VerifyConfig(top_n=top_n, model=m, threshold_px=threshold_px),
                                fuse=False)
             if cand is None:
                 cand = res
