@@ -11,22 +11,9 @@ from vforest.builder.errors import BuildError
 from vforest.format.model import LocalAggregate, LocalFeatureConfig
 from vforest.sdk.aggregate import AggregateError, aggregate, assign, raw_vlad
 from vforest.sdk.features import make_extractor
+from test_verify import scene  # the textured planar scene the verification tests use
 
 ORB = LocalFeatureConfig(kind="orb", rootsift=False, descriptor_dim=32, descriptor_layout="bits-u8")
-
-
-def scene(seed: int, h: int = 480, w: int = 640) -> np.ndarray:
-    """A textured scene: random shapes of random grey levels, lightly blurred."""
-    rng = np.random.default_rng(seed)
-    img = np.full((h, w), 128, np.uint8)
-    for _ in range(260):
-        c = int(rng.integers(0, 256))
-        x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
-        if rng.random() < 0.5:
-            cv2.circle(img, (x, y), int(rng.integers(3, 25)), c, -1)
-        else:
-            cv2.rectangle(img, (x, y), (x + int(rng.integers(4, 40)), y + int(rng.integers(4, 40))), c, -1)
-    return cv2.cvtColor(cv2.GaussianBlur(img, (3, 3), 0), cv2.COLOR_GRAY2BGR)
 
 
 def view(img: np.ndarray) -> np.ndarray:
