@@ -57,7 +57,7 @@ class SweepPoint:
     seconds: float
     n_nonempty: int
     labels: Optional[np.ndarray] = field(default=None, repr=False, compare=False)  # kept for the reach check
-    reach: Optional[dict] = None  # routing self-check of this partition (builder.routing_fit.partition_reach)
+    reach: Optional[dict] = None  # routing self-check of this partition (builder.routing_fit.attach_reach)
 
     def to_dict(self) -> dict:
         out = {
@@ -286,12 +286,10 @@ def run_decomposition(
             points = sweep(x, ks, [algorithm], seed=seed, progress=progress, keep_labels=by_reach)
             chosen = None
             if by_reach:
-                from .routing_fit import AUTO_REACH, choose_k_by_reach, partition_reach
+                from .routing_fit import AUTO_REACH, attach_reach, choose_k_by_reach
 
                 target = AUTO_REACH if auto_reach is None else float(auto_reach)
-                for p in points:
-                    p.reach = partition_reach(x, p.labels, places, held_out, distance=distance, target=target)
-                    p.labels = None
+                attach_reach(points, x, places, held_out, distance=distance, target=target)
                 chosen = choose_k_by_reach(points, target)
             k_final, rule = chosen if chosen is not None else choose_k(points, balance_floor=balance_floor)
             rule = f"auto over k={ks[0]}..{ks[-1]} step {max(1, k_step)}: " + rule

@@ -121,6 +121,15 @@ def partition_reach(x: np.ndarray, labels: np.ndarray, places: Sequence[str], he
     return check
 
 
+def attach_reach(points, x: np.ndarray, places: Sequence[str], held_out: Sequence[int], *, distance: str = "l2",
+                 target: float = AUTO_REACH) -> None:
+    """Each sweep point's :func:`partition_reach` from the partition it kept (``sweep(..., keep_labels=True)``),
+    which is then dropped."""
+    for p in points:
+        p.reach = partition_reach(x, p.labels, places, held_out, distance=distance, target=target)
+        p.labels = None
+
+
 def choose_k_by_reach(points, target: float = AUTO_REACH) -> Optional[tuple[int, str]]:
     """The sweep point whose router searches the fewest images per query at its fitted "auto" rule (which reaches
     ``target`` of the held-out frames at every k); within 5 % of that, the one visiting fewest clusters (each visit

@@ -23,7 +23,7 @@ from .build import PRESETS, BuildConfig, write_text_atomic
 from .decompose import ALGORITHMS, choose_k, sweep
 from .errors import BuildError
 from .extract import SKIP_KINDS, collect_inputs, extract_all, load_model
-from .routing_fit import choose_k_by_reach
+from .routing_fit import attach_reach, choose_k_by_reach
 from .globaldesc import apply_global_config, learn_global_config
 from .report import make_bar, progress_enabled
 
@@ -81,11 +81,7 @@ def run_sweep(x: np.ndarray, ks: Sequence[int], algorithms: Sequence[str] = ALGO
     finally:
         bar.close()
     if held is not None:
-        from .routing_fit import partition_reach
-
-        for p in points:
-            p.reach = partition_reach(x, p.labels, places, held, distance=distance)
-            p.labels = None
+        attach_reach(points, x, places, held, distance=distance)
     chosen = {}
     for a in algorithms:
         pts = [p for p in points if p.algorithm == a]
