@@ -51,11 +51,7 @@ def ceilings(dataset, limit_walks=None) -> dict:
 
     from vforest.builder.walk_eval import dataset_walks
 
-    walks = dataset_walks(dataset)
-    if limit_walks is not None and limit_walks < len(walks):
-        import numpy as np
-
-        walks = [walks[i] for i in np.unique(np.linspace(0, len(walks) - 1, limit_walks).round().astype(int))]
+    walks = dataset_walks(dataset, limit_walks)
     names = list(dataset.level_names)
     keys = {"place": lambda lv: tuple(lv), **{n: (lambda j: lambda lv: lv[j])(j) for j, n in enumerate(names)}}
     clips = {k: defaultdict(set) for k in keys}

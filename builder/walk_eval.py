@@ -36,8 +36,9 @@ class WalkEvalError(ValueError):
     """The walk protocol cannot run on this dataset / bundle."""
 
 
-def dataset_walks(dataset: Dataset) -> list[tuple[str, list[Item]]]:
-    """(video, frames in frame order) for every video that holds a query frame."""
+def dataset_walks(dataset: Dataset, limit_walks: Optional[int] = None) -> list[tuple[str, list[Item]]]:
+    """(video, frames in frame order) for every video that holds a query frame; at most ``limit_walks`` of them,
+    evenly spread over the sorted video names."""
     frames: dict[str, list[Item]] = defaultdict(list)
     with_query = set()
     for it in list(dataset.gallery) + list(dataset.queries):
@@ -46,7 +47,10 @@ def dataset_walks(dataset: Dataset) -> list[tuple[str, list[Item]]]:
         frames[it.clip].append(it)
         if it.split == "query":
             with_query.add(it.clip)
-    return [(c, sorted(frames[c], key=lambda it: it.source)) for c in sorted(with_query)]
+    walks = [(c, sorted(frames[c], key=lambda it: it.source)) for c in sorted(with_query)]
+    if limit_walks is not None and limit_walks < len(walks):
+        walks = [walks[i] for i in np.unique(np.linspace(0, len(walks) - 1, limit_walks).round().astype(int))]
+    return walks
 
 
 def _calibration(probs: list[float], correct: list[bool], bins: int = 10) -> dict:
@@ -75,10 +79,7 @@ def evaluate_walks(dataset: Dataset, bundle_path: str | os.PathLike, *, top_k: i
     """Run the walk protocol (see the module doc); returns a JSON-friendly dict."""
     from vforest.sdk import Index, PlaceFilter
 
-    walks = dataset_walks(dataset)
-    if limit_walks is not None and limit_walks < len(walks):
-        pick = np.unique(np.linspace(0, len(walks) - 1, limit_walks).round().astype(int))
-        walks = [walks[i] for i in pick]
+    walks = dataset_walks(dataset, limit_walks)
     index = Index.open(bundle_path, model_path=model_path, threads=threads)
     try:
         ph = index.hierarchy
