@@ -191,16 +191,16 @@ def fit_walk_evidence_exponent(ph, segments: Sequence[tuple[Optional[str], Seque
     if not runs:
         return 1.0, {}
     filters = [PlaceFilter.from_hierarchy(ph, exclude_walks=[w] if w else (), evidence_exponent=1.0) for w, _, _ in runs]
+    truth = [[f.places.index(t) for t in truths] for f, (_, _, truths) in zip(filters, runs)]
     scores = {}
     for a in EXPONENT_GRID:
         total, count = 0.0, 0
-        for f, (_, votes, truths) in zip(filters, runs):
+        for f, (_, votes, _), where in zip(filters, runs, truth):
             f.reset()
             f.evidence_exponent = a
-            pos = {p: i for i, p in enumerate(f.places)}
-            for v, t in zip(votes, truths):
+            for v, t in zip(votes, where):
                 f.update_levels(v)
-                total += float(np.log(max(f.belief[pos[t]], 1e-12)))
+                total += float(np.log(max(f.belief[t], 1e-12)))
                 count += 1
         scores[a] = total / count
     best = max(EXPONENT_GRID, key=lambda a: (round(scores[a], 9), a))
