@@ -185,9 +185,10 @@ def evaluate_bundle(
     tracer=None,
     progress: bool = False,
     build_report: Optional[str] = None,
+    stop_confidence: Optional[float] = None,
 ) -> dict:
     """Query every dataset query against a bundle (``Index.query``) and score the rankings."""
-    search = {"visit": visit, "budget_ms": budget_ms, "metric": metric}
+    search = {"visit": visit, "budget_ms": budget_ms, "metric": metric, "stop_confidence": stop_confidence}
     return evaluate_searches(dataset, [(bundle_path, search)], top_k=top_k, model_path=model_path, threads=threads,
                              d_max=d_max, tracer=tracer, progress=progress, build_report=build_report)[0]
 
@@ -480,6 +481,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--limit-walks", type=int, default=None, metavar="N", help="walk protocol: at most N walks (evenly spread)")
     p.add_argument("--visit", type=visit_arg, default=None, metavar="L|auto", help=VISIT_HELP)
     p.add_argument("--budget-ms", type=float, default=None)
+    p.add_argument("--stop-confidence", type=float, default=None, metavar="P",
+                   help="'auto' visiting stops once the answer is verified at this calibrated confidence (default 0.9)")
     p.add_argument("--metric", default="l1", choices=["l1", "l2"])
     p.add_argument("--top-k", type=int, default=None,
                    help="hits per query (default 10; walk protocol: 5, the SDK default its calibration used)")
@@ -531,7 +534,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         res = evaluate_bundle(ds, args.bundle, top_k=args.top_k, visit=args.visit,
                               budget_ms=args.budget_ms, metric=args.metric, model_path=args.model,
                               threads=args.threads, d_max=d_max, tracer=tracer, progress=not args.quiet,
-                              build_report=args.build_report)
+                              build_report=args.build_report, stop_confidence=args.stop_confidence)
     finally:
         if tracer is not None:
             tracer.close()

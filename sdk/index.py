@@ -7,10 +7,14 @@ One query is ``search(describe(image))``, in stages (types in :mod:`vforest.sdk.
                                           fused by evidence; format >= 1.2) or by centroid distance
     visit     Route -> ClusterSearch      per visited cluster: descend its vocabulary tree
                                           (decoding the cluster on a cache miss), score its
-                                          inverted file; the Budget decides how many fit
+                                          inverted file; the Budget decides how many fit, and
+                                          "auto" stops once the answer so far (merge, verify,
+                                          answer) is verified with a calibrated confidence
+                                          of at least ``stop_confidence``
     merge     ClusterSearch -> Candidates the hybrid merge (sdk/scoring.py); the global
                                           descriptor alone when BoW cannot rank
-    answer    Candidates -> QueryResult   top hits and the place vote
+    verify    Candidates -> Verification  the top-N candidates' shared-word matches, fitted by USAC
+    answer    Candidates -> QueryResult   top hits and the place vote (fused with the verification)
 
 Stage timings (:class:`~vforest.sdk.result.StageTimings`) come from one Stopwatch.
 
@@ -36,6 +40,7 @@ from vforest.sdk.budget import Budget, CostModel
 from vforest.sdk.cnn import GlobalDescriber, ModelMismatchError
 from vforest.sdk.features import ImageError, ImageInput, load_image, make_extractor, resize_max_side
 from vforest.sdk.query import (
+    DEFAULT_STOP_CONFIDENCE,
     Candidates,
     ClusterHits,
     ClusterSearch,
@@ -47,7 +52,7 @@ from vforest.sdk.query import (
 )
 from vforest.sdk.fusion import FusionModel, evidence_of, fuse, global_similarity
 from vforest.sdk.result import Hit, QueryResult, StageTimings
-from vforest.sdk.verify import BundleGeometry, Verification, VerifyConfig, VerifyQuery, verify
+from vforest.sdk.verify import BundleGeometry, HitVerification, Verification, VerifyConfig, VerifyQuery, verify
 from vforest.sdk.routing import ImageRouter, auto_visit_count, distances_to, kth_best, nearest_first
 from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, hybrid_merge
 from vforest.sdk.vocabulary import bow_vector, prepare_tree, quantize, score_cluster
@@ -127,6 +132,19 @@ class _AnswerOptions:
     config: VerifyConfig
     fuse: bool
     min_confidence: Optional[float]
+    stop_confidence: float = DEFAULT_STOP_CONFIDENCE  # "auto" visiting stops once a verified answer reaches it
+
+
+@dataclasses.dataclass(frozen=True)
+class _Decision:
+    """Stage 6 before abstention: the hits, the place they vote for, its confidence, whether it is verified."""
+
+    hits: tuple
+    place: Optional[str]
+    confidence: float
+    votes: dict
+    calibrated: bool
+    verified: Optional[bool]
 
 
 class _ClusterCache:
@@ -385,7 +403,7 @@ class Index:
               budget_ms: Optional[float] = None, metric: str = "l1", exclude: Optional[Iterable[int]] = None,
               global_weight: Optional[float] = None, verify: Optional[int] = None,
               min_confidence: Optional[float] = None, tracer: Optional[QueryTracer] = None,
-              where: Optional[Mapping] = None) -> QueryResult:
+              where: Optional[Mapping] = None, stop_confidence: Optional[float] = None) -> QueryResult:
         """Answer one query: ``search(describe(image), ...)``.
 
         ``image``: a path or a numpy array (grey, BGR, BGRA; uint8, uint16 or float in [0, 1]; any
@@ -400,6 +418,8 @@ class Index:
         alone).  ``verify``: candidates verified geometrically, in rank order, within the budget
         (default: the bundle's fitted top-N; 0 turns verification off).  ``min_confidence``: answer
         ``place=None`` ("not sure", with ``not_sure_reason``) when the confidence is below it.
+        ``stop_confidence``: "auto" visiting stops before its last cluster once the answer is verified
+        with a calibrated confidence at least this (default ``DEFAULT_STOP_CONFIDENCE``; 1.0 never stops).
         ``tracer``: a :class:`QueryTracer` to record the query.
         ``where``: only images whose place levels match, e.g. ``{"deck": "4"}``, ``{"deck": ["4", "5"]}``
         or a prior per value ``{"deck": {"4": 0.7, "5": 0.3}}`` (:mod:`vforest.sdk.filters`; bundles built
@@ -410,7 +430,7 @@ class Index:
         """
         options = self._options(top_k=top_k, visit=visit, budget_ms=budget_ms, metric=metric, exclude=exclude,
                                 global_weight=global_weight)
-        answer = self._answer_options(verify, min_confidence, None, True)
+        answer = self._answer_options(verify, min_confidence, None, True, stop_confidence)
         filt = self._compile_where(where)
         return self._search(self.describe(image), options, tracer, answer, filt)
 
@@ -434,7 +454,7 @@ class Index:
                global_weight: Optional[float] = None, verify: Optional[int] = None,
                min_confidence: Optional[float] = None, tracer: Optional[QueryTracer] = None,
                verify_config: Optional[VerifyConfig] = None, fuse: bool = True,
-               where: Optional[Mapping] = None) -> QueryResult:
+               where: Optional[Mapping] = None, stop_confidence: Optional[float] = None) -> QueryResult:
         """Stages 2-6 for features from :meth:`describe` (same keywords as :meth:`query`).
 
         ``verify_config`` replaces the bundle's verification settings (``verify`` still sets top-N);
@@ -447,10 +467,11 @@ class Index:
             raise QueryError(f"search() takes the QueryFeatures of Index.describe(), got {type(features).__name__}")
         options = self._options(top_k=top_k, visit=visit, budget_ms=budget_ms, metric=metric, exclude=exclude,
                                 global_weight=global_weight)
-        return self._search(features, options, tracer, self._answer_options(verify, min_confidence, verify_config, fuse),
-                            self._compile_where(where))
+        answer = self._answer_options(verify, min_confidence, verify_config, fuse, stop_confidence)
+        return self._search(features, options, tracer, answer, self._compile_where(where))
 
-    def _answer_options(self, verify_n, min_confidence, config: Optional[VerifyConfig], fuse_on: bool) -> "_AnswerOptions":
+    def _answer_options(self, verify_n, min_confidence, config: Optional[VerifyConfig], fuse_on: bool,
+                        stop_confidence=None) -> "_AnswerOptions":
         cfg = config if config is not None else self._verify_config
         if verify_n is not None:
             if isinstance(verify_n, bool) or not isinstance(verify_n, (int, np.integer)) or verify_n < 0:
@@ -463,7 +484,13 @@ class Index:
         if min_confidence is not None and (isinstance(min_confidence, bool) or not isinstance(min_confidence, (int, float))
                                            or not 0.0 <= float(min_confidence) <= 1.0):
             raise QueryError(f"min_confidence must be a number in [0, 1], got {min_confidence!r}")
-        return _AnswerOptions(cfg, bool(fuse_on), None if min_confidence is None else float(min_confidence))
+        if stop_confidence is None:
+            stop_confidence = DEFAULT_STOP_CONFIDENCE
+        elif (isinstance(stop_confidence, bool) or not isinstance(stop_confidence, (int, float))
+              or not 0.0 < float(stop_confidence) <= 1.0):
+            raise QueryError(f"stop_confidence must be a number in (0, 1], got {stop_confidence!r}")
+        return _AnswerOptions(cfg, bool(fuse_on), None if min_confidence is None else float(min_confidence),
+                              float(stop_confidence))
 
     def _options(self, **kw) -> SearchOptions:
         try:
@@ -481,12 +508,35 @@ class Index:
         budget = Budget(options.budget_ms, features.started, self._cost)
         with watch.stage("routing"):
             route = self._route(features, filt, options.exclude)
-        search = self._visit(features, route, options, budget, watch, filt)
-        with watch.stage("merge"):
-            candidates = self._merge(features, search, options, filt)
-        with watch.stage("verify"):
-            verification, why_not = self._verify(features, search, candidates, answer.config, budget)
-        result = self._answer(features, search, candidates, options, watch, verification, why_not, answer, filt)
+        known: dict[int, HitVerification] = {}  # verification outcomes, shared by the stop checks and stage 5
+        settled: list = []  # the stop check that ended the visit: (clusters, candidates, verification, why_not, decision)
+
+        def verified_enough(partial: ClusterSearch) -> Optional[str]:
+            """After each "auto" cluster but the last: stages 4-6 on what was searched so far."""
+            with watch.stage("merge"):
+                cands = self._merge(features, partial, options, filt)
+            with watch.stage("verify"):
+                ver, why = self._verify(features, partial, cands, answer.config, budget, known)
+            with watch.stage("merge"):
+                decision = self._decide(features, cands, ver, options, answer)
+            if not (decision.verified and decision.calibrated and decision.confidence >= answer.stop_confidence):
+                return None
+            settled.append((len(partial.visited), cands, ver, why, decision))
+            return (f"stopped: the answer was verified at confidence {decision.confidence:.2f} "
+                    f">= stop_confidence {answer.stop_confidence:.2f}")
+
+        until = verified_enough if self._stops_when_verified(features, route, options, answer) else None
+        search = self._visit(features, route, options, budget, watch, filt, until)
+        if settled and settled[-1][0] == len(search.visited):
+            _, candidates, verification, why_not, decision = settled[-1]
+        else:
+            with watch.stage("merge"):
+                candidates = self._merge(features, search, options, filt)
+            with watch.stage("verify"):
+                verification, why_not = self._verify(features, search, candidates, answer.config, budget, known)
+            decision = None
+        result = self._answer(features, search, candidates, options, watch, verification, why_not, answer, filt,
+                              decision)
         if tracer is not None and features.image_bgr is not None:
             tracer.log_query(features.image_bgr, result, keypoints=features.keypoints_in_original(),
                              centroid_similarity=route.scores, index=self)
@@ -546,9 +596,20 @@ class Index:
                f"(fitted; at most {routing.auto_max_visit})")
         return Route(order=order, scores=scores, router=routing.router, auto_visit=n_auto, auto_reason=why)
 
+    def _stops_when_verified(self, features: QueryFeatures, route: Route, options: SearchOptions,
+                             answer: "_AnswerOptions") -> bool:
+        """Whether "auto" visiting may stop early: it visits more than one cluster, and answers are verified
+        and calibrated (fused with the bundle's fitted model)."""
+        return (not isinstance(options.visit, int) and route.auto_visit is not None and route.auto_visit > 1
+                and answer.stop_confidence < 1.0 and answer.fuse and self._fusion is not None
+                and self._geometry is not None and answer.config.top_n > 0 and features.n_keypoints > 0)
+
     def _visit(self, features: QueryFeatures, route: Route, options: SearchOptions, budget: Budget,
-               watch: Stopwatch, filt=None) -> ClusterSearch:
-        """Stage 3: descend and score the nearest clusters, as many as ``visit`` and the budget allow."""
+               watch: Stopwatch, filt=None, until=None) -> ClusterSearch:
+        """Stage 3: descend and score the nearest clusters, as many as ``visit`` and the budget allow.
+
+        ``until``: called with the search so far after each cluster but the last; a reason it returns
+        ends the visit there."""
         limit = options.visit_limit(self._n_clusters, route.auto_visit)
         nearest = tuple(int(c) for c in route.order[:limit])
         if self._n_clusters == 1:
@@ -582,6 +643,11 @@ class Index:
             budget.observe_cluster(c, estimated=estimated, actual=hits.postings, ms=(time.perf_counter() - t0) * 1000.0,
                                    nnz=nnz, n_words=n_words, image_count=count)
             visited.append(hits)
+            if until is not None and len(visited) < len(nearest):
+                stop = until(ClusterSearch(tuple(visited), tuple(h.cluster for h in visited), visit_reason=why))
+                if stop:
+                    return ClusterSearch(tuple(visited), tuple(h.cluster for h in visited),
+                                         visit_reason=f"{why}; {stop} after {len(visited)} of {len(nearest)}")
         short = budget.limited and len(visited) < len(nearest)
         if short:
             why += f"; the {options.budget_ms:g} ms budget allowed {len(visited)} of {len(nearest)}"
@@ -637,7 +703,7 @@ class Index:
         return idx[order], sc[order]
 
     def _verify(self, features: QueryFeatures, search: ClusterSearch, candidates: Candidates, config: VerifyConfig,
-                budget: Budget) -> tuple[Optional[Verification], Optional[str]]:
+                budget: Budget, known: Optional[dict] = None) -> tuple[Optional[Verification], Optional[str]]:
         """Stage 5: geometric verification of the top candidates, in rank order, while the budget lasts."""
         if self._geometry is None:
             return None, ("this bundle has no geometric records (format 1.0): answers are not verified; "
@@ -652,44 +718,55 @@ class Index:
             return None, f"the {budget.budget_ms:g} ms budget was spent before verification"
         words = {h.cluster: h.query_words for h in search.visited}
         q = VerifyQuery(np.asarray(features.keypoints[:, :2], np.float32), words, float(features.scale))
-        return verify(q, candidates.image_indices, self._geometry, config, deadline=budget.deadline), None
+        return verify(q, candidates.image_indices, self._geometry, config, deadline=budget.deadline, known=known), None
+
+    def _decide(self, features: QueryFeatures, candidates: Candidates, verification: Optional[Verification],
+                options: SearchOptions, answer: "_AnswerOptions") -> _Decision:
+        """The top hits and the place they vote for, fused with the verification when the bundle has a fitted
+        model (then the confidence is calibrated)."""
+        calibrated = False
+        verified = None
+        idx, scores = candidates.image_indices, candidates.scores
+        inliers = probability = None
+        fused = None
+        if verification is not None:
+            k = verification.checked
+            inliers = np.array([h.inliers for h in verification.hits], np.int64)
+            if answer.fuse and self._fusion is not None and k:
+                m = max(k, min(options.top_k, len(idx)))  # candidates that can still become hits
+                places = [self._bundle.image(int(i)).place for i in idx[:m]]
+                gsim = global_similarity(features.global_descriptor, self._image_descriptors, idx[:m])
+                ev = evidence_of(features.n_keypoints, int(self._local_config.max_features))
+                fused = fuse(places, scores[:m], gsim, inliers, k, ev, self._fusion)
+                head = fused.order
+                padded = np.full(m, -1, np.int64)
+                padded[:k] = inliers
+                idx, scores = idx[:m][head], fused.probability[head]  # a fused result ranks by probability
+                inliers, probability = padded[head], fused.probability[head]
+        hits, place, confidence, votes = self._hits_and_vote(idx, scores, options.top_k, inliers, probability)
+        if fused is not None and fused.place is not None:
+            total = sum(fused.votes.values()) or 1.0
+            place, votes = fused.place, {pl: v / total for pl, v in fused.votes.items()}
+            calibrated = fused.confidence is not None
+            confidence = fused.confidence if calibrated else votes[place]
+        if verification is not None and place is not None:
+            best = [h.inliers or 0 for h in hits if h.place == place and h.inliers is not None]
+            verified = bool(best) and max(best) >= answer.config.min_inliers
+        return _Decision(hits, place, float(confidence), votes, calibrated, verified)
 
     def _answer(self, features: QueryFeatures, search: ClusterSearch, candidates: Candidates,
                 options: SearchOptions, watch: Stopwatch, verification: Optional[Verification] = None,
-                why_not: Optional[str] = None, answer: Optional["_AnswerOptions"] = None, filt=None) -> QueryResult:
-        """Stage 6: the top hits, the place they vote for (fused with the verification when fitted) and,
-        for bundles with place levels, each level's answer."""
+                why_not: Optional[str] = None, answer: Optional["_AnswerOptions"] = None, filt=None,
+                decision: Optional[_Decision] = None) -> QueryResult:
+        """Stage 6: the decision (``_decide``, unless a stop check already made it), abstention below
+        ``min_confidence`` and, for bundles with place levels, each level's answer."""
         answer = answer or _AnswerOptions(self._verify_config, True, None)
-        calibrated = False
         not_sure = None
-        verified = None
         with watch.stage("merge"):
-            idx, scores = candidates.image_indices, candidates.scores
-            inliers = probability = None
-            fused = None
-            if verification is not None:
-                k = verification.checked
-                inliers = np.array([h.inliers for h in verification.hits], np.int64)
-                if answer.fuse and self._fusion is not None and k:
-                    m = max(k, min(options.top_k, len(idx)))  # candidates that can still become hits
-                    places = [self._bundle.image(int(i)).place for i in idx[:m]]
-                    gsim = global_similarity(features.global_descriptor, self._image_descriptors, idx[:m])
-                    ev = evidence_of(features.n_keypoints, int(self._local_config.max_features))
-                    fused = fuse(places, scores[:m], gsim, inliers, k, ev, self._fusion)
-                    head = fused.order
-                    padded = np.full(m, -1, np.int64)
-                    padded[:k] = inliers
-                    idx, scores = idx[:m][head], fused.probability[head]  # a fused result ranks by probability
-                    inliers, probability = padded[head], fused.probability[head]
-            hits, place, confidence, votes = self._hits_and_vote(idx, scores, options.top_k, inliers, probability)
-            if fused is not None and fused.place is not None:
-                total = sum(fused.votes.values()) or 1.0
-                place, votes = fused.place, {pl: v / total for pl, v in fused.votes.items()}
-                calibrated = fused.confidence is not None
-                confidence = fused.confidence if calibrated else votes[place]
-            if verification is not None and place is not None:
-                best = [h.inliers or 0 for h in hits if h.place == place and h.inliers is not None]
-                verified = bool(best) and max(best) >= answer.config.min_inliers
+            if decision is None:
+                decision = self._decide(features, candidates, verification, options, answer)
+            hits, place, confidence, votes = decision.hits, decision.place, decision.confidence, decision.votes
+            calibrated, verified = decision.calibrated, decision.verified
             if answer.min_confidence is not None and place is not None and confidence < answer.min_confidence:
                 not_sure = (f"not sure: confidence {confidence:.2f} is below min_confidence {answer.min_confidence:.2f}"
                             + ("" if calibrated else " (an uncalibrated vote share: this bundle has no fitted confidence)"))

@@ -30,12 +30,16 @@ __all__ = [
     "Stopwatch",
     "DEFAULT_VISIT",
     "AUTO",
+    "DEFAULT_STOP_CONFIDENCE",
     "VISIT_HELP",
     "visit_arg",
 ]
 
 DEFAULT_VISIT = 3  # clusters a query visits on a bundle without fitted routing, when neither `visit` nor `budget_ms` is given
 AUTO = "auto"  # visit=AUTO: the router's margins decide (bundles with fitted routing, format >= 1.2; their default)
+# "auto" stops visiting once the answer is verified and its calibrated confidence is at least this (a probability,
+# so one value means the same on every bundle; 1.0 turns the stop off)
+DEFAULT_STOP_CONFIDENCE = 0.9
 
 
 class Stopwatch:

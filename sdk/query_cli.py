@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--visit", type=visit_arg, default=None, metavar="L|auto", help=VISIT_HELP)
     ap.add_argument("--budget-ms", type=float, default=None, metavar="MS",
                     help="latency budget per query: visit clusters while the next one fits")
+    ap.add_argument("--stop-confidence", type=float, default=None, metavar="P",
+                    help="'auto' visiting stops once the answer is verified at this calibrated confidence "
+                         "(default 0.9; 1.0 visits every 'auto' cluster)")
     ap.add_argument("--metric", choices=("l1", "l2"), default="l1", help="BoW score (default l1, DBoW2-style)")
     ap.add_argument("--model", default=None, metavar="PATH",
                     help="ONNX model, for bundles without an embedded one (must be the bundle's model)")
@@ -121,7 +124,8 @@ def main(argv: Optional[list[str]] = None) -> int:
             for img in args.images:
                 try:
                     res = index.query(img, top_k=args.top_k, visit=args.visit, budget_ms=args.budget_ms,
-                                      tracer=tracer, metric=args.metric, where=where)
+                                      tracer=tracer, metric=args.metric, where=where,
+                                      stop_confidence=args.stop_confidence)
                 except ImageError as exc:
                     failures += 1
                     if args.json:

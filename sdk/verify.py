@@ -321,11 +321,14 @@ def verify(
     config: VerifyConfig,
     *,
     deadline: Optional[float] = None,
+    known: Optional[dict[int, HitVerification]] = None,
 ) -> Verification:
     """Verify the first ``config.top_n`` of ``candidates`` (global image indices, rank order).
 
     Anytime: before each candidate the ``deadline`` (a ``time.perf_counter()`` value) is checked, and the
     stage stops with ``budget_exhausted`` when it has passed; what was verified so far is returned.
+    ``known``: outcomes of this query's earlier calls by image index, reused and extended (a candidate's
+    outcome depends only on the query and the words of its own cluster, so it never changes).
     """
     t0 = time.perf_counter()
     todo = [int(c) for c in list(candidates)[: config.top_n]]
@@ -334,23 +337,32 @@ def verify(
     exhausted = False
     sides: dict[int, _QuerySide] = {}
     for image_index in todo:
+        if known is not None and image_index in known:
+            out.append(known[image_index])
+            continue
         if deadline is not None and time.perf_counter() >= deadline:
             exhausted = True
             break
-        cluster, local = geometry.locate(image_index)
-        qw = query.words.get(cluster)
-        if qw is None or qpts.shape[0] == 0:
-            out.append(HitVerification(image_index, 0, 0, False))
-            continue
-        dpts, dw = geometry.image(cluster, local)
-        side = sides.get(cluster)
-        if side is None:
-            side = sides[cluster] = _QuerySide(qw, geometry.parents(cluster) if config.coarse else None)
-        qi, di = _matches(side, dw, config)
-        mask = fit_model(qpts[qi], dpts[di], config) if qi.size else None
-        if mask is None:
-            out.append(HitVerification(image_index, int(qi.size), 0, False))
-            continue
-        out.append(HitVerification(image_index, int(qi.size), int(mask.sum()), True,
-                                   qpts[qi[mask]].copy(), np.asarray(dpts[di[mask]], np.float32)))
+        out.append(_verify_one(query, qpts, image_index, geometry, config, sides))
+        if known is not None:
+            known[image_index] = out[-1]
     return Verification(tuple(out), len(todo), exhausted, (time.perf_counter() - t0) * 1000.0, config.model, float(query.scale))
+
+
+def _verify_one(query: VerifyQuery, qpts: np.ndarray, image_index: int, geometry: GeometrySource,
+                config: VerifyConfig, sides: dict) -> HitVerification:
+    """One candidate: tentative matches through shared words, then the robust fit."""
+    cluster, local = geometry.locate(image_index)
+    qw = query.words.get(cluster)
+    if qw is None or qpts.shape[0] == 0:
+        return HitVerification(image_index, 0, 0, False)
+    dpts, dw = geometry.image(cluster, local)
+    side = sides.get(cluster)
+    if side is None:
+        side = sides[cluster] = _QuerySide(qw, geometry.parents(cluster) if config.coarse else None)
+    qi, di = _matches(side, dw, config)
+    mask = fit_model(qpts[qi], dpts[di], config) if qi.size else None
+    if mask is None:
+        return HitVerification(image_index, int(qi.size), 0, False)
+    return HitVerification(image_index, int(qi.size), int(mask.sum()), True,
+                           qpts[qi[mask]].copy(), np.asarray(dpts[di[mask]], np.float32))

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from vforest.sdk import Index, QueryError
+from vforest.sdk.query import DEFAULT_STOP_CONFIDENCE
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "examples" / "data"
@@ -126,3 +127,56 @@ def test_threads_sharing_the_routed_index_answer_as_serial(routed):
         serial = [fresh.query(p) for p in paths]
     key = [(r.place, r.clusters_visited, tuple(h.image_index for h in r.hits)) for r in serial]
     assert [(r.place, r.clusters_visited, tuple(h.image_index for h in r.hits)) for r in parallel] == key
+
+
+@pytest.fixture(scope="module")
+def wide(routed, tmp_path_factory):
+    """The same bundle with its "auto" widened to every cluster (the sample's fitted auto visits one), so that
+    the verified stop has clusters to save."""
+    import dataclasses
+
+    from vforest.format import open_bundle, write_bundle
+
+    with open_bundle(routed[0]) as b:
+        content = b.to_content()
+    k = len(content.clusters)
+    n_images = sum(c.image_count for c in content.clusters)
+    content.routing = dataclasses.replace(content.routing, auto_images=n_images, auto_max_visit=k)
+    out = tmp_path_factory.mktemp("wide") / "wide.vfb"
+    write_bundle(out, content, zstd_level=3)
+    with Index.open(out, threads=2) as idx:
+        yield idx
+
+
+def test_auto_stops_once_the_answer_is_verified_and_confident(wide):
+    index = wide
+    assert index.routing.auto_max_visit == index.n_clusters > 1
+    stopped = 0
+    for path, _ in _queries():
+        full = index.query(path, stop_confidence=1.0)  # 1.0: every "auto" cluster
+        assert "stopped" not in full.visit_reason
+        early = index.query(path, stop_confidence=0.05)
+        assert early.clusters_visited == full.clusters_visited[:len(early.clusters_visited)]
+        default = index.query(path)  # stop_confidence=DEFAULT_STOP_CONFIDENCE
+        if len(default.clusters_visited) < len(full.clusters_visited):
+            assert "stopped" in default.visit_reason and default.confidence >= DEFAULT_STOP_CONFIDENCE
+        if len(early.clusters_visited) == len(full.clusters_visited):
+            assert "stopped" not in early.visit_reason
+            continue
+        stopped += 1
+        n = len(early.clusters_visited)
+        assert f"stopped: the answer was verified at confidence {early.confidence:.2f} >= stop_confidence 0.05 " \
+               f"after {n} of {len(full.clusters_visited)}" in early.visit_reason
+        assert early.verified and early.calibrated and early.confidence >= 0.05
+        # stopping gives exactly the answer of visiting those clusters
+        fixed = index.query(path, visit=n)
+        assert [h.image_index for h in early.hits] == [h.image_index for h in fixed.hits]
+        assert early.place == fixed.place and early.confidence == pytest.approx(fixed.confidence)
+    assert stopped, "no sample query visits more than one cluster and verifies: the stop is untested"
+
+
+def test_a_wrong_stop_confidence_is_a_query_error(index):
+    path, _ = _queries()[0]
+    for bad in (0, -0.1, 1.5, True, "high"):
+        with pytest.raises(QueryError, match="stop_confidence must be a number in"):
+            index.query(path, stop_confidence=bad)
