@@ -482,7 +482,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--visit", type=visit_arg, default=None, metavar="L|auto", help=VISIT_HELP)
     p.add_argument("--budget-ms", type=float, default=None)
     p.add_argument("--stop-confidence", type=float, default=None, metavar="P",
-                   help="'auto' visiting stops once the answer is verified at this calibrated confidence (default 0.9)")
+                   help="'auto' visiting stops once the answer is verified at this calibrated confidence and visits "
+                        "one cluster more when nothing is verified (default 0.9; 1.0: neither)")
     p.add_argument("--metric", default="l1", choices=["l1", "l2"])
     p.add_argument("--top-k", type=int, default=None,
                    help="hits per query (default 10; walk protocol: 5, the SDK default its calibration used)")

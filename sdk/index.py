@@ -419,7 +419,8 @@ class Index:
         (default: the bundle's fitted top-N; 0 turns verification off).  ``min_confidence``: answer
         ``place=None`` ("not sure", with ``not_sure_reason``) when the confidence is below it.
         ``stop_confidence``: "auto" visiting stops before its last cluster once the answer is verified
-        with a calibrated confidence at least this (default ``DEFAULT_STOP_CONFIDENCE``; 1.0 never stops).
+        with a calibrated confidence at least this, and visits one cluster more when nothing is verified
+        (default ``DEFAULT_STOP_CONFIDENCE``; 1.0: the route's own count, verification does not steer).
         ``tracer``: a :class:`QueryTracer` to record the query.
         ``where``: only images whose place levels match, e.g. ``{"deck": "4"}``, ``{"deck": ["4", "5"]}``
         or a prior per value ``{"deck": {"4": 0.7, "5": 0.3}}`` (:mod:`vforest.sdk.filters`; bundles built
@@ -511,19 +512,24 @@ class Index:
         known: dict[int, HitVerification] = {}  # verification outcomes, shared by the stop checks and stage 5
         settled: list = []  # the stop check that ended the visit: (clusters, candidates, verification, why_not, decision)
 
-        def verified_enough(partial: ClusterSearch) -> Optional[str]:
-            """After each "auto" cluster but the last: stages 4-6 on what was searched so far."""
+        def verified_enough(partial: ClusterSearch, beyond: bool) -> Optional[str]:
+            """After each "auto" cluster but the last: stages 4-6 on what was searched so far.  Within the
+            route's own count it stops on a verified, confident answer; ``beyond`` it, on any verified one."""
             with watch.stage("merge"):
                 cands = self._merge(features, partial, options, filt)
             with watch.stage("verify"):
                 ver, why = self._verify(features, partial, cands, answer.config, budget, known)
             with watch.stage("merge"):
                 decision = self._decide(features, cands, ver, options, answer)
-            if not (decision.verified and decision.calibrated and decision.confidence >= answer.stop_confidence):
+            if beyond and decision.verified:
+                reason = "stopped: the answer was verified"
+            elif decision.verified and decision.calibrated and decision.confidence >= answer.stop_confidence:
+                reason = (f"stopped: the answer was verified at confidence {decision.confidence:.2f} "
+                          f">= stop_confidence {answer.stop_confidence:.2f}")
+            else:
                 return None
             settled.append((len(partial.visited), cands, ver, why, decision))
-            return (f"stopped: the answer was verified at confidence {decision.confidence:.2f} "
-                    f">= stop_confidence {answer.stop_confidence:.2f}")
+            return reason
 
         until = verified_enough if self._stops_when_verified(features, route, options, answer) else None
         search = self._visit(features, route, options, budget, watch, filt, until)
@@ -594,13 +600,14 @@ class Index:
         n_auto = auto_visit_count(scores[order], kth_best(routed.image_scores, routing.auto_images), routing.auto_max_visit)
         why = (f"auto: the {n_auto} cluster(s) holding the {routing.auto_images} best-ranked images "
                f"(fitted; at most {routing.auto_max_visit})")
-        return Route(order=order, scores=scores, router=routing.router, auto_visit=n_auto, auto_reason=why)
+        return Route(order=order, scores=scores, router=routing.router, auto_visit=n_auto, auto_reason=why,
+                     auto_max_visit=routing.auto_max_visit)
 
     def _stops_when_verified(self, features: QueryFeatures, route: Route, options: SearchOptions,
                              answer: "_AnswerOptions") -> bool:
-        """Whether "auto" visiting may stop early: it visits more than one cluster, and answers are verified
-        and calibrated (fused with the bundle's fitted model)."""
-        return (not isinstance(options.visit, int) and route.auto_visit is not None and route.auto_visit > 1
+        """Whether "auto" visiting is driven by verification: answers are verified and calibrated (fused
+        with the bundle's fitted model) and there is more than one cluster it could visit."""
+        return (not isinstance(options.visit, int) and route.auto_visit is not None and route.auto_max_visit > 1
                 and answer.stop_confidence < 1.0 and answer.fuse and self._fusion is not None
                 and self._geometry is not None and answer.config.top_n > 0 and features.n_keypoints > 0)
 
@@ -608,9 +615,13 @@ class Index:
                watch: Stopwatch, filt=None, until=None) -> ClusterSearch:
         """Stage 3: descend and score the nearest clusters, as many as ``visit`` and the budget allow.
 
-        ``until``: called with the search so far after each cluster but the last; a reason it returns
-        ends the visit there."""
+        ``until(search so far, beyond)``: called after each cluster but the last; a reason it returns ends
+        the visit there.  With it, "auto" may visit one cluster past the route's own count (``beyond`` is
+        then true; never more than ``auto_max_visit``) when no answer is verified."""
         limit = options.visit_limit(self._n_clusters, route.auto_visit)
+        base = limit
+        if until is not None:
+            limit = max(limit, min(route.auto_max_visit, limit + 1, self._n_clusters))
         nearest = tuple(int(c) for c in route.order[:limit])
         if self._n_clusters == 1:
             why = "a flat bundle: its one cluster"
@@ -644,10 +655,13 @@ class Index:
                                    nnz=nnz, n_words=n_words, image_count=count)
             visited.append(hits)
             if until is not None and len(visited) < len(nearest):
-                stop = until(ClusterSearch(tuple(visited), tuple(h.cluster for h in visited), visit_reason=why))
+                stop = until(ClusterSearch(tuple(visited), tuple(h.cluster for h in visited), visit_reason=why),
+                             len(visited) >= base)
                 if stop:
                     return ClusterSearch(tuple(visited), tuple(h.cluster for h in visited),
                                          visit_reason=f"{why}; {stop} after {len(visited)} of {len(nearest)}")
+        if until is not None and len(visited) > base:
+            why += f"; no answer was verified in the first {base}, so it went on to {len(visited)}"
         short = budget.limited and len(visited) < len(nearest)
         if short:
             why += f"; the {options.budget_ms:g} ms budget allowed {len(visited)} of {len(nearest)}"

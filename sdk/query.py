@@ -37,8 +37,8 @@ __all__ = [
 
 DEFAULT_VISIT = 3  # clusters a query visits on a bundle without fitted routing, when neither `visit` nor `budget_ms` is given
 AUTO = "auto"  # visit=AUTO: the router's margins decide (bundles with fitted routing, format >= 1.2; their default)
-# "auto" stops visiting once the answer is verified and its calibrated confidence is at least this (a probability,
-# so one value means the same on every bundle; 1.0 turns the stop off)
+# "auto" stops visiting once the answer is verified and its calibrated confidence is at least this, and visits one
+# cluster more when nothing is verified (a probability, so one value means the same on every bundle; 1.0: neither)
 DEFAULT_STOP_CONFIDENCE = 0.9
 
 
@@ -178,13 +178,15 @@ class Route:
 
     ``router`` "centroids": the score is the negated distance of the global descriptor to the centroid;
     "images": the best evidence-fused similarity among the cluster's images.  ``auto_visit``: the clusters
-    "auto" visiting takes (None without fitted routing), ``auto_reason`` why."""
+    "auto" visiting takes (None without fitted routing), ``auto_reason`` why; with verification it may stop
+    sooner, or visit one cluster more (never more than ``auto_max_visit``) when nothing is verified."""
 
     order: np.ndarray  # (m,) int64, m <= k (a filter drops clusters without a match)
     scores: np.ndarray  # (k,) float32, cluster order
     router: str = "centroids"
     auto_visit: Optional[int] = None
     auto_reason: str = ""
+    auto_max_visit: int = 1  # the most clusters "auto" visits (fitted)
 
 
 @dataclass(frozen=True)

@@ -40,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="latency budget per query: visit clusters while the next one fits")
     ap.add_argument("--stop-confidence", type=float, default=None, metavar="P",
                     help="'auto' visiting stops once the answer is verified at this calibrated confidence "
-                         "(default 0.9; 1.0 visits every 'auto' cluster)")
+                         "and visits one cluster more when nothing is verified (default 0.9; 1.0: neither)")
     ap.add_argument("--metric", choices=("l1", "l2"), default="l1", help="BoW score (default l1, DBoW2-style)")
     ap.add_argument("--model", default=None, metavar="PATH",
                     help="ONNX model, for bundles without an embedded one (must be the bundle's model)")

@@ -129,10 +129,8 @@ def test_threads_sharing_the_routed_index_answer_as_serial(routed):
     assert [(r.place, r.clusters_visited, tuple(h.image_index for h in r.hits)) for r in parallel] == key
 
 
-@pytest.fixture(scope="module")
-def wide(routed, tmp_path_factory):
-    """The same bundle with its "auto" widened to every cluster (the sample's fitted auto visits one), so that
-    the verified stop has clusters to save."""
+def _twin(routed, tmp_path_factory, name: str, auto_images):
+    """The same bundle with its fitted "auto" rule replaced (the sample's visits one cluster)."""
     import dataclasses
 
     from vforest.format import open_bundle, write_bundle
@@ -141,10 +139,23 @@ def wide(routed, tmp_path_factory):
         content = b.to_content()
     k = len(content.clusters)
     n_images = sum(c.image_count for c in content.clusters)
-    content.routing = dataclasses.replace(content.routing, auto_images=n_images, auto_max_visit=k)
-    out = tmp_path_factory.mktemp("wide") / "wide.vfb"
+    content.routing = dataclasses.replace(content.routing, auto_images=auto_images or n_images, auto_max_visit=k)
+    out = tmp_path_factory.mktemp(name) / f"{name}.vfb"
     write_bundle(out, content, zstd_level=3)
-    with Index.open(out, threads=2) as idx:
+    return out
+
+
+@pytest.fixture(scope="module")
+def wide(routed, tmp_path_factory):
+    """"auto" takes every cluster, so that the verified stop has clusters to save."""
+    with Index.open(_twin(routed, tmp_path_factory, "wide", None), threads=2) as idx:
+        yield idx
+
+
+@pytest.fixture(scope="module")
+def deep(routed, tmp_path_factory):
+    """"auto" takes the best image's cluster but may visit every cluster: room to go on while unverified."""
+    with Index.open(_twin(routed, tmp_path_factory, "deep", 1), threads=2) as idx:
         yield idx
 
 
@@ -180,3 +191,22 @@ def test_a_wrong_stop_confidence_is_a_query_error(index):
     for bad in (0, -0.1, 1.5, True, "high"):
         with pytest.raises(QueryError, match="stop_confidence must be a number in"):
             index.query(path, stop_confidence=bad)
+
+
+def test_auto_goes_on_while_no_answer_is_verified(deep):
+    index = deep
+    went_on = 0
+    for path, _ in _queries():
+        route_only = index.query(path, stop_confidence=1.0)  # the route's own count, no verification
+        res = index.query(path)
+        n, base = len(res.clusters_visited), len(route_only.clusters_visited)
+        assert res.clusters_visited[:base] == route_only.clusters_visited and n <= index.routing.auto_max_visit
+        for j in range(base, n):  # each cluster past the route's own count: nothing verified before it
+            assert not index.query(path, visit=j).verified
+        if n > base:
+            went_on += 1
+            assert f"no answer was verified in the first {base}" in res.visit_reason or \
+                f"stopped: the answer was verified after {n} of" in res.visit_reason
+        if "stopped: the answer was verified after" in res.visit_reason:
+            assert res.verified
+    assert went_on, "no sample query went past its route's count: the extension is untested"
