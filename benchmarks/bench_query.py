@@ -4,6 +4,8 @@
     python benchmarks/bench_query.py --bundle orb=forest.vfb --bundle orb:flat=flat.vfb ...
     python benchmarks/bench_query.py --features rootsift --bundle rootsift=k25.vfb --bundle rootsift:flat=k1.vfb \
         --bundle rootsift:k21=k21.vfb    (a name other than KIND[:flat] adds a configuration)
+    ... --bundle orb:route-only=forest.vfb --query-option orb:route-only:stop_confidence=1.0
+        (keyword arguments of Index.query for one configuration)
 
 * Queries: ie_tower ``split == "query"`` (504 frames); a query is correct at rank 1 when the top
   hit shares its place (label, area).
@@ -93,6 +95,22 @@ def build(workdir: Path, data: Path, model: Path, *, kind: str, k, branching: in
     return out
 
 
+def parse_query_options(specs, ap) -> dict:
+    """``NAME:KEY=VALUE`` items -> {NAME: {KEY: VALUE}}; NAME may itself contain ':'."""
+    out: dict = {}
+    for spec in specs:
+        head, eq, value = spec.partition("=")
+        name, colon, key = head.rpartition(":")
+        if not (eq and colon and name and key):
+            ap.error(f"--query-option {spec!r}: expected NAME:KEY=VALUE")
+        try:
+            parsed = json.loads(value)
+        except ValueError:
+            parsed = value
+        out.setdefault(name, {})[key] = parsed
+    return out
+
+
 def pct(values, q) -> float:
     return float(np.percentile(np.asarray(values, np.float64), q)) if len(values) else float("nan")
 
@@ -107,13 +125,14 @@ def _timings(r) -> dict:
 
 
 def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, warmup: int, model_path=None,
-                    checkpoint=None, cache_bytes: int | None = None) -> dict:
+                    checkpoint=None, cache_bytes: int | None = None, query_options: dict | None = None) -> dict:
     """Every query through every configuration (rotating order); per configuration: stages, R@1.
 
     ``checkpoint(rows)`` is called every 10 queries with the rows so far (a run cut short keeps them)."""
     from vforest.sdk import Index
 
     names = list(configs)
+    opts = query_options or {}
     indexes = {}
     for n in names:
         t0 = time.perf_counter()
@@ -123,7 +142,7 @@ def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, w
               f"k={indexes[n].n_clusters}, {indexes[n].bundle.local_config.kind}", flush=True)
     for src, _ in queries[:warmup]:
         for n in names:
-            indexes[n].query(str(image_root / src), top_k=5)
+            indexes[n].query(str(image_root / src), top_k=5, **opts.get(n, {}))
     stages = {n: {} for n in names}
     correct = {n: 0 for n in names}
     visited = {n: [] for n in names}
@@ -131,7 +150,7 @@ def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, w
     for i, (src, place) in enumerate(queries):
         for j in range(len(names)):
             n = names[(i + j) % len(names)]
-            r = indexes[n].query(str(image_root / src), top_k=5)
+            r = indexes[n].query(str(image_root / src), top_k=5, **opts.get(n, {}))
             for k, v in _timings(r).items():
                 stages[n].setdefault(k, []).append(v)
             correct[n] += bool(r.hits) and r.hits[0].place == place
@@ -205,6 +224,8 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--note", default="", help="free text stored in the JSON")
     ap.add_argument("--cache-mb", type=int, default=None, help="each index's cluster cache (default: the SDK's)")
+    ap.add_argument("--query-option", action="append", default=[], metavar="NAME:KEY=VALUE",
+                    help="a keyword argument of Index.query for configuration NAME (VALUE read as JSON, else text)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "query_features.json")
     args = ap.parse_args(argv)
 
@@ -243,9 +264,15 @@ def main(argv=None) -> int:
         args.out.with_suffix(".md").write_text(markdown(result))
         return result
 
+    options = parse_query_options(args.query_option, ap)
+    for name in options:
+        if name not in configs:
+            ap.error(f"--query-option names {name!r}, which is not a configuration ({', '.join(configs)})")
     rows = run_interleaved(configs, queries, image_root, threads=args.threads, warmup=args.warmup,
                            model_path=args.model if given else None, checkpoint=lambda r: write(r, False),
-                           cache_bytes=None if args.cache_mb is None else args.cache_mb << 20)
+                           cache_bytes=None if args.cache_mb is None else args.cache_mb << 20, query_options=options)
+    for name, row in rows.items():
+        row["query_options"] = options.get(name, {})
     result = write(rows, True)
     print(json.dumps(result["summary"], indent=2))
     print(f"[bench] wrote {args.out} and {args.out.with_suffix('.md')}")
