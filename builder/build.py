@@ -92,6 +92,7 @@ class BuildConfig:
     orb_scale_factor: Optional[float] = None  # ORB only
     orb_n_levels: Optional[int] = None
     orb_fast_threshold: Optional[int] = None
+    view_scales: tuple = ()  # rootsift only: scale-space views, e.g. (1.0, 0.7071, 0.5); () = one view
     whiten: bool = True  # compact only: PCA-whitening learned from the database
     whiten_dim: Optional[int] = None  # compact only: kept dimensions (None: max(32, n_images // 8), see globaldesc)
     whiten_shrink: float = 0.1
@@ -181,6 +182,7 @@ class BuildConfig:
         d.update(max_features=lc.max_features, max_side=lc.max_side)
         if lc.kind == "sift":
             d["rootsift"] = lc.rootsift
+            d["view_scales"] = list(lc.view_scales)
         else:
             d.update(rootsift=None, orb_scale_factor=lc.orb_scale_factor, orb_n_levels=lc.orb_n_levels,
                      orb_fast_threshold=lc.orb_fast_threshold)
@@ -748,6 +750,14 @@ def _clusters_arg(text: str):
     return v
 
 
+def parse_view_scales(text: str) -> tuple[float, ...]:
+    """``--views 1,0.7071,0.5`` -> (1.0, 0.7071, 0.5); the bounds are the bundle's (checked with the config)."""
+    try:
+        return tuple(float(v) for v in str(text).split(","))
+    except ValueError:
+        raise BuildError(f"--views must be comma-separated numbers such as 1,0.7071,0.5, got {text!r}") from None
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="vforest build",
@@ -773,6 +783,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--orb-scale-factor", type=float, default=None, metavar="F", help="orb only: pyramid scale factor")
     p.add_argument("--orb-levels", type=int, default=None, metavar="N", help="orb only: pyramid levels")
     p.add_argument("--orb-fast-threshold", type=int, default=None, metavar="T", help="orb only: FAST threshold")
+    p.add_argument("--views", default=None, metavar="S0,S1,...",
+                   help="rootsift only: scale-space views SIFT runs on, e.g. 1,0.7071,0.5 (first 1, strictly decreasing, "
+                        "at most 4; each view keeps up to --max-features; default: one view)")
     p.add_argument("--no-whiten", action="store_true", help="compact preset without PCA-whitening")
     p.add_argument("--whiten-dim", type=int, default=None, metavar="D")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="processes for feature extraction (default 1)")
@@ -829,6 +842,8 @@ def config_from_args(args) -> BuildConfig:
         v = getattr(args, name, None)
         if v is not None:
             over[attr] = v
+    if getattr(args, "views", None) is not None:
+        over["view_scales"] = parse_view_scales(args.views)
     if getattr(args, "no_rootsift", False):
         over["rootsift"] = False
     if getattr(args, "no_whiten", False):

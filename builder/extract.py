@@ -307,6 +307,15 @@ FEATURE_DEFAULTS = {
 _ORB_ONLY = ("orb_scale_factor", "orb_n_levels", "orb_fast_threshold")
 
 
+def _view_scales(values) -> tuple[float, ...]:
+    """Scale-space views as floats; a lone 1.0 is one view, written as none (the pre-1.4 config)."""
+    try:
+        views = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise BuildError(f"view_scales must be numbers such as (1.0, 0.7071, 0.5), got {values!r}") from None
+    return () if views == (1.0,) else views
+
+
 def local_feature_config(cfg) -> LocalFeatureConfig:
     """The bundle's :class:`LocalFeatureConfig` from a build config's ``features`` and settings.
 
@@ -320,15 +329,18 @@ def local_feature_config(cfg) -> LocalFeatureConfig:
         "max_features": int(cfg.max_features if cfg.max_features is not None else dflt["max_features"]),
         "max_side": int(cfg.max_side if cfg.max_side is not None else dflt["max_side"]),
     }
+    views = _view_scales(getattr(cfg, "view_scales", ()) or ())
     if kind == "rootsift":
         given = [f for f in _ORB_ONLY if getattr(cfg, f) is not None]
         if given:
             raise BuildError(f"{', '.join(given)}: ORB settings, but the features are rootsift (use --features orb)")
         lc = LocalFeatureConfig(kind="sift", rootsift=True if cfg.rootsift is None else bool(cfg.rootsift),
-                                descriptor_dim=128, descriptor_layout="float32", **common)
+                                descriptor_dim=128, descriptor_layout="float32", view_scales=views, **common)
     else:
         if cfg.rootsift is not None:
             raise BuildError("rootsift / --no-rootsift is a SIFT setting; ORB descriptors are binary (drop it, or use --features rootsift)")
+        if views:
+            raise BuildError("view_scales / --views is a SIFT setting; ORB builds its own pyramid (--orb-levels, --orb-scale-factor)")
         orb = {f: (getattr(cfg, f) if getattr(cfg, f) is not None else dflt[f]) for f in _ORB_ONLY}
         lc = LocalFeatureConfig(kind="orb", rootsift=False, descriptor_dim=32, descriptor_layout="bits-u8",
                                 orb_scale_factor=float(orb["orb_scale_factor"]), orb_n_levels=int(orb["orb_n_levels"]),
@@ -512,7 +524,10 @@ class FeatureCache:
         except OSError as exc:
             raise BuildError(f"cannot create the feature cache folder {self.folder}: {exc}") from None
         remove_stale_temporaries_in(self.folder)  # entries of builds that were killed mid-write
-        salt = json.dumps([model.onnx_sha256, asdict(local_config), bool(sift)], sort_keys=True, default=str)
+        lc = asdict(local_config)
+        if not lc.get("view_scales"):
+            lc.pop("view_scales", None)  # one view: the key entries had before format 1.4, so they stay valid
+        salt = json.dumps([model.onnx_sha256, lc, bool(sift)], sort_keys=True, default=str)
         self._salt = hashlib.sha256(salt.encode()).hexdigest()
 
     def _file(self, image: Path) -> Optional[Path]:

@@ -42,7 +42,9 @@ from .testing import BundleParts, zstd_rle_frame
 SEED_SPECS = {  # name -> make_queryable_content kwargs; k3 carries a format 1.2 Routing (k1, k4b2 none: 1.2 without one)
     "k3": dict(n_images=24, n_clusters=3, dim=16, seed=11, branching=4, depth=3, words_per_image=30, routing=True,
                hierarchy=True),
-    "k1": dict(n_images=10, n_clusters=1, dim=8, seed=12, branching=3, depth=2, words_per_image=12),
+    # k1 extracts three scale-space views (format 1.4 view_scales)
+    "k1": dict(n_images=10, n_clusters=1, dim=8, seed=12, branching=3, depth=2, words_per_image=12,
+               view_scales=(1.0, 0.7071, 0.5)),
     "k4b2": dict(n_images=20, n_clusters=4, dim=8, seed=13, branching=2, depth=4, words_per_image=10),
 }
 
@@ -57,7 +59,11 @@ def make_seeds(workdir: Path) -> dict[str, str]:
     for name, kw in SEED_SPECS.items():
         p = workdir / f"seed_{name}.vfb"
         if not p.exists():
-            write_bundle(p, make_queryable_content(**kw), zstd_level=3)
+            kw = dict(kw)
+            views = kw.pop("view_scales", ())
+            content = make_queryable_content(**kw)
+            content.local_config.view_scales = tuple(views)
+            write_bundle(p, content, zstd_level=3)
         out[name] = str(p)
     return out
 
@@ -120,7 +126,10 @@ def mutate_field(rng: np.random.Generator, bp: BundleParts) -> str:
 
 
 def mutate_vector(rng: np.random.Generator, bp: BundleParts) -> str:
-    path = ["model/mean", "model/std"][int(rng.integers(2))]
+    paths = ["model/mean", "model/std"]
+    if any(f.path == "local_config/view_scales" for f in bp.fields()):  # format 1.4 multi-view bundles
+        paths.append("local_config/view_scales")
+    path = paths[int(rng.integers(len(paths)))]
     v = bp.get_field(path)
     j = int(rng.integers(len(v)))
     new = list(v)

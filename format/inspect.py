@@ -63,7 +63,7 @@ def describe(b: Bundle) -> dict[str, Any]:
             "dim": g.dim,
             "whitening": g.whitening_matrix is not None,
         },
-        "local_config": vars(b.local_config),
+        "local_config": {**vars(b.local_config), "view_scales": list(b.local_config.view_scales)},
         "decomposition": {
             "algorithm": d.algorithm,
             "k": d.k,
@@ -161,7 +161,9 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
           f"({lc['descriptor_dim']} bytes, Hamming; binary trees) scale_factor={lc['orb_scale_factor']:g} "
           f"levels={lc['orb_n_levels']} fast_threshold={lc['orb_fast_threshold']}")
     else:
-        p(f"local feats   {lc['kind']} max_features={lc['max_features']} max_side={lc['max_side']} rootsift={lc['rootsift']}")
+        views = ",".join(f"{v:g}" for v in lc.get("view_scales") or (1.0,))
+        p(f"local feats   {lc['kind']} max_features={lc['max_features']} max_side={lc['max_side']} rootsift={lc['rootsift']} "
+          f"views={views}" + (" (scale-space, format 1.4; max_features per view)" if lc.get("view_scales") else ""))
     d = info["decomposition"]
     p(f"decomposition {d['algorithm']} k={d['k']} distance={d['distance']} balance={d['balance']:.3f} distortion={d['distortion']:.4g} seed={d['seed']}")
     p(f"images        {info['n_images']}   clusters {info['n_clusters']}")

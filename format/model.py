@@ -72,6 +72,8 @@ class LocalFeatureConfig:
     ``kind`` "sift" (RootSIFT when ``rootsift``; float32 rows of ``descriptor_dim`` = 128) or
     "orb" (``descriptor_layout`` "bits-u8": rows of ``descriptor_dim`` = 32 bytes, 256 packed bits,
     OpenCV's byte order).  The ``orb_*`` fields are ORB's detector settings (ignored for SIFT).
+    ``view_scales`` (format 1.4, SIFT only): the scale-space views SIFT runs on, relative to the image
+    resized to ``max_side``; empty means that one view alone.
     """
 
     kind: str = "sift"
@@ -85,6 +87,7 @@ class LocalFeatureConfig:
     orb_fast_threshold: int = 20
     orb_edge_threshold: int = 31
     orb_patch_size: int = 31
+    view_scales: tuple[float, ...] = ()  # e.g. (1.0, 0.7071, 0.5); each view keeps at most max_features
 
 
 @dataclass

@@ -821,6 +821,9 @@ class Bundle:
     @_guard("metadata: local_config")
     def _local(self) -> LocalFeatureConfig:
         c = self._table(self._fb.LocalConfig(), "local_config")
+        n_views = int(c.ViewScalesLength())  # 1.4; absent in older bundles: one view
+        if n_views > V.MAX_VIEWS:  # bounded before a value is read
+            raise CorruptBundleError(f"{self.path}: local_config: view_scales has {n_views} views, at most {V.MAX_VIEWS}")
         lc = LocalFeatureConfig(
             kind=self._text(c.Kind(), "local_config.kind") or "sift",  # absent (before 1.1): SIFT
             max_features=int(c.MaxFeatures()),
@@ -833,6 +836,7 @@ class Bundle:
             orb_fast_threshold=int(c.OrbFastThreshold()),
             orb_edge_threshold=int(c.OrbEdgeThreshold()),
             orb_patch_size=int(c.OrbPatchSize()),
+            view_scales=tuple(float(c.ViewScales(j)) for j in range(n_views)),
         )
         self._fail("local_config", check_local_config(lc))
         return lc

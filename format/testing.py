@@ -278,7 +278,7 @@ SCHEMA: dict[str, list[tuple[str, int, str]]] = {
     "GlobalDescriptorConfig": [("preset", 0, "str"), ("distance", 1, "str"), ("l2_normalize", 2, "<B"), ("dim", 3, "<I"),
                                ("whitening_mean_section", 4, "<i"), ("whitening_matrix_section", 5, "<i")],
     "LocalFeatureConfig": [("kind", 0, "str"), ("max_features", 1, "<I"), ("max_side", 2, "<I"), ("rootsift", 3, "<B"),
-                           ("descriptor_dim", 4, "<I")],
+                           ("descriptor_dim", 4, "<I"), ("view_scales", 11, "vec<d")],
     "Decomposition": [("algorithm", 0, "str"), ("k", 1, "<I"), ("distance", 2, "str"), ("centroids_section", 3, "<i"),
                       ("cluster_sizes_section", 4, "<i"), ("balance", 5, "<d"), ("distortion", 6, "<d"), ("seed", 7, "<q")],
     "VocabularyTree": [("branching", 0, "<I"), ("depth", 1, "<I"), ("n_nodes", 2, "<I"), ("n_words", 3, "<I"),

@@ -297,11 +297,31 @@ LOCAL_FEATURE_KINDS = {"sift": ("float32", 128), "orb": ("bits-u8", 32)}
 TREE_OF_LAYOUT = {"float32": ("float", "<f2"), "bits-u8": ("binary", "|u1")}
 
 
+#: Most scale-space views a local-feature config may ask for (format 1.4).
+MAX_VIEWS = 4
+
+
+def check_view_scales(scales: Sequence[float]) -> Optional[str]:
+    """At most ``MAX_VIEWS`` scales, each finite and in (0, 1], the first 1.0, strictly decreasing (or none)."""
+    if len(scales) > MAX_VIEWS:
+        return f"view_scales has {len(scales)} views, at most {MAX_VIEWS}"
+    vals = [float(v) for v in scales]
+    shown = ", ".join(f"{v:g}" for v in vals)
+    if not all(math.isfinite(v) and 0.0 < v <= 1.0 for v in vals):
+        return f"view_scales ({shown}): every scale must be finite and in (0, 1]"
+    if vals and vals[0] != 1.0:
+        return f"view_scales ({shown}): the first view must be 1.0 (the image resized to max_side)"
+    if any(b >= a for a, b in zip(vals, vals[1:])):
+        return f"view_scales ({shown}): scales must be strictly decreasing"
+    return None
+
+
 def check_local_config(lc) -> Optional[str]:
     """A :class:`~vforest.format.model.LocalFeatureConfig` that the SDK can extract exactly like the builder.
 
     The kind fixes the descriptor layout and width; an ORB config with SIFT settings (RootSIFT, a
-    float layout, 128-D) is refused, and so is a SIFT config with a bit layout.
+    float layout, 128-D) is refused, and so is a SIFT config with a bit layout; so are view scales
+    outside :func:`check_view_scales`'s bounds, and any view scales on ORB.
     """
     kind = lc.kind
     if kind not in LOCAL_FEATURE_KINDS:
@@ -317,6 +337,12 @@ def check_local_config(lc) -> Optional[str]:
         return f"max_features={lc.max_features} outside 1..{MAX_LOCAL_FEATURES}"
     if not 16 <= int(lc.max_side) <= MAX_LOCAL_SIDE:
         return f"max_side={lc.max_side} outside 16..{MAX_LOCAL_SIDE} pixels"
+    views = tuple(getattr(lc, "view_scales", ()) or ())
+    problem = check_view_scales(views)
+    if problem:
+        return problem
+    if kind == "orb" and views:
+        return "view_scales is a SIFT setting; ORB builds its own pyramid (orb_n_levels, orb_scale_factor)"
     if kind == "orb":
         if not (1.0 < float(lc.orb_scale_factor) <= 4.0):
             return f"orb_scale_factor={lc.orb_scale_factor} outside (1, 4]"

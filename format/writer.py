@@ -511,6 +511,8 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
     # --- local feature config
     kind = _str(b, lc.kind)
     layout = _str(b, lc.descriptor_layout)
+    views = [float(v) for v in (lc.view_scales or ())]
+    views_vec = b.CreateNumpyVector(np.asarray(views, dtype="<f8")) if views else None  # one view: nothing written
     fbLocal.Start(b)
     fbLocal.AddKind(b, kind)
     fbLocal.AddMaxFeatures(b, int(lc.max_features))
@@ -524,6 +526,8 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
         fbLocal.AddOrbFastThreshold(b, int(lc.orb_fast_threshold))
         fbLocal.AddOrbEdgeThreshold(b, int(lc.orb_edge_threshold))
         fbLocal.AddOrbPatchSize(b, int(lc.orb_patch_size))
+    if views_vec is not None:
+        fbLocal.AddViewScales(b, views_vec)
     local_off = fbLocal.End(b)
 
     # --- decomposition

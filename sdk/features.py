@@ -1,8 +1,9 @@
 """Image decoding and feature extraction shared by the builder and the runtime.
 
 Both sides must extract features the same way, so this module is the one place
-that decodes images, extracts local features (RootSIFT or ORB: :func:`make_extractor`
-picks the bundle's kind) and prepares CNN input.  Only numpy and OpenCV are used.
+that decodes images, extracts local features (RootSIFT, optionally over scale-space views, or
+ORB: :func:`make_extractor` picks the bundle's kind) and prepares CNN input.  Only numpy and
+OpenCV are used.
 """
 
 from __future__ import annotations
@@ -209,8 +210,20 @@ class OrbExtractor:
         return LocalFeatures(_keypoint_rows(kps, scale), np.ascontiguousarray(desc, dtype=np.uint8), scale)
 
 
+def scale_view(grey: np.ndarray, s: float) -> np.ndarray:
+    """The scale-space view ``s`` (format 1.4) of the first view's grey image; ``s == 1.0`` is that image."""
+    if s == 1.0:
+        return grey
+    h, w = grey.shape[:2]
+    return cv2.resize(grey, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+
+
 class SiftExtractor:
-    """OpenCV SIFT with a feature cap, a maximum side and optional RootSIFT."""
+    """OpenCV SIFT with a feature cap, a maximum side, optional RootSIFT and optional scale-space views.
+
+    With ``view_scales`` SIFT runs on each view with the same settings and the features of all views
+    are returned together, view by view, their keypoints in the same frame as those of the first view.
+    """
 
     def __init__(self, config: LocalFeatureConfig):
         self.config = _checked(config, "sift")
@@ -219,14 +232,21 @@ class SiftExtractor:
     def extract(self, bgr: np.ndarray) -> LocalFeatures:
         small, scale = resize_max_side(bgr, self.config.max_side)
         grey = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
-        kps, desc = self._sift.detectAndCompute(grey, None)
-        if desc is None or len(kps) == 0:
+        rows, descs = [], []
+        for s in self.config.view_scales or (1.0,):
+            kps, desc = self._sift.detectAndCompute(scale_view(grey, float(s)), None)
+            if desc is None or len(kps) == 0:
+                continue
+            kps, desc = _strongest(kps, desc, self.config.max_features)  # each view keeps at most max_features
+            rows.append(_keypoint_rows(kps, scale * float(s)))  # / s: the first view's frame; / scale: the original's
+            descs.append(desc.astype(np.float32, copy=False))
+        if not rows:
             return LocalFeatures(np.zeros((0, 4), np.float32), np.zeros((0, 128), np.float32), scale)
-        kps, desc = _strongest(kps, desc, self.config.max_features)
-        desc = desc.astype(np.float32, copy=False)
+        desc = descs[0] if len(descs) == 1 else np.concatenate(descs)
         if self.config.rootsift:
             desc = rootsift(desc)
-        return LocalFeatures(_keypoint_rows(kps, scale), np.ascontiguousarray(desc, dtype=np.float32), scale)
+        keypoints = rows[0] if len(rows) == 1 else np.concatenate(rows)
+        return LocalFeatures(keypoints, np.ascontiguousarray(desc, dtype=np.float32), scale)
 
 
 def rootsift(desc: np.ndarray) -> np.ndarray:

@@ -105,8 +105,35 @@ class LocalFeatureConfig(object):
             return self._tab.Get(flatbuffers.number_types.Uint32Flags, o + self._tab.Pos)
         return 31
 
+    # LocalFeatureConfig
+    def ViewScales(self, j):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(26))
+        if o != 0:
+            a = self._tab.Vector(o)
+            return self._tab.Get(flatbuffers.number_types.Float64Flags, a + flatbuffers.number_types.UOffsetTFlags.py_type(j * 8))
+        return 0
+
+    # LocalFeatureConfig
+    def ViewScalesAsNumpy(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(26))
+        if o != 0:
+            return self._tab.GetVectorAsNumpy(flatbuffers.number_types.Float64Flags, o)
+        return 0
+
+    # LocalFeatureConfig
+    def ViewScalesLength(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(26))
+        if o != 0:
+            return self._tab.VectorLen(o)
+        return 0
+
+    # LocalFeatureConfig
+    def ViewScalesIsNone(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(26))
+        return o == 0
+
 def LocalFeatureConfigStart(builder):
-    builder.StartObject(11)
+    builder.StartObject(12)
 
 def Start(builder):
     LocalFeatureConfigStart(builder)
@@ -176,6 +203,18 @@ def LocalFeatureConfigAddOrbPatchSize(builder, orbPatchSize):
 
 def AddOrbPatchSize(builder, orbPatchSize):
     LocalFeatureConfigAddOrbPatchSize(builder, orbPatchSize)
+
+def LocalFeatureConfigAddViewScales(builder, viewScales):
+    builder.PrependUOffsetTRelativeSlot(11, flatbuffers.number_types.UOffsetTFlags.py_type(viewScales), 0)
+
+def AddViewScales(builder, viewScales):
+    LocalFeatureConfigAddViewScales(builder, viewScales)
+
+def LocalFeatureConfigStartViewScalesVector(builder, numElems):
+    return builder.StartVector(8, numElems, 8)
+
+def StartViewScalesVector(builder, numElems):
+    return LocalFeatureConfigStartViewScalesVector(builder, numElems)
 
 def LocalFeatureConfigEnd(builder):
     return builder.EndObject()
