@@ -11,7 +11,7 @@ For each dataset in ``../shared/datasets`` (ie_tower given and cross-clip, ukben
 * **the paper's systems, approximated**: BoW [3] = the flat bundle ranked by BoW alone (``global_weight=0``); HDE [40]
   = the flat bundle with the SDK's merge, SIFT BoW and the CNN descriptor in one ranking (HDE proper embeds both
   in one Hamming index; this shares only the idea of one index over local + global evidence); DCNN-vForest = the
-  forest.  SSMV-BoW [24] (multi-scale SIFT views) needs a multi-scale extractor the SDK does not have: not run;
+  forest.  SSMV-BoW [24] (multi-scale SIFT views, format 1.4 ``--views``) is ``benchmarks/eval_systems.py``'s;
 * **R@1 and the search stage** for flat BoW and the forest at visit = 1, 2, 3 and "auto" (the default),
   interleaved query by query in one run (``evaluate_searches``), with the SDK's defaults otherwise
   (verification on), each index with a cluster cache that holds all of it (``--cache-mb``; the decoded forest
