@@ -245,14 +245,20 @@ def replot(results: Path) -> None:
     plot(json.loads((results / "eval_routing.json").read_text()), results)
 
 
-def main() -> None:
-    global REUSE, CACHE_BYTES
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_bundle_arguments(ap: argparse.ArgumentParser) -> None:
+    """--out, --model, --workdir, --feature-cache: where the bundle benchmarks write and build (shared by
+    eval_systems.py)."""
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     ap.add_argument("--model", default="/tmp/vforest_cache/eval_effnet_gem.onnx",
                     help="ONNX model (python benchmarks/eval_common.py effnet_gem exports it)")
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/vforest_cache/eval_routing"))
     ap.add_argument("--feature-cache", type=Path, default=Path("/tmp/vforest_cache/features"))
+
+
+def main() -> None:
+    global REUSE, CACHE_BYTES
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_bundle_arguments(ap)
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--reuse", action="store_true", help="do not rebuild bundles already in --workdir")
     ap.add_argument("--cache-mb", type=int, default=CACHE_BYTES >> 20, help="each index's cluster cache (MB)")

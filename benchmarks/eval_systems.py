@@ -207,11 +207,7 @@ def markdown(data: dict, meta: dict) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
-    ap.add_argument("--model", default="/tmp/vforest_cache/eval_effnet_gem.onnx",
-                    help="ONNX model (python benchmarks/eval_common.py effnet_gem exports it)")
-    ap.add_argument("--workdir", type=Path, default=Path("/tmp/vforest_cache/eval_routing"))
-    ap.add_argument("--feature-cache", type=Path, default=Path("/tmp/vforest_cache/features"))
+    eval_routing.add_bundle_arguments(ap)
     ap.add_argument("--workers", type=int, default=2, help="extraction processes of the multi-view builds")
     ap.add_argument("--limit", type=int, default=None, help="at most this many queries per protocol (smoke runs)")
     ap.add_argument("--rebuild-ssmv", action="store_true", help="rebuild the multi-view bundles even when present")
