@@ -52,7 +52,7 @@ from vforest.sdk.query import (
 )
 from vforest.sdk.fusion import FusionModel, evidence_of, fuse, global_similarity
 from vforest.sdk.result import Hit, QueryResult, StageTimings
-from vforest.sdk.verify import BundleGeometry, HitVerification, Verification, VerifyConfig, VerifyQuery, verify
+from vforest.sdk.verify import BundleGeometry, Verification, VerifyConfig, VerifyMemo, VerifyQuery, verify
 from vforest.sdk.routing import ImageRouter, auto_visit_count, distances_to, kth_best, nearest_first
 from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, hybrid_merge
 from vforest.sdk.vocabulary import bow_vector, prepare_tree, quantize, score_cluster
@@ -509,7 +509,7 @@ class Index:
         budget = Budget(options.budget_ms, features.started, self._cost)
         with watch.stage("routing"):
             route = self._route(features, filt, options.exclude)
-        known: dict[int, HitVerification] = {}  # verification outcomes, shared by the stop checks and stage 5
+        memo = VerifyMemo()  # shared by the stop checks and stage 5
         settled: list = []  # the stop check that ended the visit: (clusters, candidates, verification, why_not, decision)
 
         def verified_enough(partial: ClusterSearch, beyond: bool) -> Optional[str]:
@@ -518,7 +518,7 @@ class Index:
             with watch.stage("merge"):
                 cands = self._merge(features, partial, options, filt)
             with watch.stage("verify"):
-                ver, why = self._verify(features, partial, cands, answer.config, budget, known)
+                ver, why = self._verify(features, partial, cands, answer.config, budget, memo)
             with watch.stage("merge"):
                 decision = self._decide(features, cands, ver, options, answer)
             if beyond and decision.verified:
@@ -539,7 +539,7 @@ class Index:
             with watch.stage("merge"):
                 candidates = self._merge(features, search, options, filt)
             with watch.stage("verify"):
-                verification, why_not = self._verify(features, search, candidates, answer.config, budget, known)
+                verification, why_not = self._verify(features, search, candidates, answer.config, budget, memo)
             decision = None
         result = self._answer(features, search, candidates, options, watch, verification, why_not, answer, filt,
                               decision)
@@ -717,7 +717,7 @@ class Index:
         return idx[order], sc[order]
 
     def _verify(self, features: QueryFeatures, search: ClusterSearch, candidates: Candidates, config: VerifyConfig,
-                budget: Budget, known: Optional[dict] = None) -> tuple[Optional[Verification], Optional[str]]:
+                budget: Budget, memo: Optional[VerifyMemo] = None) -> tuple[Optional[Verification], Optional[str]]:
         """Stage 5: geometric verification of the top candidates, in rank order, while the budget lasts."""
         if self._geometry is None:
             return None, ("this bundle has no geometric records (format 1.0): answers are not verified; "
@@ -732,7 +732,7 @@ class Index:
             return None, f"the {budget.budget_ms:g} ms budget was spent before verification"
         words = {h.cluster: h.query_words for h in search.visited}
         q = VerifyQuery(np.asarray(features.keypoints[:, :2], np.float32), words, float(features.scale))
-        return verify(q, candidates.image_indices, self._geometry, config, deadline=budget.deadline, known=known), None
+        return verify(q, candidates.image_indices, self._geometry, config, deadline=budget.deadline, memo=memo), None
 
     def _decide(self, features: QueryFeatures, candidates: Candidates, verification: Optional[Verification],
                 options: SearchOptions, answer: "_AnswerOptions") -> _Decision:

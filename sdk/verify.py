@@ -113,6 +113,16 @@ class Verification:
         return {h.image_index: h.inliers for h in self.hits}
 
 
+@dataclass
+class VerifyMemo:
+    """What one query's verify calls share: each candidate's outcome and each cluster's query side.  Both
+    depend only on the query and that cluster's words, so a later call (another stop check, stage 5)
+    reuses them instead of recomputing."""
+
+    outcomes: dict = field(default_factory=dict)  # image index -> HitVerification
+    sides: dict = field(default_factory=dict)  # cluster -> _QuerySide
+
+
 class GeometrySource(Protocol):
     """Where verification reads database geometry (``BundleGeometry`` reads a bundle)."""
 
@@ -321,31 +331,29 @@ def verify(
     config: VerifyConfig,
     *,
     deadline: Optional[float] = None,
-    known: Optional[dict[int, HitVerification]] = None,
+    memo: Optional[VerifyMemo] = None,
 ) -> Verification:
     """Verify the first ``config.top_n`` of ``candidates`` (global image indices, rank order).
 
     Anytime: before each candidate the ``deadline`` (a ``time.perf_counter()`` value) is checked, and the
     stage stops with ``budget_exhausted`` when it has passed; what was verified so far is returned.
-    ``known``: outcomes of this query's earlier calls by image index, reused and extended (a candidate's
-    outcome depends only on the query and the words of its own cluster, so it never changes).
+    ``memo``: this query's earlier calls' work, reused and extended.
     """
     t0 = time.perf_counter()
     todo = [int(c) for c in list(candidates)[: config.top_n]]
     qpts = np.asarray(query.points, np.float32).reshape(-1, 2)
     out: list[HitVerification] = []
     exhausted = False
-    sides: dict[int, _QuerySide] = {}
+    memo = memo if memo is not None else VerifyMemo()
     for image_index in todo:
-        if known is not None and image_index in known:
-            out.append(known[image_index])
+        if image_index in memo.outcomes:
+            out.append(memo.outcomes[image_index])
             continue
         if deadline is not None and time.perf_counter() >= deadline:
             exhausted = True
             break
-        out.append(_verify_one(query, qpts, image_index, geometry, config, sides))
-        if known is not None:
-            known[image_index] = out[-1]
+        out.append(_verify_one(query, qpts, image_index, geometry, config, memo.sides))
+        memo.outcomes[image_index] = out[-1]
     return Verification(tuple(out), len(todo), exhausted, (time.perf_counter() - t0) * 1000.0, config.model, float(query.scale))
 
 
