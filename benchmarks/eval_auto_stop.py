@@ -28,6 +28,7 @@ CACHE_BYTES = 256 << 20  # each index keeps all its decoded clusters: the search
 
 
 def main(argv=None) -> int:
+    from eval_routing import data_root
     from vforest.builder.datasets import load_dataset
     from vforest.sdk.query import DEFAULT_STOP_CONFIDENCE
 
@@ -35,7 +36,7 @@ def main(argv=None) -> int:
     if not argv or any("=" not in a or "," not in a for a in argv):
         sys.exit(__doc__)
     started, load0 = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), os.getloadavg()
-    data = os.environ.get("VFOREST_DATA", str(HERE.parent.parent / "shared" / "datasets"))
+    data = data_root()
     rows = []
     cache: dict = {}
     for item in argv:

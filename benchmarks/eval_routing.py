@@ -49,12 +49,18 @@ REUSE = False  # --reuse: bundles already in the work folder are not rebuilt
 CACHE_BYTES = 256 << 20  # every index keeps all its decoded clusters: the search stage compares search work
 
 
-def build(name: str, protocol: str, k, model: str, workdir: Path, cache: Path, log=print) -> tuple[str, dict]:
-    ds = load_dataset(name, os.environ.get("VFOREST_DATA", str(ROOT.parent / "shared" / "datasets")), protocol=protocol)
+def data_root() -> str:
+    return os.environ.get("VFOREST_DATA", str(ROOT.parent / "shared" / "datasets"))
+
+
+def build(name: str, protocol: str, k, model: str, workdir: Path, cache: Path, log=print, tag: str = "",
+          **config) -> tuple[str, dict]:
+    """``{name}_k{k}{tag}.vfb`` in ``workdir``; ``config``: further BuildConfig settings (e.g. view_scales)."""
+    ds = load_dataset(name, data_root(), protocol=protocol)
     csv_path = workdir / f"{name}.csv"
     if not csv_path.exists():
         write_build_csv(ds, csv_path)
-    out = workdir / f"{name}_k{k}.vfb"
+    out = workdir / f"{name}_k{k}{tag}.vfb"
     if REUSE and out.exists():
         from vforest.format import open_bundle
 
@@ -65,7 +71,7 @@ def build(name: str, protocol: str, k, model: str, workdir: Path, cache: Path, l
                           "stages": {}}
     t0 = time.perf_counter()
     rep = build_bundle(ds.image_root, out, metadata_csv=csv_path, model_path=model,
-                       config=BuildConfig(clusters=k, zstd_level=3), progress=False, feature_cache=cache)
+                       config=BuildConfig(clusters=k, zstd_level=3, **config), progress=False, feature_cache=cache)
     log(f"built {out.name}: k={rep.k} in {time.perf_counter() - t0:.0f} s")
     return str(out), {"k": rep.k, "routing": rep.routing, "bytes": rep.bundle_bytes, "stages": rep.stages}
 
@@ -139,7 +145,7 @@ def run(out: Path, model: str, workdir: Path, cache: Path, limit: int | None, lo
         twin = centroid_twin(forest) if forest_info["k"] > 1 else None
         builds[name] = {"flat": flat_info, "forest": forest_info}
         for p in protocols:
-            ds = load_dataset(name, os.environ.get("VFOREST_DATA", str(ROOT.parent / "shared" / "datasets")), protocol=p)
+            ds = load_dataset(name, data_root(), protocol=p)
             if limit:
                 ds = ds.limit(limit) if hasattr(ds, "limit") else ds
             curves[f"{name} {p}"] = reach_curves(ds, forest, describe_cache)

@@ -42,8 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import eval_routing  # noqa: E402
-from vforest.builder.build import BuildConfig, build_bundle  # noqa: E402
-from vforest.builder.datasets import load_dataset, write_build_csv  # noqa: E402
+from vforest.builder.datasets import load_dataset  # noqa: E402
 from vforest.builder.evaluation import evaluate_searches  # noqa: E402
 from vforest.format import open_bundle  # noqa: E402
 
@@ -89,10 +88,6 @@ there verification reorders nothing and the "BoW order kept" rows answer as the 
 """
 
 
-def _data_root() -> str:
-    return os.environ.get("VFOREST_DATA", str(ROOT.parent / "shared" / "datasets"))
-
-
 def _bundle_info(path: Path, how: str) -> dict:
     with open_bundle(path) as b:
         rep = json.loads(b.build_report_json)
@@ -103,25 +98,18 @@ def _bundle_info(path: Path, how: str) -> dict:
 
 def ssmv_bundle(name: str, protocol: str, model: str, workdir: Path, cache: Path, workers: int, rebuild: bool,
                 log=print) -> dict:
-    """The multi-view flat bundle of ``name``: eval_routing's BuildConfig (k = 1, zstd 3) plus the views."""
+    """The multi-view flat bundle of ``name``: eval_routing's build (k = 1) plus the views."""
     out = workdir / f"{name}_k1_ssmv.vfb"
     if out.exists() and not rebuild:
         with open_bundle(out) as b:
             if tuple(b.local_config.view_scales) == SSMV_VIEWS:
                 log(f"reused {out.name}")
                 return _bundle_info(out, "reused")
-    ds = load_dataset(name, _data_root(), protocol=protocol)
-    csv_path = workdir / f"{name}.csv"
-    if not csv_path.exists():
-        write_build_csv(ds, csv_path)
     t0 = time.perf_counter()
     # the worker count cannot change the bundle (builder/build.py); it only shortens the extraction
-    rep = build_bundle(ds.image_root, out, metadata_csv=csv_path, model_path=model,
-                       config=BuildConfig(clusters=1, zstd_level=3, view_scales=SSMV_VIEWS, workers=workers),
-                       progress=False, feature_cache=cache)
-    secs = time.perf_counter() - t0
-    log(f"built {out.name}: {rep.n_images} images, {sum(rep.descriptors_per_cluster)} descriptors in {secs:.0f} s")
-    return {**_bundle_info(out, "built"), "build_s": round(secs, 1)}
+    eval_routing.build(name, protocol, 1, model, workdir, cache, log, tag="_ssmv", view_scales=SSMV_VIEWS,
+                       workers=workers)
+    return {**_bundle_info(out, "built"), "build_s": round(time.perf_counter() - t0, 1)}
 
 
 def existing_bundle(name: str, protocol: str, k, model: str, workdir: Path, cache: Path, log=print) -> dict:
@@ -145,7 +133,7 @@ def run(model: str, workdir: Path, cache: Path, workers: int, limit, rebuild: bo
                 (HDE, flat, {}), (SSMV, ssmv, {"global_weight": 0.0}),
                 (SSMV_KEPT, ssmv, {"global_weight": 0.0, "fuse": False}), (FOREST, forest, {})]
         for p in protocols:
-            ds = load_dataset(name, _data_root(), protocol=p).limit(limit)
+            ds = load_dataset(name, eval_routing.data_root(), protocol=p).limit(limit)
             t0 = time.perf_counter()
             res = evaluate_searches(ds, [(b["path"], kw) for _, b, kw in runs], top_k=10,
                                     describe_cache=describe_cache, cache_bytes=CACHE_BYTES)
