@@ -40,6 +40,9 @@ from .testing import BundleParts, zstd_rle_frame
 
 # --------------------------------------------------------------------------- seeds
 SEED_SPECS = {  # name -> make_queryable_content kwargs; k3 carries a format 1.2 Routing (k1, k4b2 none: 1.2 without one)
+    # k2g: every cluster hosts guests with geometry (format 1.5 Cluster.guests); named to sort before k3, so the
+    # cases of the regression tests below keep their seeds
+    "k2g": dict(n_images=16, n_clusters=2, dim=8, seed=14, branching=3, depth=3, words_per_image=12, guests=3),
     "k3": dict(n_images=24, n_clusters=3, dim=16, seed=11, branching=4, depth=3, words_per_image=30, routing=True,
                hierarchy=True),
     # k1 extracts three scale-space views (format 1.4 view_scales)
@@ -299,9 +302,12 @@ def mutate_tree(rng: np.random.Generator, bp: BundleParts) -> str:
 
 def mutate_inverted(rng: np.random.Generator, bp: BundleParts) -> str:
     c = int(rng.integers(_cluster_count(bp)))
-    oi = int(bp.get_field(f"clusters/{c}/inverted/offsets_section"))
-    ii = int(bp.get_field(f"clusters/{c}/inverted/images_section"))
-    wi = int(bp.get_field(f"clusters/{c}/inverted/weights_section"))
+    p = f"clusters/{c}/"
+    if any(f.path == p + "guests/inverted/offsets_section" for f in bp.fields()) and rng.random() < 0.5:
+        p += "guests/"  # format 1.5: the cluster's guests' postings and norms (over guest-local indices)
+    oi = int(bp.get_field(f"{p}inverted/offsets_section"))
+    ii = int(bp.get_field(f"{p}inverted/images_section"))
+    wi = int(bp.get_field(f"{p}inverted/weights_section"))
     off, img, w = bp.array(oi), bp.array(ii), bp.array(wi)
     choice = int(rng.integers(5))
     if choice == 0 and img.size > 1:
@@ -317,7 +323,7 @@ def mutate_inverted(rng: np.random.Generator, bp: BundleParts) -> str:
         w[j] = w[j] * np.float32(rng.choice([1.01, 0.5, -1.0, 0.0]))
         what = f"weights[{j}] rescaled"
     elif choice == 3:
-        ni = f"clusters/{c}/norms_l{int(rng.integers(1, 3))}_section"
+        ni = f"{p}norms_l{int(rng.integers(1, 3))}_section"
         k = int(bp.get_field(ni))
         a = bp.array(k)
         if a.size:
@@ -330,7 +336,7 @@ def mutate_inverted(rng: np.random.Generator, bp: BundleParts) -> str:
     bp.set_array(oi, off)
     bp.set_array(ii, img)
     bp.set_array(wi, w)
-    return f"inverted cluster {c}: {what}"
+    return f"inverted cluster {c}{' guests' if p.endswith('guests/') else ''}: {what}"
 
 
 def mutate_bytes(rng: np.random.Generator, bp: BundleParts) -> str:
@@ -408,9 +414,9 @@ def _child_main(args: dict) -> None:  # pragma: no cover - runs in a subprocess
             # "accepted" means every first-use check passed, as inspect's verify requires
             for c in range(idx.n_clusters):
                 idx.bundle.cluster(c)
-                g = idx.bundle.cluster_geometry(c)
-                if g is not None:
-                    g.materialize()  # what verifying a candidate of this cluster decodes
+                for g in (idx.bundle.cluster_geometry(c), idx.bundle.guest_geometry(c)):
+                    if g is not None:
+                        g.materialize()  # what verifying a candidate of this cluster (or a guest of it) decodes
             idx.images  # noqa: B018
             idx.bundle.verification, idx.bundle.hierarchy, idx.bundle.routing  # noqa: B018
             return [h.image_index for h in a.hits], [h.image_index for h in b.hits]

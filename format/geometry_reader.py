@@ -24,12 +24,15 @@ MAX_MODEL_TERMS = 256
 
 
 class GeometryView:
-    """Lazily decoded geometric record of one cluster: blocks are decoded on first use (LRU-cached by the bundle)."""
+    """Lazily decoded geometric record of one cluster's images, or of its guests (format 1.5, ``guests=True``:
+    guest-local indices, the host's words): blocks are decoded on first use (LRU-cached by the bundle)."""
 
     def __init__(self, bundle: "Bundle", cluster: int, units_per_pixel: int, block_images: int, counts: np.ndarray,
-                 points_sections: list[int], words_sections: list[int], n_words: int) -> None:
+                 points_sections: list[int], words_sections: list[int], n_words: int, *, guests: bool = False) -> None:
         self._b = bundle
         self.cluster = cluster
+        self.guests = guests
+        self._where = f"cluster {cluster} guests geometry" if guests else f"cluster {cluster} geometry"
         self.units_per_pixel = units_per_pixel
         self.block_images = block_images
         self.counts = counts
@@ -43,12 +46,15 @@ class GeometryView:
         return int(self._off[-1])
 
     def _block(self, blk: int) -> tuple[np.ndarray, np.ndarray]:
-        b, c = self._b, self.cluster
+        b = self._b
         key = -1 - self._wds[blk]  # decoded words live in the bundle's byte-capped cache, beside the raw sections
+        where = f"{self._where} block {blk}"
+        owner = b._memo.setdefault(f"geoblock{key}", where)  # one block per words section: the cache key is the section
+        if owner != where:
+            raise CorruptBundleError(f"{b.path}: {where}: words section {self._wds[blk]} is also the words of {owner}")
         cached = b._cache.get(key)
         if cached is not None:
-            return b.array(self._pts[blk], f"cluster {c} geometry block {blk} points", dtype="<u2", ndim=2), cached
-        where = f"cluster {c} geometry block {blk}"
+            return b.array(self._pts[blk], f"{where} points", dtype="<u2", ndim=2), cached
         lo = blk * self.block_images
         hi = min(lo + self.block_images, self.counts.shape[0])
         counts = self.counts[lo:hi]
@@ -71,10 +77,11 @@ class GeometryView:
         return pts, b._cache.put(key, words)
 
     def locate(self, local: int) -> tuple[int, int, int]:
-        """(block, start, end): cluster-local image ``local``'s features are rows [start, end) of its block."""
+        """(block, start, end): cluster-local (guest-local) image ``local``'s features are rows [start, end) of its block."""
         local = int(local)
         if not 0 <= local < self.counts.shape[0]:
-            raise IndexError(f"image {local} outside cluster {self.cluster} (0..{self.counts.shape[0] - 1})")
+            what = f"the guests of cluster {self.cluster}" if self.guests else f"cluster {self.cluster}"
+            raise IndexError(f"image {local} outside {what} (0..{self.counts.shape[0] - 1})")
         blk = local // self.block_images
         base = int(self._off[blk * self.block_images])
         return blk, int(self._off[local]) - base, int(self._off[local + 1]) - base
@@ -111,29 +118,47 @@ def _int32_refs(b: "Bundle", fbg: Any, name: str, n_expected: int, where: str) -
 
 def read_cluster_geometry(b: "Bundle", i: int) -> Optional[GeometryView]:
     """Cluster ``i``'s geometric record, or None when the bundle has none (format 1.0)."""
-    c = b._fb_cluster(i)
-    g = c.Geometry()
+    g = b._fb_cluster(i).Geometry()
     if g is None:
         return None
-    where = f"cluster {i} geometry"
     info = b.cluster_info(i)
+    return _geometry_view(b, g, i, info.image_count, info.n_words, guests=False)
+
+
+def read_guest_geometry(b: "Bundle", i: int) -> Optional[GeometryView]:
+    """The geometric record of cluster ``i``'s guests (format 1.5), or None when it has no guests or no record."""
+    info = b.cluster_info(i)  # checks at open: guests have a record exactly when the cluster has one
+    if not info.guest_count:
+        return None
+    guests = b._fb_cluster(i).Guests()
+    g = guests.Geometry() if guests is not None else None
+    if g is None:
+        return None
+    return _geometry_view(b, g, i, info.guest_count, info.n_words, guests=True)
+
+
+def _geometry_view(b: "Bundle", g: Any, i: int, image_count: int, n_words: int, *, guests: bool) -> GeometryView:
+    """A ClusterGeometry table over ``image_count`` images (a cluster's own, or its guests) in words of a tree of
+    ``n_words`` words, every count and reference checked before a block is decoded."""
+    where = f"cluster {i} guests geometry" if guests else f"cluster {i} geometry"
     layout = int(g.Layout())
     if layout != GEOMETRY_LAYOUT:
         raise CorruptBundleError(f"{b.path}: {where}: layout {layout} is not supported (reader knows {GEOMETRY_LAYOUT}); upgrade vforest")
     units, block = int(g.UnitsPerPixel()), int(g.BlockImages())
     if not 1 <= units <= 1024 or not 1 <= block <= 1 << 20:
         raise CorruptBundleError(f"{b.path}: {where}: units_per_pixel {units} / block_images {block} out of range")
-    n_blocks = math.ceil(info.image_count / block)
-    b._declared(g.CountsSection(), f"{where} counts", "<u4", (info.image_count,))  # before a byte is decoded
+    n_blocks = math.ceil(image_count / block)
+    b._declared(g.CountsSection(), f"{where} counts", "<u4", (image_count,))  # before a byte is decoded
     counts = b.array(b._sec_index(g.CountsSection(), f"{where} counts_section"), f"{where} counts", dtype="<u4", ndim=1)
-    if counts.shape != (info.image_count,):
-        raise CorruptBundleError(f"{b.path}: {where}: counts for {counts.shape[0]} images, cluster has {info.image_count}")
+    if counts.shape != (image_count,):
+        what = " guests" if guests else ""
+        raise CorruptBundleError(f"{b.path}: {where}: counts for {counts.shape[0]} images, cluster has {image_count}{what}")
     total = int(counts.astype(np.int64).sum())
     if total != int(g.NFeatures()):
         raise CorruptBundleError(f"{b.path}: {where}: counts add up to {total} features, n_features says {int(g.NFeatures())}")
     pts = _int32_refs(b, g, "PointsSections", n_blocks, where)
     wds = _int32_refs(b, g, "WordsSections", n_blocks, where)
-    return GeometryView(b, i, units, block, counts, pts, wds, info.n_words)
+    return GeometryView(b, i, units, block, counts, pts, wds, n_words, guests=guests)
 
 
 def _strings(b: "Bundle", obj: Any, name: str, where: str) -> tuple[str, ...]:

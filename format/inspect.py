@@ -75,6 +75,7 @@ def describe(b: Bundle) -> dict[str, Any]:
         },
         "n_images": b.n_images,
         "n_clusters": b.n_clusters,
+        "n_guests": b.n_guests,  # format 1.5: images indexed by a cluster besides their own (per cluster: guest_count)
         "clusters": [vars(b.cluster_info(i)) for i in range(b.n_clusters)],
         "sections": [
             {
@@ -166,11 +167,15 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
           f"views={views}" + (" (scale-space, format 1.4; max_features per view)" if lc.get("view_scales") else ""))
     d = info["decomposition"]
     p(f"decomposition {d['algorithm']} k={d['k']} distance={d['distance']} balance={d['balance']:.3f} distortion={d['distortion']:.4g} seed={d['seed']}")
-    p(f"images        {info['n_images']}   clusters {info['n_clusters']}")
-    p(f"  {'cluster':>7} {'start':>8} {'count':>7} {'words':>8} {'nodes':>8} {'postings':>10} {'b':>3} {'L':>3} {'score_mean':>10} {'score_std':>9} {'decoded':>10}")
+    n_guests = info.get("n_guests", 0)
+    guests = f"   guests {n_guests} ({n_guests / max(info['n_images'], 1):.2f} per image, boundary redundancy)" if n_guests else ""
+    p(f"images        {info['n_images']}   clusters {info['n_clusters']}{guests}")
+    p(f"  {'cluster':>7} {'start':>8} {'count':>7} {'guests':>7} {'words':>8} {'nodes':>8} {'postings':>10} {'b':>3} {'L':>3} "
+      f"{'score_mean':>10} {'score_std':>9} {'decoded':>10}")
     for i, c in enumerate(info["clusters"]):
-        p(f"  {i:>7} {c['image_start']:>8} {c['image_count']:>7} {c['n_words']:>8} {c['n_nodes']:>8} {c['nnz']:>10} "
-          f"{c['branching']:>3} {c['depth']:>3} {c['score_mean']:>10.4g} {c['score_std']:>9.4g} {_human(c['decoded_bytes']):>10}")
+        p(f"  {i:>7} {c['image_start']:>8} {c['image_count']:>7} {c.get('guest_count', 0):>7} {c['n_words']:>8} {c['n_nodes']:>8} "
+          f"{c['nnz']:>10} {c['branching']:>3} {c['depth']:>3} {c['score_mean']:>10.4g} {c['score_std']:>9.4g} "
+          f"{_human(c['decoded_bytes']):>10}")
     hi = info.get("hierarchy")
     if hi:
         p("levels        " + " / ".join(f"{lv['name']} ({lv['values']} values, reliability {lv['reliability']:.2f})"

@@ -162,6 +162,24 @@ class VerificationModel:
 
 
 @dataclass
+class ClusterGuests:
+    """Images of other clusters that one cluster also indexes (boundary redundancy, format 1.5, SPEC.md §3.7).
+
+    Guest-local index j (0..g-1) is global image ``images[j]``; postings, norms and geometry are in the hosting
+    cluster's words (its tree and idf), so a guest scores and verifies there exactly like a member."""
+
+    images: np.ndarray  # (g,) uint32 global image indices, strictly increasing, none in the host's own range
+    inverted: InvertedFile  # postings over guest-local indices 0..g-1
+    image_norms_l1: np.ndarray  # (g,) float32 L1 norm of each guest's tf-idf vector (host idf)
+    image_norms_l2: np.ndarray  # (g,) float32
+    geometry: Optional[ClusterGeometry] = None  # the guests' records in the host's words (required when the cluster has one)
+
+    @property
+    def count(self) -> int:
+        return int(np.asarray(self.images).shape[0])
+
+
+@dataclass
 class ClusterIndex:
     tree: VocabularyTree
     idf: np.ndarray  # (n_words,) float32, log(|cluster| / images containing the word)
@@ -174,6 +192,7 @@ class ClusterIndex:
     score_mean: float = 0.0
     score_std: float = 1.0
     geometry: Optional[ClusterGeometry] = None  # None: no geometric record (format 1.0 bundles)
+    guests: Optional[ClusterGuests] = None  # format 1.5: other clusters' images also indexed here (None: none)
 
 
 @dataclass

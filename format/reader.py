@@ -40,6 +40,7 @@ from .errors import (
 from .fb.Bundle import Bundle as FbBundle
 from .model import (
     BundleContent,
+    ClusterGuests,
     ClusterIndex,
     Decomposition,
     GlobalDescriptorConfig,
@@ -177,6 +178,14 @@ _CLUSTER_FIELDS = {
 }
 _CLUSTER_SECTIONS = ("tree.centres", "tree.children", "tree.node_word", "idf", "inverted.offsets", "inverted.images",
                      "inverted.weights", "norms_l1", "norms_l2")
+#: Vtable slots of Cluster.geometry (1.1) and Cluster.guests (1.5), and of ClusterGuests.inverted / .geometry.
+_CLUSTER_GEOMETRY_SLOT, _CLUSTER_GUESTS_SLOT, _GUESTS_INVERTED_SLOT, _GUESTS_GEOMETRY_SLOT = 9, 10, 1, 4
+#: ClusterGuests fields read at open (format 1.5, only for a cluster that has guests), as _CLUSTER_FIELDS.
+_GUEST_FIELDS = {
+    "guests.images": ("guests", 0, "<i", -1), "guests.norms_l1": ("guests", 2, "<i", -1), "guests.norms_l2": ("guests", 3, "<i", -1),
+    "guests.nnz": ("guests.inverted", 0, "<Q", 0), "guests.inverted.offsets": ("guests.inverted", 1, "<i", -1),
+    "guests.inverted.images": ("guests.inverted", 2, "<i", -1), "guests.inverted.weights": ("guests.inverted", 3, "<i", -1),
+}
 
 
 def _vtable(buf: bytes, pos: int) -> tuple[int, ...]:
@@ -211,6 +220,8 @@ class ClusterInfo:
     score_std: float
     decoded_bytes: int = 0  # bytes this cluster occupies in the cache once decoded (size cache_bytes above the largest)
     cost_bytes: int = 0  # all its sections decoded plus the SDK's descent tables: what max_cluster_bytes bounds
+    guest_count: int = 0  # format 1.5: other clusters' images this cluster also indexes (its guests; 0 = none)
+    guest_nnz: int = 0  # postings of its guests (their sections are included in decoded_bytes and cost_bytes)
 
 
 class _LRU:
@@ -926,12 +937,60 @@ class Bundle:
         for name, (table, slot, fmt, default) in _CLUSTER_FIELDS.items():
             o = offs[table][slot] if slot < len(offs[table]) else 0
             out[name] = struct.unpack_from(fmt, buf, pos[table] + o)[0] if o else default
+        co = offs["cluster"]
+        out["geometry"] = _CLUSTER_GEOMETRY_SLOT < len(co) and co[_CLUSTER_GEOMETRY_SLOT] != 0
+        gp = _subtable(buf, pos["cluster"], co, _CLUSTER_GUESTS_SLOT)  # format 1.5; absent in older bundles
+        out["guests"] = gp is not None
+        if gp is not None:
+            pos["guests"], offs["guests"] = gp, _vtable(buf, gp)
+            p = _subtable(buf, gp, offs["guests"], _GUESTS_INVERTED_SLOT)
+            if p is None:
+                raise CorruptBundleError(f"{self.path}: metadata: cluster {i} guests inverted is missing")
+            pos["guests.inverted"], offs["guests.inverted"] = p, _vtable(buf, p)
+            go = offs["guests"]
+            out["guests.geometry"] = _GUESTS_GEOMETRY_SLOT < len(go) and go[_GUESTS_GEOMETRY_SLOT] != 0
+            for name, (table, slot, fmt, default) in _GUEST_FIELDS.items():
+                o = offs[table][slot] if slot < len(offs[table]) else 0
+                out[name] = struct.unpack_from(fmt, buf, pos[table] + o)[0] if o else default
         self._memo[key] = out
         return out
 
     def _cluster_refs(self, i: int) -> dict[str, int]:
         f = self._cluster_fields(i)
         return {name: f[name] for name in _CLUSTER_SECTIONS}
+
+    def _declared_bytes(self, f: dict[str, Any], layout: dict[str, tuple[str, tuple[int, ...]]], w: str) -> tuple[int, int]:
+        """(uncompressed bytes, bytes they take in the cache once decoded) of the sections ``f`` refers to, each
+        section's dtype and shape checked against ``layout`` (the fast path of :meth:`_declared`: open reads every cluster)."""
+        decoded = total = 0
+        rows, shapes, nsec = self._layout_rows, self._shape_rows, len(self._layout_rows)
+        for name, (dt, shape) in layout.items():
+            ref = f[name]
+            if 0 <= ref < nsec:
+                codec, code, nd, ulen = rows[ref]
+                nbytes = _ITEMSIZE_BY_NAME[dt]
+                for d in shape:
+                    nbytes *= d
+                if code == _CODE_BY_NAME[dt] and nd == len(shape) and ulen == nbytes and shapes[ref][:nd] == list(shape):
+                    total += ulen
+                    decoded += ulen if codec == L.CODEC_ZSTD else 0
+                    continue
+            self._declared(ref, f"{w} {name}", dt, shape)  # raises with the precise message
+        return total, decoded
+
+    def _guest_count(self, i: int, f: dict[str, Any], count: int) -> int:
+        """Format 1.5: cluster ``i``'s guest count, from its images section's declared shape, bounded by the
+        images outside the cluster; no section byte is read."""
+        p, w = self.path, f"cluster {i} guests"
+        ref = self._sec_index(f["guests.images"], f"{w} images_section")
+        codec, code, nd, ulen = self._layout_rows[ref]
+        if L.DTYPE_CODES[code] != "<u4" or nd != 1:
+            self._declared(ref, f"{w} images", "<u4", (None,))  # the precise message
+        g = int(self._shape_rows[ref][0])
+        room = self.n_images - f["image_count"]
+        if not 1 <= g <= room:
+            raise CorruptBundleError(f"{p}: {w}: {g} guests, expected 1..{room} (the images outside the cluster)")
+        return g
 
     @_guard("metadata: cluster")
     def _cluster_info(self, i: int) -> ClusterInfo:
@@ -947,27 +1006,25 @@ class Bundle:
         dim = self.local_config.descriptor_dim
         layout = V.cluster_layout(f["n_nodes"], f["n_words"], f["nnz"], f["branching"], count, dim,
                                   TREE_OF_LAYOUT[self.local_config.descriptor_layout][1])
-        decoded = total = 0
-        rows, shapes, nsec = self._layout_rows, self._shape_rows, len(self._layout_rows)
-        for name in _CLUSTER_SECTIONS:
-            dt, shape = layout[name]
-            ref = f[name]
-            if 0 <= ref < nsec:  # fast path of _declared (open reads every cluster)
-                codec, code, nd, ulen = rows[ref]
-                nbytes = _ITEMSIZE_BY_NAME[dt]
-                for d in shape:
-                    nbytes *= d
-                if code == _CODE_BY_NAME[dt] and nd == len(shape) and ulen == nbytes and shapes[ref][:nd] == list(shape):
-                    total += ulen
-                    decoded += ulen if codec == L.CODEC_ZSTD else 0
-                    continue
-            self._declared(ref, f"{w} {name}", dt, shape)  # raises with the precise message
+        total, decoded = self._declared_bytes(f, layout, w)
+        g = g_nnz = 0
+        if f["guests"]:  # format 1.5: the guests' sections count toward the cluster's bytes
+            if f["geometry"] != f["guests.geometry"]:
+                raise CorruptBundleError(f"{p}: {w}: " + ("the cluster has a geometric record but its guests have none"
+                                                          if f["geometry"] else "its guests have a geometric record but the cluster has none"))
+            g, g_nnz = self._guest_count(i, f, count), f["guests.nnz"]
+            problem = V.check_guest_counts(g_nnz, g, f["n_words"])
+            if problem:
+                raise CorruptBundleError(f"{p}: {w} guests: {problem}")
+            t, d = self._declared_bytes(f, V.guest_layout(f["n_words"], g, g_nnz), w)
+            total += t
+            decoded += d
         cost = total + V.descent_table_bytes(f["n_nodes"], f["n_words"], f["branching"], dim)
         if cost > self._max_cluster:
             raise BundleLimitError(f"{p}: {w}: needs {cost} bytes (sections decoded + descent tables), over this reader's "
                                    f"per-cluster limit of {self._max_cluster} (open with a larger max_cluster_bytes if you trust it)")
         return ClusterInfo(start, count, f["n_words"], f["n_nodes"], f["nnz"], f["branching"], f["depth"], f["score_mean"],
-                           f["score_std"], decoded, cost)
+                           f["score_std"], decoded, cost, g, g_nnz)
 
     def cluster(self, i: int) -> ClusterIndex:
         """Cluster ``i`` with its tree and inverted file (decoded lazily, LRU-cached)."""
@@ -992,9 +1049,28 @@ class Bundle:
             self._fail(w, V.check_cluster_arrays(info.branching, centres, children, node_word, info.n_words, idf, offsets, images,
                                                  weights, l1, l2, info.image_count, depth=info.depth))
             self._memo[key] = True
+        guests = self._guests(i, info, idf) if info.guest_count else None
         tree = VocabularyTree(info.branching, info.depth, centres, children, node_word, kind=tree_kind)
         return ClusterIndex(tree, idf, InvertedFile(offsets, images, weights), info.image_start, info.image_count, l1, l2,
-                            info.score_mean, info.score_std)
+                            info.score_mean, info.score_std, guests=guests)
+
+    def _guests(self, i: int, info: ClusterInfo, idf: np.ndarray) -> ClusterGuests:
+        """Cluster ``i``'s guests (format 1.5), decoded one section at a time and checked once: images strictly
+        increasing outside the cluster's range, postings over guest-local indices in the host's words, norms."""
+        w = f"cluster {i} guests"
+        f = self._cluster_fields(i)
+        arrays = {}
+        for name, (dt, shape) in V.guest_layout(info.n_words, info.guest_count, info.guest_nnz).items():
+            arrays[name] = self.array(f[name], f"cluster {i} {name}", dtype=dt, ndim=len(shape))
+        images = arrays["guests.images"]
+        offsets, posted, weights = arrays["guests.inverted.offsets"], arrays["guests.inverted.images"], arrays["guests.inverted.weights"]
+        l1, l2 = arrays["guests.norms_l1"], arrays["guests.norms_l2"]
+        key = f"guests_checked{i}"
+        if key not in self._memo:
+            self._fail(w, V.check_guest_images(images, info.image_start, info.image_count, self.n_images))
+            self._fail(w, V.check_postings(info.n_words, idf, offsets, posted, weights, l1, l2, info.guest_count))
+            self._memo[key] = True
+        return ClusterGuests(images, InvertedFile(offsets, posted, weights), l1, l2)
 
     # ------------------------------------------------ geometry (format >= 1.1)
     def cluster_geometry(self, i: int) -> Optional["GeometryView"]:
@@ -1010,6 +1086,26 @@ class Bundle:
         from .geometry_reader import read_cluster_geometry
 
         return read_cluster_geometry(self, i)
+
+    def guest_geometry(self, i: int) -> Optional["GeometryView"]:
+        """The geometric record of cluster ``i``'s guests (format 1.5; guest-local indices, the host's words), or
+        None when the cluster has no guests or no geometric record."""
+        i = self._cluster_index(i)
+        key = f"guestgeo{i}"
+        if key not in self._memo:
+            self._memo[key] = self._read_guest_geometry(i)
+        return self._memo[key]
+
+    @_guard("cluster guests geometry")
+    def _read_guest_geometry(self, i: int) -> Optional["GeometryView"]:
+        from .geometry_reader import read_guest_geometry
+
+        return read_guest_geometry(self, i)
+
+    @property
+    def n_guests(self) -> int:
+        """Guests over all clusters (format 1.5; 0 for older bundles): images indexed by a cluster besides their own."""
+        return sum(self.cluster_info(c).guest_count for c in range(self.n_clusters))
 
     @property
     def has_geometry(self) -> bool:
@@ -1229,6 +1325,9 @@ class Bundle:
         for i, cl in enumerate(c.clusters):
             g = self.cluster_geometry(i)
             cl.geometry = g.materialize() if g is not None else None
+            if cl.guests is not None:
+                gg = self.guest_geometry(i)
+                cl.guests.geometry = gg.materialize() if gg is not None else None
         c.images = list(self.images())
         return c
 
@@ -1251,8 +1350,8 @@ class Bundle:
         self.images()
         for c in range(self.n_clusters):
             self.cluster(c)
-            g = self.cluster_geometry(c)
-            if g is not None:
-                g.materialize()  # decodes and checks every block
+            for g in (self.cluster_geometry(c), self.guest_geometry(c)):
+                if g is not None:
+                    g.materialize()  # decodes and checks every block
         self.verification  # noqa: B018
         self.routing  # noqa: B018  (decodes and checks the aggregate's sections)

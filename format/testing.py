@@ -18,6 +18,7 @@ import numpy as np
 from .model import (
     VerificationModel,
     BundleContent,
+    ClusterGuests,
     ClusterIndex,
     Decomposition,
     GlobalDescriptorConfig,
@@ -103,6 +104,55 @@ def make_cluster(rng: np.random.Generator, tree: VocabularyTree, image_start: in
     )
 
 
+def make_guests(rng: np.random.Generator, host: ClusterIndex, images: np.ndarray, words_per_image: int, *,
+                geometry: bool = True, block_images: int = 2) -> ClusterGuests:
+    """A host cluster's record of guests ``images`` (format 1.5): random bags of the host's words weighted by the
+    host's idf (postings of zero-weight words omitted, as the builder does), norms of those postings, and, with
+    ``geometry``, random keypoints carrying the same words."""
+    n_words, g = host.tree.n_words, int(len(images))
+    idf = np.asarray(host.idf, np.float64)
+    rows, cols, vals = [], [], []
+    l1 = np.zeros(g, np.float32)
+    l2 = np.zeros(g, np.float32)
+    bags = []
+    for j in range(g):
+        bag = rng.integers(0, n_words, size=int(rng.integers(1, words_per_image + 1)))
+        bags.append(bag)
+        w, cnt = np.unique(bag, return_counts=True)
+        v = cnt / len(bag) * idf[w]
+        keep = v > 0
+        rows += w[keep].tolist()
+        cols += [j] * int(keep.sum())
+        vals += v[keep].tolist()
+        l1[j] = np.abs(v[keep]).sum()
+        l2[j] = np.sqrt((v[keep] ** 2).sum())
+    order = np.lexsort((np.asarray(cols, np.int64), np.asarray(rows, np.int64)))
+    words_of = np.asarray(rows, np.int64)[order]
+    offsets = np.zeros(n_words + 1, np.int64)
+    offsets[1:] = np.cumsum(np.bincount(words_of, minlength=n_words))
+    inv = InvertedFile(offsets=offsets, images=np.asarray(cols, np.uint32)[order], weights=np.asarray(vals, np.float32)[order])
+    geo = None
+    if geometry:
+        from .geometry import make_cluster_geometry
+
+        kps = [rng.uniform(0, 640, size=(len(bag), 2)).astype(np.float32) for bag in bags]
+        geo = make_cluster_geometry(kps, bags, units_per_pixel=8, block_images=block_images)
+    return ClusterGuests(images=np.asarray(images, np.uint32), inverted=inv, image_norms_l1=l1, image_norms_l2=l2, geometry=geo)
+
+
+def add_guests(content: BundleContent, per_cluster: int = 3, seed: int = 0, words_per_image: int = 20) -> BundleContent:
+    """Give every cluster up to ``per_cluster`` guests (format 1.5): the images just outside its range on either
+    side (its boundary neighbours in bundle order), with geometry when the cluster has one.  In place; returns it."""
+    rng = np.random.default_rng([seed, 15])
+    n = len(content.images)
+    for cl in content.clusters:
+        lo, hi = int(cl.image_start), int(cl.image_start + cl.image_count)
+        near = sorted(set(range(max(0, lo - per_cluster), lo)) | set(range(hi, min(n, hi + per_cluster))))
+        near = near[:per_cluster] if len(near) > per_cluster else near
+        cl.guests = make_guests(rng, cl, np.asarray(near, np.int64), words_per_image, geometry=cl.geometry is not None) if near else None
+    return content
+
+
 def make_routing(n_images: int, n_clusters: int, seed: int = 0, *, input_dim: int = 128, n_words: int = 8, dim: int = 16,
                  router: str = "images") -> Routing:
     """A small valid Routing with a VLAD aggregate: random codebook and projection, unit-norm image rows (every
@@ -152,13 +202,15 @@ def make_synthetic_content(
     geometry: bool = True,
     routing: bool = False,
     hierarchy: bool = False,
+    guests: int = 0,
 ) -> BundleContent:
     """A valid, deterministic (given ``seed``) BundleContent.
 
     ``onnx_model`` is embedded verbatim (its sha256 goes into the model
     descriptor); it is not a runnable model unless you pass real ONNX bytes.
     ``routing`` adds a format 1.2 :func:`make_routing` (SIFT-width aggregate); ``hierarchy`` a
-    :func:`make_hierarchy` (format 1.3 fields set).
+    :func:`make_hierarchy` (format 1.3 fields set); ``guests`` gives every cluster up to that many guests
+    (format 1.5, :func:`add_guests`).
     """
     if n_clusters < 1 or n_images < n_clusters:
         raise ValueError("need n_clusters >= 1 and n_images >= n_clusters")
@@ -218,7 +270,7 @@ def make_synthetic_content(
         whitening_mean=rng.standard_normal(out_dim).astype(np.float32) if whitening else None,
         whitening_matrix=rng.standard_normal((dim, out_dim)).astype(np.float32) if whitening else None,
     )
-    return BundleContent(
+    content = BundleContent(
         producer="vforest-format synthetic 0.1.0",
         created_unix=1_700_000_000 + seed,
         model=model,
@@ -247,6 +299,7 @@ def make_synthetic_content(
         routing=make_routing(n_images, n_clusters, seed) if routing else None,
         hierarchy=make_hierarchy(n_images) if hierarchy else None,
     )
+    return add_guests(content, guests, seed) if guests else content
 
 
 # --------------------------------------------------------------------------- hostile bundles
@@ -286,7 +339,11 @@ SCHEMA: dict[str, list[tuple[str, int, str]]] = {
     "InvertedFile": [("nnz", 0, "<Q"), ("offsets_section", 1, "<i"), ("images_section", 2, "<i"), ("weights_section", 3, "<i")],
     "Cluster": [("image_start", 0, "<Q"), ("image_count", 1, "<Q"), ("tree", 2, "VocabularyTree"), ("idf_section", 3, "<i"),
                 ("inverted", 4, "InvertedFile"), ("norms_l1_section", 5, "<i"), ("norms_l2_section", 6, "<i"),
-                ("score_mean", 7, "<d"), ("score_std", 8, "<d")],
+                ("score_mean", 7, "<d"), ("score_std", 8, "<d"), ("guests", 10, "ClusterGuests")],
+    "ClusterGuests": [("images_section", 0, "<i"), ("inverted", 1, "InvertedFile"), ("norms_l1_section", 2, "<i"),
+                      ("norms_l2_section", 3, "<i"), ("geometry", 4, "ClusterGeometry")],
+    "ClusterGeometry": [("layout", 0, "<H"), ("units_per_pixel", 1, "<I"), ("n_features", 2, "<Q"), ("block_images", 3, "<I"),
+                        ("counts_section", 4, "<i"), ("points_sections", 5, "vec<i"), ("words_sections", 6, "vec<i")],
     "Images": [("count", 0, "<Q"), ("cluster_section", 1, "<i"), ("flags_section", 2, "<i"), ("position_section", 3, "<i"),
                ("heading_section", 4, "<i"), ("string_offsets_section", 5, "<i"), ("string_data_section", 6, "<i")],
 }

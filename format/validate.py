@@ -109,6 +109,26 @@ def cluster_layout(n_nodes: int, n_words: int, nnz: int, branching: int, image_c
     }
 
 
+def check_guest_counts(nnz: int, guest_count: int, n_words: int) -> Optional[str]:
+    """A cluster's guests (format 1.5) declare at most one posting per guest and word of the host's tree."""
+    if nnz > guest_count * n_words:
+        return f"{nnz} postings for {guest_count} guests x {n_words} words"
+    return None
+
+
+def guest_layout(n_words: int, guest_count: int, nnz: int) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """dtype and shape of each section of a cluster's guests (format 1.5, SPEC.md §3.7), from the host's word
+    count, the guest count and the guests' postings."""
+    return {
+        "guests.images": ("<u4", (guest_count,)),
+        "guests.inverted.offsets": ("<i8", (n_words + 1,)),
+        "guests.inverted.images": ("<u4", (nnz,)),
+        "guests.inverted.weights": ("<f4", (nnz,)),
+        "guests.norms_l1": ("<f4", (guest_count,)),
+        "guests.norms_l2": ("<f4", (guest_count,)),
+    }
+
+
 def descent_table_bytes(n_nodes: int, n_words: int, branching: int, descriptor_dim: int) -> int:
     """Bytes the SDK derives from a tree to descend it (sdk/vocabulary.py, fast layout): float32
     child blocks, child norms and ids per internal node, per-node maps, a transient float32 copy."""
@@ -227,6 +247,49 @@ def check_tree(branching: int, depth: Optional[int], centres: np.ndarray, childr
     return None
 
 
+def check_postings(n_words: int, idf: np.ndarray, offsets: np.ndarray, images: np.ndarray, weights: np.ndarray,
+                   norms_l1: np.ndarray, norms_l2: np.ndarray, image_count: int) -> Optional[str]:
+    """An inverted file over ``image_count`` local images of a tree of ``n_words`` words, with its images' norms:
+    CSR offsets rising from 0 to nnz, local indices ``< image_count`` and strictly rising within a word, weights
+    finite, non-negative and at most their word's ``idf`` (tf <= 1), norms the L1/L2 norms of each image's
+    postings.  Used for a cluster's own images and for its guests (format 1.5: guest-local indices, the host's
+    idf; the caller's message names which)."""
+    if offsets.shape != (n_words + 1,):
+        return f"inverted offsets: shape {offsets.shape}, expected ({n_words + 1},)"
+    nnz = images.shape[0] if images.ndim == 1 else -1
+    if images.ndim != 1 or weights.shape != images.shape:
+        return f"inverted images/weights: shapes {images.shape}/{weights.shape}, expected equal (nnz,)"
+    if offsets[0] != 0 or offsets[-1] != nnz or (np.diff(offsets) < 0).any():
+        return f"inverted offsets: must rise from 0 to nnz={nnz}"
+    if nnz and int(images.max()) >= image_count:
+        return f"inverted images: local image index {int(images.max())} >= image_count {image_count}"
+    if nnz > 1:
+        rising = np.diff(images.astype(np.int64)) > 0
+        starts = offsets[1:-1]
+        rising[starts[(starts > 0) & (starts < nnz)] - 1] = True  # a new word may start anywhere
+        if not rising.all():
+            return f"inverted images: a word lists an image twice or out of order"
+    if norms_l1.shape != (image_count,) or norms_l2.shape != (image_count,):
+        return f"image norms: shapes {norms_l1.shape}/{norms_l2.shape}, expected ({image_count},)"
+    for name, arr in (("inverted weights", weights), ("norms_l1", norms_l1), ("norms_l2", norms_l2)):
+        problem = check_finite(name, arr)
+        if problem:
+            return problem
+    if (weights < 0).any() or (norms_l1 < 0).any() or (norms_l2 < 0).any():
+        return f"inverted weights and image norms must be non-negative"
+    df = np.diff(offsets)
+    if nnz and (weights > np.repeat(idf, df) * (1 + 1e-4) + 1e-7).any():
+        return f"inverted weights: a weight exceeds its word's idf (tf > 1)"
+    w = weights.astype(np.float64)
+    l1 = np.bincount(images, weights=w, minlength=image_count)
+    l2 = np.sqrt(np.bincount(images, weights=w * w, minlength=image_count))
+    for name, stored, want in (("norms_l1", norms_l1, l1), ("norms_l2", norms_l2, l2)):
+        if not np.allclose(stored, want, rtol=1e-3, atol=1e-6):
+            i = int(np.flatnonzero(~np.isclose(stored, want, rtol=1e-3, atol=1e-6))[0])
+            return f"{name}[{i}] = {float(stored[i]):.6g}, but the image's postings give {float(want[i]):.6g}"
+    return None
+
+
 def check_cluster_arrays(
     branching: int,
     centres: np.ndarray,
@@ -248,29 +311,15 @@ def check_cluster_arrays(
         return problem
     if idf.shape != (n_words,):
         return f"idf: shape {idf.shape}, expected ({n_words},)"
-    if offsets.shape != (n_words + 1,):
-        return f"inverted offsets: shape {offsets.shape}, expected ({n_words + 1},)"
-    nnz = images.shape[0] if images.ndim == 1 else -1
-    if images.ndim != 1 or weights.shape != images.shape:
-        return f"inverted images/weights: shapes {images.shape}/{weights.shape}, expected equal (nnz,)"
-    if offsets[0] != 0 or offsets[-1] != nnz or (np.diff(offsets) < 0).any():
-        return f"inverted offsets: must rise from 0 to nnz={nnz}"
-    if nnz and int(images.max()) >= image_count:
-        return f"inverted images: local image index {int(images.max())} >= image_count {image_count}"
-    if nnz > 1:
-        rising = np.diff(images.astype(np.int64)) > 0
-        starts = offsets[1:-1]
-        rising[starts[(starts > 0) & (starts < nnz)] - 1] = True  # a new word may start anywhere
-        if not rising.all():
-            return "inverted images: a word lists an image twice or out of order"
-    if norms_l1.shape != (image_count,) or norms_l2.shape != (image_count,):
-        return f"image norms: shapes {norms_l1.shape}/{norms_l2.shape}, expected ({image_count},)"
-    for name, arr in (("tree centres", centres), ("idf", idf), ("inverted weights", weights), ("norms_l1", norms_l1), ("norms_l2", norms_l2)):
+    for name, arr in (("tree centres", centres), ("idf", idf)):
         problem = check_finite(name, arr)
         if problem:
             return problem
-    if (idf < 0).any() or (weights < 0).any():
-        return "idf and inverted weights must be non-negative"
+    if (idf < 0).any():
+        return "idf must be non-negative"
+    problem = check_postings(n_words, idf, offsets, images, weights, norms_l1, norms_l2, image_count)
+    if problem:
+        return problem
     # idf[w] = log(image_count / images holding w); a word in every image has idf 0 and may keep or drop its
     # postings, a word with postings in no image has idf 0.  A posting's weight is tf * idf with tf in (0, 1].
     df = np.diff(offsets)
@@ -279,15 +328,26 @@ def check_cluster_arrays(
     if not np.allclose(idf, want, rtol=1e-4, atol=1e-5):
         j = int(np.flatnonzero(~np.isclose(idf, want, rtol=1e-4, atol=1e-5))[0])
         return f"idf[{j}] = {float(idf[j]):.6g}, but {int(df[j])} of {image_count} images hold the word (idf {float(want[j]):.6g})"
-    if nnz and (weights > np.repeat(idf, df) * (1 + 1e-4) + 1e-7).any():
-        return "inverted weights: a weight exceeds its word's idf (tf > 1)"
-    w = weights.astype(np.float64)
-    l1 = np.bincount(images, weights=w, minlength=image_count)
-    l2 = np.sqrt(np.bincount(images, weights=w * w, minlength=image_count))
-    for name, stored, want in (("norms_l1", norms_l1, l1), ("norms_l2", norms_l2, l2)):
-        if not np.allclose(stored, want, rtol=1e-3, atol=1e-6):
-            i = int(np.flatnonzero(~np.isclose(stored, want, rtol=1e-3, atol=1e-6))[0])
-            return f"{name}[{i}] = {float(stored[i]):.6g}, but the image's postings give {float(want[i]):.6g}"
+    return None
+
+
+def check_guest_images(images: np.ndarray, image_start: int, image_count: int, n_images: int) -> Optional[str]:
+    """A cluster's guests (format 1.5): at least one, global indices strictly increasing, ``< n_images``, none
+    inside the host's own range ``[image_start, image_start + image_count)``."""
+    g = np.asarray(images)
+    if g.ndim != 1 or g.shape[0] < 1:
+        return f"guest images: shape {g.shape}, expected (g >= 1,)"
+    if g.shape[0] > n_images - image_count:
+        return f"{g.shape[0]} guests, but only {n_images - image_count} images lie outside the cluster"
+    gi = g.astype(np.int64)
+    if (gi < 0).any() or int(gi.max()) >= n_images:
+        return f"guest image {int(gi.max()) if int(gi.max()) >= n_images else int(gi.min())} outside 0..{n_images - 1}"
+    if g.shape[0] > 1 and (np.diff(gi) <= 0).any():
+        j = int(np.flatnonzero(np.diff(gi) <= 0)[0])
+        return f"guest images not strictly increasing (guest {j + 1}: {int(gi[j + 1])} after {int(gi[j])})"
+    inside = (gi >= image_start) & (gi < image_start + image_count)
+    if inside.any():
+        return f"guest image {int(gi[inside][0])} lies inside the cluster's own range [{image_start}, {image_start + image_count})"
     return None
 
 

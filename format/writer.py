@@ -19,6 +19,7 @@ from .errors import InvalidContentError
 from .fb import Bundle as fbBundle
 from .fb import Cluster as fbCluster
 from .fb import ClusterGeometry as fbGeometry
+from .fb import ClusterGuests as fbGuests
 from .fb import Decomposition as fbDecomposition
 from .fb import GlobalDescriptorConfig as fbGlobal
 from .fb import Hierarchy as fbHierarchy
@@ -33,7 +34,7 @@ from .fb import VerificationModel as fbVerification
 from .fb import VocabularyTree as fbTree
 from . import validate as V
 from .geometry import GEOMETRY_LAYOUT, check_geometry, encode_words, image_offsets
-from .model import MAX_LEVELS, BundleContent, ClusterGeometry, ClusterIndex, Hierarchy, Routing, VerificationModel
+from .model import MAX_LEVELS, BundleContent, ClusterGeometry, ClusterGuests, ClusterIndex, Hierarchy, Routing, VerificationModel
 from .validate import TREE_OF_LAYOUT, check_cluster_arrays, check_local_config
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -128,7 +129,7 @@ def _check_content(c: BundleContent) -> None:
             raise InvalidContentError(f"{where}: {problem}")
 
 
-def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zstd: bool, layout: str) -> int:
+def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zstd: bool, layout: str, n_images: int) -> int:
     t, inv = cl.tree, cl.inverted
     tree_kind, centres_dtype = TREE_OF_LAYOUT[layout]
     if (getattr(t, "kind", "float") or "float") != tree_kind:
@@ -185,6 +186,8 @@ def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zst
     fbInverted.AddWeightsSection(b, sec["weights"])
     inv_off = fbInverted.End(b)
     geo_off = _geometry(b, s, i, cl.geometry, int(cl.image_count), n_words) if cl.geometry is not None else None
+    guests = cl.guests if cl.guests is not None and np.asarray(cl.guests.images).size else None  # none: written as absent
+    guests_off = _guests(b, s, i, cl, guests, n_words, idf, n_images, zstd) if guests is not None else None
     fbCluster.Start(b)
     fbCluster.AddImageStart(b, int(cl.image_start))
     fbCluster.AddImageCount(b, int(cl.image_count))
@@ -197,32 +200,87 @@ def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zst
     fbCluster.AddScoreStd(b, float(cl.score_std))
     if geo_off is not None:
         fbCluster.AddGeometry(b, geo_off)
+    if guests_off is not None:
+        fbCluster.AddGuests(b, guests_off)
     return fbCluster.End(b)
+
+
+def _guests(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, g: ClusterGuests, n_words: int, idf: np.ndarray,
+            n_images: int, zstd: bool) -> int:
+    """Sections and table of one cluster's guests (format 1.5, SPEC.md section 3.7), checked as the reader will."""
+    raw = np.asarray(g.images)
+    if raw.ndim != 1 or raw.dtype.kind not in "iu":
+        raise InvalidContentError(f"cluster {i} guests: images must be a (g,) integer array, got {raw.dtype} {raw.shape}")
+    problem = V.check_guest_images(raw, int(cl.image_start), int(cl.image_count), n_images)
+    if problem:
+        raise InvalidContentError(f"cluster {i} guests: {problem}")
+    images = raw.astype(np.uint32)
+    inv = g.inverted
+    offsets = np.asarray(inv.offsets, dtype=np.int64)
+    posted = np.asarray(inv.images, dtype=np.uint32)
+    weights = np.asarray(inv.weights, dtype=np.float32)
+    l1 = np.asarray(g.image_norms_l1, dtype=np.float32)
+    l2 = np.asarray(g.image_norms_l2, dtype=np.float32)
+    count = int(images.shape[0])
+    problem = V.check_postings(n_words, idf, offsets, posted, weights, l1, l2, count)
+    if problem:
+        raise InvalidContentError(f"cluster {i} guests: {problem}")
+    if (cl.geometry is None) != (g.geometry is None):
+        raise InvalidContentError(f"cluster {i} guests: " + ("the cluster has a geometric record, so its guests need one"
+                                                            if cl.geometry is not None else "a geometric record for the guests of a cluster without one"))
+    p = f"cluster/{i}/guests."
+    sec = {
+        "images": s.add(p + "images", images, "<u4", compress=zstd),
+        "offsets": s.add(p + "inverted.offsets", offsets, "<i8", compress=zstd),
+        "posted": s.add(p + "inverted.images", posted, "<u4", compress=zstd),
+        "weights": s.add(p + "inverted.weights", weights, "<f4", compress=zstd),
+        "l1": s.add(p + "norms_l1", l1, "<f4"),
+        "l2": s.add(p + "norms_l2", l2, "<f4"),
+    }
+    geo_off = _geometry(b, s, i, g.geometry, count, n_words, prefix=f"geometry/{i}/guests", what=f"cluster {i} guests") \
+        if g.geometry is not None else None
+    fbInverted.Start(b)
+    fbInverted.AddNnz(b, int(posted.shape[0]))
+    fbInverted.AddOffsetsSection(b, sec["offsets"])
+    fbInverted.AddImagesSection(b, sec["posted"])
+    fbInverted.AddWeightsSection(b, sec["weights"])
+    inv_off = fbInverted.End(b)
+    fbGuests.Start(b)
+    fbGuests.AddImagesSection(b, sec["images"])
+    fbGuests.AddInverted(b, inv_off)
+    fbGuests.AddNormsL1Section(b, sec["l1"])
+    fbGuests.AddNormsL2Section(b, sec["l2"])
+    if geo_off is not None:
+        fbGuests.AddGeometry(b, geo_off)
+    return fbGuests.End(b)
 
 
 def _int32_vector(b: flatbuffers.Builder, values: list[int]) -> int:
     return b.CreateNumpyVector(np.asarray(values, dtype="<i4"))
 
 
-def _geometry(b: flatbuffers.Builder, s: _Sections, i: int, g: ClusterGeometry, image_count: int, n_words: int) -> int:
-    """Sections and table of one cluster's geometric record (SPEC.md section 3.2)."""
+def _geometry(b: flatbuffers.Builder, s: _Sections, i: int, g: ClusterGeometry, image_count: int, n_words: int, *,
+              prefix: Optional[str] = None, what: Optional[str] = None) -> int:
+    """Sections and table of one cluster's geometric record (SPEC.md section 3.2), or of its guests' (section 3.7:
+    ``image_count`` guests, sections named under ``prefix``)."""
+    what = what or f"cluster {i}"
     counts = np.asarray(g.counts)
     if counts.shape != (image_count,) or (counts.size and counts.min() < 0) or counts.dtype.kind not in "iu":
-        raise InvalidContentError(f"cluster {i}: geometry counts must be ({image_count},) non-negative integers")
+        raise InvalidContentError(f"{what}: geometry counts must be ({image_count},) non-negative integers")
     counts = counts.astype(np.uint32)
     points = np.asarray(g.points)
     words = np.asarray(g.words)
     if points.dtype != np.uint16:
-        raise InvalidContentError(f"cluster {i}: geometry points must be uint16, got {points.dtype}")
+        raise InvalidContentError(f"{what}: geometry points must be uint16, got {points.dtype}")
     problem = check_geometry(counts, points, words, n_words)
     if problem:
-        raise InvalidContentError(f"cluster {i}: {problem}")
+        raise InvalidContentError(f"{what}: {problem}")
     units, block = int(g.units_per_pixel), int(g.block_images)
     if not 1 <= units <= 1024 or not 1 <= block <= 1 << 20:
-        raise InvalidContentError(f"cluster {i}: geometry units_per_pixel {units} / block_images {block} out of range")
+        raise InvalidContentError(f"{what}: geometry units_per_pixel {units} / block_images {block} out of range")
     wdtype = "<u2" if n_words <= 1 << 16 else "<u4"
     off = image_offsets(counts.astype(np.int64))
-    p = f"geometry/{i}"
+    p = prefix or f"geometry/{i}"
     count_sec = s.add(p + ".counts", counts, "<u4", compress=True)
     pts_secs, word_secs = [], []
     for blk, lo in enumerate(range(0, image_count, block)):
@@ -546,7 +604,8 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
     dec_off = fbDecomposition.End(b)
 
     # --- clusters, images, descriptors
-    cluster_offs = [_cluster(b, s, i, cl, zstd=True, layout=lc.descriptor_layout) for i, cl in enumerate(c.clusters)]
+    cluster_offs = [_cluster(b, s, i, cl, zstd=True, layout=lc.descriptor_layout, n_images=len(c.images))
+                    for i, cl in enumerate(c.clusters)]
     fbBundle.StartClustersVector(b, len(cluster_offs))
     for off in reversed(cluster_offs):
         b.PrependUOffsetTRelative(off)

@@ -40,7 +40,7 @@ def test_view_scales_round_trip(tmp_path):
     p = tmp_path / "ssmv.vfb"
     write_bundle(p, _content(SSMV), zstd_level=3)
     with open_bundle(p) as b:
-        assert b.header.version == L.FORMAT_VERSION == (1, 4)
+        assert b.header.version == L.FORMAT_VERSION and L.FORMAT_VERSION >= (1, 4)
         assert b.local_config.view_scales == SSMV
         b.verify()
         again = tmp_path / "again.vfb"

@@ -110,8 +110,19 @@ class Cluster(object):
             return obj
         return None
 
+    # Cluster
+    def Guests(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(24))
+        if o != 0:
+            x = self._tab.Indirect(o + self._tab.Pos)
+            from vforest.format.fb.ClusterGuests import ClusterGuests
+            obj = ClusterGuests()
+            obj.Init(self._tab.Bytes, x)
+            return obj
+        return None
+
 def ClusterStart(builder):
-    builder.StartObject(10)
+    builder.StartObject(11)
 
 def Start(builder):
     ClusterStart(builder)
@@ -175,6 +186,12 @@ def ClusterAddGeometry(builder, geometry):
 
 def AddGeometry(builder, geometry):
     ClusterAddGeometry(builder, geometry)
+
+def ClusterAddGuests(builder, guests):
+    builder.PrependUOffsetTRelativeSlot(10, flatbuffers.number_types.UOffsetTFlags.py_type(guests), 0)
+
+def AddGuests(builder, guests):
+    ClusterAddGuests(builder, guests)
 
 def ClusterEnd(builder):
     return builder.EndObject()
