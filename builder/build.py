@@ -117,6 +117,7 @@ class BuildConfig:
     route_aggregate: bool = True  # images router: also route by a VLAD aggregate of the local features
     routing_self_test: int = 1000  # held-out gallery frames that fit "auto" visiting and give the self-check
     auto_reach: float = AUTO_REACH  # "auto" visits enough clusters to reach this share of held-out frames
+    redundancy: object = "auto"  # images router: guests per image's nearest neighbours ("auto": fitted knee; 0: none)
 
     @classmethod
     def preset_names(cls) -> tuple[str, ...]:
@@ -167,6 +168,9 @@ class BuildConfig:
         need(self.router in ROUTERS, f"unknown router {self.router!r}; use one of {', '.join(ROUTERS)}")
         need(isinstance(self.auto_reach, (int, float)) and 0.5 <= float(self.auto_reach) <= 1.0,
              f"auto_reach must be in [0.5, 1], got {self.auto_reach!r}")
+        need(self.redundancy == "auto" or (isinstance(self.redundancy, (int, np.integer)) and not isinstance(self.redundancy, bool)
+                                           and 0 <= int(self.redundancy) <= 64),
+             f"redundancy must be 'auto' or neighbours per image in 0..64, got {self.redundancy!r}")
         need(isinstance(self.routing_self_test, int) and self.routing_self_test >= 0,
              f"routing_self_test must be >= 0, got {self.routing_self_test!r}")
         self.local_config()
@@ -305,6 +309,12 @@ class BuildReport:
             sc = r.get("self_check", {})
             lines.append(f"routing     {r['router']} (CNN" + (f" + {agg['kind']} {agg['words']} words -> {agg['dim']}-D" if agg else "")
                          + f"); auto: the clusters of the best {r['auto_images']} images, at most {r['auto_max_visit']}")
+            red = r.get("redundancy")
+            if red:
+                lines.append(f"redundancy  {red['guests']} guests; {red['rule']}")
+                if red["curve"]:
+                    lines.append("            reach@1 by neighbours: " + ", ".join(
+                        f"{c['neighbours']}: {100 * c['reach_at_1']:.1f} (+{c['guests_per_image']:.2f}/image)" for c in red["curve"]))
             if sc.get("queries"):
                 r1 = f", R@1 {100 * sc['r_at_1']:.1f}" if "r_at_1" in sc else ""
                 lines.append(f"self-check  {sc['queries']} held-out frames: reach@1 {100 * sc['reach_at_1']:.1f}, auto reach "
@@ -681,14 +691,21 @@ def build_bundle(
 
             places = [r.place for r in records]
             held = sample_held_out(places, config.routing_self_test, config.seed)
-            content.routing, report.routing = fit_routing(
-                final[order], [local[i] for i in order], lcfg.descriptor_layout, starts, places, seed=config.seed,
+            local_b = [local[i] for i in order]
+            content.routing, report.routing, guests = fit_routing(
+                final[order], local_b, lcfg.descriptor_layout, starts, places, seed=config.seed,
                 held_out=held, with_aggregate=config.route_aggregate, distance=gcfg.distance,
-                auto_reach=float(config.auto_reach))
-            warn = weak_routing_warning(report.routing["self_check"], dec.k)
-            if warn:
-                notes.append(warn)
-            content.build_report_json = json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":"))
+                auto_reach=float(config.auto_reach), redundancy=config.redundancy)
+        with times.stage("redundancy"):
+            from .redundancy import guest_index
+
+            keypoints_b = [keypoints[i] for i in order]
+            for c, g in enumerate(guests):
+                clusters[c].guests = guest_index(clusters[c], g, local_b, keypoints_b, units)
+        warn = weak_routing_warning(report.routing["self_check"], dec.k)
+        if warn:
+            notes.append(warn)
+        content.build_report_json = json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":"))
     with times.stage("write"):
         _write_bundle(out_path, content, config.zstd_level)
     if config.self_test_queries > 0 and config.verify_top_n > 0:
@@ -750,6 +767,18 @@ def _clusters_arg(text: str):
     return v
 
 
+def _redundancy_arg(text: str):
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        m = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 'auto' or a number of neighbours 0..64, got {text!r}") from None
+    if not 0 <= m <= 64:
+        raise argparse.ArgumentTypeError(f"neighbours per image must be in 0..64, got {m}")
+    return m
+
+
 def parse_view_scales(text: str) -> tuple[float, ...]:
     """``--views 1,0.7071,0.5`` -> (1.0, 0.7071, 0.5); the bounds are the bundle's (checked with the config)."""
     try:
@@ -809,6 +838,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--auto-reach", type=float, default=None, metavar="R",
                    help="visit='auto' visits enough clusters to reach the answer for this share of held-out gallery "
                         f"frames (default {AUTO_REACH}; higher: more clusters, slower, fewer misses)")
+    p.add_argument("--redundancy", type=_redundancy_arg, default=None, metavar="auto|M",
+                   help="images router: also index each image in the clusters of its M nearest gallery neighbours "
+                        "(boundary redundancy; default auto: the knee of self-check reach@1 against guests added; 0: none)")
     p.add_argument("--report", metavar="REPORT.json", help="write the full build report (with timings) here")
     p.add_argument("--feature-cache", metavar="DIR", default=None,
                    help="keep extracted features here and reuse them in later builds (same images, model, settings)")
@@ -838,6 +870,7 @@ def config_from_args(args) -> BuildConfig:
         ("level_calibration_queries", "level_calibration_queries"),
         ("router", "router"),
         ("auto_reach", "auto_reach"),
+        ("redundancy", "redundancy"),
     ):
         v = getattr(args, name, None)
         if v is not None:

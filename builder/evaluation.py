@@ -239,7 +239,7 @@ def evaluate_searches(
                              n_full=n_full, bundle_of_gallery={int(g): i for i, g in enumerate(to_gallery) if g >= 0},
                              signature=describe_signature(index) if describe_cache is not None else "",
                              query_of_path={qq.path: qq for qq in ds_b.queries},
-                             cluster_of=np.array([r.cluster for r in index.images], np.int64),
+                             holders=clusters_holding(index),
                              bundle_of_index=_inverse(to_gallery, len(ds_b.gallery)),
                              report=_read_build_report(b, build_report))
         states = [{"rankings": [], "votes": [], "stage_ms": {}, "visited": [], "global_only": 0, "reached": [],
@@ -274,7 +274,7 @@ def evaluate_searches(
                 st["global_only"] += bool(res.used_global_only)
                 # reach: a correct answer lies in a cluster the query visited
                 right = [o["bundle_of_index"][j] for j in ds_b.relevant(qb) if o["bundle_of_index"][j] >= 0]
-                st["reached"].append(bool(set(o["cluster_of"][right].tolist()) & set(res.clusters_visited)))
+                st["reached"].append(bool(set().union(*(o["holders"][j] for j in right)) & set(res.clusters_visited)))
             if progress and (qi + 1) % 50 == 0:
                 print(f"  {qi + 1}/{len(queries)} queries", file=sys.stderr, flush=True)
         outs = []
@@ -314,6 +314,17 @@ def evaluate_searches(
     finally:
         for o in opened.values():
             o["index"].close()
+
+
+def clusters_holding(index) -> list[set]:
+    """Per bundle image, the clusters that index it: its own, and those hosting it as a guest (format 1.5)."""
+    b = index.bundle
+    out = [{int(r.cluster)} for r in index.images]
+    for c in range(b.n_clusters):
+        if getattr(b.cluster_info(c), "guest_count", 0):
+            for i in np.asarray(b.cluster(c).guests.images, np.int64).tolist():
+                out[i].add(c)
+    return out
 
 
 def describe_signature(index) -> str:

@@ -40,6 +40,7 @@ class RouteSample:
     right_rank: Optional[int]  # None: no other image of its place in any cluster
     top_images: np.ndarray = None  # (<= TOP_IMAGES,) float32, best first
     clusters: np.ndarray = None  # (m,) the route's cluster ids, in route order
+    place_images: np.ndarray = None  # the other images of its place (bundle order)
 
     def visits(self, auto_images: int, max_visit: int) -> int:
         return auto_visit_count(self.ordered_scores, kth_best(self.top_images, auto_images), max_visit)
@@ -51,8 +52,19 @@ class RouteSample:
         return int(np.count_nonzero(self.top_images >= self.ordered_scores[self.right_rank])) or 1
 
 
-def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence[int]) -> list[RouteSample]:
-    """Route each held-out frame (its own stored signals stand in for a photo) with itself excluded."""
+def _right_rank(order: np.ndarray, place_images: np.ndarray, image_cluster: np.ndarray,
+                hosts: Optional[Sequence[np.ndarray]]) -> Optional[int]:
+    """Rank in ``order`` of the first cluster holding (as a member, or as a guest by ``hosts``) one of ``place_images``."""
+    right = {int(image_cluster[j]) for j in place_images}
+    if hosts is not None:
+        right.update(int(c) for j in place_images for c in hosts[int(j)])
+    return next((k for k, c in enumerate(order) if int(c) in right), None)
+
+
+def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence[int],
+                  hosts: Optional[Sequence[np.ndarray]] = None) -> list[RouteSample]:
+    """Route each held-out frame (its own stored signals stand in for a photo) with itself excluded.  ``hosts[j]``:
+    the clusters that also hold image j as a guest (boundary redundancy)."""
     image_cluster = np.repeat(np.arange(len(router.starts) - 1), np.diff(router.starts))
     by_place: dict[str, list[int]] = {}
     for j, p in enumerate(places):
@@ -65,10 +77,18 @@ def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence
         r = router.route(router.rows_of(i), mask)
         mask[i] = True
         top = -np.sort(-r.image_scores[np.isfinite(r.image_scores)])[:TOP_IMAGES]
-        right = {int(image_cluster[j]) for j in by_place[places[i]] if j != i}
-        rank = next((k for k, c in enumerate(r.order) if int(c) in right), None)
-        out.append(RouteSample(r.cluster_scores[r.order], rank, top.astype(np.float32), np.asarray(r.order)))
+        others = np.array([j for j in by_place[places[i]] if j != i], np.int64)
+        order = np.asarray(r.order)
+        out.append(RouteSample(r.cluster_scores[r.order], _right_rank(order, others, image_cluster, hosts),
+                               top.astype(np.float32), order, others))
     return out
+
+
+def with_hosts(samples: Sequence[RouteSample], starts: np.ndarray, hosts: Sequence[np.ndarray]) -> list[RouteSample]:
+    """The same routes when images are also held by ``hosts`` (routes do not change; what clusters hold does)."""
+    image_cluster = np.repeat(np.arange(len(starts) - 1), np.diff(starts))
+    return [RouteSample(s.ordered_scores, _right_rank(s.clusters, s.place_images, image_cluster, hosts), s.top_images,
+                        s.clusters, s.place_images) for s in samples]
 
 
 def fit_auto(samples: Sequence[RouteSample], n_clusters: int, target: float = AUTO_REACH) -> tuple[int, int]:
@@ -157,9 +177,11 @@ def weak_routing_warning(check: dict, n_clusters: int) -> Optional[str]:
 
 def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layout: str, starts: np.ndarray,
                 places: Sequence[str], *, seed: int, held_out: Sequence[int], with_aggregate: bool = True,
-                distance: str = "l2", auto_reach: float = AUTO_REACH) -> tuple[Routing, dict]:
-    """The bundle's :class:`Routing` (images router; aggregate trained on ``local`` when ``with_aggregate``) and
-    the report: aggregate size, fitted margin, self-check."""
+                distance: str = "l2", auto_reach: float = AUTO_REACH,
+                redundancy="auto") -> tuple[Routing, dict, list[np.ndarray]]:
+    """The bundle's :class:`Routing` (images router; aggregate trained on ``local`` when ``with_aggregate``), the
+    report (aggregate size, redundancy curve, fitted margin, self-check) and each cluster's guests (bundle order;
+    ``redundancy``: "auto" fits the neighbours per image (:mod:`.redundancy`), an int sets them, 0 adds none)."""
     agg: Optional[LocalAggregate] = None
     report: dict = {"router": "images", "held_out": len(held_out), "auto_reach_target": float(auto_reach)}
     signals = [np.asarray(image_descriptors, np.float32)]
@@ -174,9 +196,33 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
     router = ImageRouter(starts, list(zip(signals, kinds)))
     k = len(starts) - 1
     samples = route_samples(router, places, held_out)
+    guests: list[np.ndarray] = [np.zeros(0, np.int64) for _ in range(k)]
+    if redundancy != 0 and k > 1:
+        from .redundancy import CANDIDATE_NEIGHBOURS, fit_redundancy, fixed_redundancy, hosts_of, nearest_neighbours
+
+        image_cluster = np.repeat(np.arange(k), np.diff(starts))
+
+        def reach_at_1(hosts):
+            ok = [s for s in with_hosts(samples, starts, hosts) if s.right_rank is not None]
+            return float(np.mean([s.right_rank == 0 for s in ok])) if ok else None
+
+        m_max = max(CANDIDATE_NEIGHBOURS) if redundancy == "auto" else int(redundancy)
+        neighbours = nearest_neighbours(router, m_max)
+        if redundancy == "auto":
+            fit, guests = fit_redundancy(reach_at_1, neighbours, image_cluster, k)
+        else:
+            fit, guests = fixed_redundancy(int(redundancy), reach_at_1, neighbours, image_cluster, k)
+        report["redundancy"] = {"neighbours": fit.neighbours, "rule": fit.rule, "curve": fit.curve,
+                                "guests": int(sum(len(g) for g in guests))}
+        plain_max_visit = fit_auto(samples, k, target=auto_reach)[1]
+        samples = with_hosts(samples, starts, hosts_of(guests, int(starts[-1])))
     auto_images, max_visit = fit_auto(samples, k, target=auto_reach)
+    if guests and any(len(g) for g in guests):
+        # guests let "auto" reach the target in fewer clusters; the cap keeps the room the clusters alone need, so
+        # verification can still send an unverified query one cluster further (SPEC.md §3.5)
+        max_visit = max(max_visit, plain_max_visit)
     check = self_check(samples, auto_images, max_visit)
     report.update(auto_images=auto_images, auto_max_visit=max_visit, self_check=check)
     routing = Routing(router="images", aggregate=agg, auto_images=auto_images, auto_max_visit=max(1, min(max_visit, k)),
                       self_check_json=json.dumps(check, sort_keys=True, separators=(",", ":")))
-    return routing, report
+    return routing, report, guests

@@ -182,12 +182,14 @@ def tree_trainer(local_config):
     return train_vocabulary_tree
 
 
-def index_from_words(tree: VocabularyTree, words: np.ndarray, counts: np.ndarray, image_start: int) -> ClusterIndex:
+def index_from_words(tree: VocabularyTree, words: np.ndarray, counts: np.ndarray, image_start: int,
+                     idf: np.ndarray | None = None) -> ClusterIndex:
     """tf-idf vectors, CSR inverted file and norms of one cluster from quantised descriptors.
 
     ``words``: word id of every descriptor, images concatenated in order; ``counts[i]``:
     how many of them belong to cluster-local image i (may be 0).  No calibration.  Also
-    used by ``benchmarks/eval_scale.py`` to index synthetic word streams.
+    used by ``benchmarks/eval_scale.py`` to index synthetic word streams.  ``idf``: weight by this
+    (n_words,) idf instead of the images' own (a cluster's guests are weighted by their host's idf).
     """
     counts = np.asarray(counts, np.int64)
     words = np.asarray(words).astype(np.int64)
@@ -200,9 +202,11 @@ def index_from_words(tree: VocabularyTree, words: np.ndarray, counts: np.ndarray
     ukey, kcount = np.unique(key, return_counts=True)
     w_of = ukey // n_img
     i_of = ukey % n_img
-    docfreq = np.bincount(w_of, minlength=n_words)
-    with np.errstate(divide="ignore"):
-        idf = np.where(docfreq > 0, np.log(n_img / np.maximum(docfreq, 1)), 0.0)
+    if idf is None:
+        docfreq = np.bincount(w_of, minlength=n_words)
+        with np.errstate(divide="ignore"):
+            idf = np.where(docfreq > 0, np.log(n_img / np.maximum(docfreq, 1)), 0.0)
+    idf = np.asarray(idf, np.float64)
     tf = kcount / counts[i_of].astype(np.float64)
     wts = tf * idf[w_of]
     keep = wts > 0

@@ -121,8 +121,19 @@ class QueryTracer(Protocol):
 
 def _cluster_nbytes(cl) -> int:
     t, inv = cl.tree, cl.inverted
-    arrays = (cl.idf, inv.offsets, inv.images, inv.weights, cl.image_norms_l1, cl.image_norms_l2)
+    arrays = [cl.idf, inv.offsets, inv.images, inv.weights, cl.image_norms_l1, cl.image_norms_l2]
+    g = cl.guests
+    if g is not None:
+        arrays += [g.images, g.inverted.offsets, g.inverted.images, g.inverted.weights, g.image_norms_l1, g.image_norms_l2]
     return int(sum(np.asarray(a).nbytes for a in arrays) + t.nbytes)
+
+
+def _guest_view(cl):
+    """A cluster's guests as a :class:`ClusterIndex` of their own: the host's tree and idf, the guests' postings
+    and norms (guest-local indices), so :func:`score_cluster` scores them exactly as it scores members."""
+    g = cl.guests
+    return dataclasses.replace(cl, inverted=g.inverted, image_start=0, image_count=g.count, image_norms_l1=g.image_norms_l1,
+                               image_norms_l2=g.image_norms_l2, geometry=None, guests=None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -675,16 +686,27 @@ class Index:
             cl = self._clusters.get(c)
             words = quantize(cl.tree, descriptors)
             word_ids, weights = bow_vector(words, cl.idf)
-        with watch.stage("scoring"):
-            bitmap = filt.cluster_bitmap(*self._ranges[c]) if filt is not None else None
-            local, raw = score_cluster(cl, word_ids, weights, metric=metric, image_mask=bitmap)
-            off = cl.inverted.offsets
-            wid = np.asarray(word_ids, dtype=np.int64)
-            postings = int((off[wid + 1] - off[wid]).sum()) if len(wid) else 0
         start, count = self._ranges[c]
-        return ClusterHits(cluster=c, image_indices=start + np.asarray(local, np.int64),
-                           scores=np.asarray(raw, np.float64), image_count=count,
-                           query_words=np.asarray(words, np.int32), postings=postings)
+        with watch.stage("scoring"):
+            bitmap = filt.cluster_bitmap(start, count) if filt is not None else None
+            local, raw = score_cluster(cl, word_ids, weights, metric=metric, image_mask=bitmap)
+            wid = np.asarray(word_ids, dtype=np.int64)
+            off = cl.inverted.offsets
+            postings = int((off[wid + 1] - off[wid]).sum()) if len(wid) else 0
+            local = np.asarray(local, np.int64)
+            idx, slots, raw, population = start + local, local, np.asarray(raw, np.float64), count
+            guests = cl.guests
+            if guests is not None:  # other clusters' images indexed here too (format 1.5): scored in this cluster's words
+                gimg = np.asarray(guests.images, np.int64)
+                gl, graw = score_cluster(_guest_view(cl), word_ids, weights, metric=metric,
+                                         image_mask=filt.image_mask[gimg] if filt is not None else None)
+                goff = guests.inverted.offsets
+                postings += int((goff[wid + 1] - goff[wid]).sum()) if len(wid) else 0
+                gl = np.asarray(gl, np.int64)
+                idx, slots = np.concatenate([idx, gimg[gl]]), np.concatenate([slots, count + gl])
+                raw, population = np.concatenate([raw, np.asarray(graw, np.float64)]), count + guests.count
+        return ClusterHits(cluster=c, image_indices=idx, scores=raw, image_count=population,
+                           query_words=np.asarray(words, np.int32), postings=postings, slots=slots)
 
     def _merge(self, features: QueryFeatures, search: ClusterSearch, options: SearchOptions, filt=None) -> Candidates:
         """Stage 4: one ranking over the visited clusters (global descriptor only when BoW cannot rank)."""
@@ -732,7 +754,25 @@ class Index:
             return None, f"the {budget.budget_ms:g} ms budget was spent before verification"
         words = {h.cluster: h.query_words for h in search.visited}
         q = VerifyQuery(np.asarray(features.keypoints[:, :2], np.float32), words, float(features.scale))
-        return verify(q, candidates.image_indices, self._geometry, config, deadline=budget.deadline, memo=memo), None
+        todo = candidates.image_indices[:config.top_n]
+        return verify(q, todo, self._geometry, config, deadline=budget.deadline, memo=memo,
+                      sources=self._sources(search, todo)), None
+
+    def _sources(self, search: ClusterSearch, images: np.ndarray) -> list[tuple[int, int]]:
+        """Where each candidate is verified: its own cluster when that was visited, else the first visited cluster
+        that holds it as a guest (in that cluster's words).  Depends only on the clusters visited and their order."""
+        visited = {h.cluster: h for h in search.visited}
+        out = []
+        for i in np.asarray(images, np.int64).tolist():
+            c, local = self._geometry.locate(i)
+            if c not in visited:
+                for h in search.visited:
+                    at = np.flatnonzero(h.image_indices == i) if h.slots is not None else ()
+                    if len(at):
+                        c, local = h.cluster, int(h.slots[at[0]])
+                        break
+            out.append((c, local))
+        return out
 
     def _decide(self, features: QueryFeatures, candidates: Candidates, verification: Optional[Verification],
                 options: SearchOptions, answer: "_AnswerOptions") -> _Decision:

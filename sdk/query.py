@@ -196,9 +196,10 @@ class ClusterHits:
     cluster: int
     image_indices: np.ndarray  # (m,) int64, bundle order
     scores: np.ndarray  # (m,) float64, the cluster's raw BoW scores
-    image_count: int  # images in the cluster (the z-score's population)
+    image_count: int  # images the cluster indexes, members and guests (the z-score's population)
     query_words: np.ndarray  # (n_keypoints,) int32: each query feature's word in this cluster's tree
     postings: int  # posting-list entries read
+    slots: Optional[np.ndarray] = None  # (m,) int64 each hit's slot: member-local index, or members + j for guest j
 
 
 @dataclass(frozen=True)

@@ -49,7 +49,8 @@ def hybrid_merge(
     """(image indices int64, merged scores float64), best first, ties by lower image index.
 
     ``image_descriptors`` is the bundle's (n_images, dim) table (float16 is fine); only the
-    candidates' rows are read.  Each image comes from exactly one visited cluster.
+    candidates' rows are read.  An image indexed in several visited clusters (a guest, format 1.5) appears
+    once, with its best score.
     """
     parts = [(h.image_indices, cluster_z_scores(h.scores, h.image_count)) for h in visited if h.image_indices.size]
     if not parts:
@@ -69,4 +70,10 @@ def hybrid_merge(
         merged = _z(merged) + float(global_weight) * _z(sim)
     merged = merged.astype(np.float32).astype(np.float64)  # float32 scores: near-ties fall to the lower index
     order = np.lexsort((idx, -merged))
-    return idx[order], merged[order]
+    idx, merged = idx[order], merged[order]
+    if len(parts) > 1:  # keep each image's first (best) entry
+        _, first = np.unique(idx, return_index=True)
+        if first.size < idx.size:
+            keep = np.sort(first)
+            idx, merged = idx[keep], merged[keep]
+    return idx, merged

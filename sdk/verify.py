@@ -119,7 +119,7 @@ class VerifyMemo:
     depend only on the query and that cluster's words, so a later call (another stop check, stage 5)
     reuses them instead of recomputing."""
 
-    outcomes: dict = field(default_factory=dict)  # image index -> HitVerification
+    outcomes: dict = field(default_factory=dict)  # (image index, cluster it was checked in) -> HitVerification
     sides: dict = field(default_factory=dict)  # cluster -> _QuerySide
 
 
@@ -128,7 +128,8 @@ class GeometrySource(Protocol):
 
     def locate(self, image_index: int) -> tuple[int, int]: ...  # (cluster, cluster-local index)
 
-    def image(self, cluster: int, local: int) -> tuple[np.ndarray, np.ndarray]: ...  # (points (m, 2) px, words (m,))
+    # (points (m, 2) px, words (m,)) of a cluster slot: a member's local index, or image_count + j for guest j
+    def image(self, cluster: int, local: int) -> tuple[np.ndarray, np.ndarray]: ...
 
     def parents(self, cluster: int) -> np.ndarray: ...  # (n_words,) coarse id of each leaf word
 
@@ -161,11 +162,14 @@ class BundleGeometry:
         raise IndexError(f"image {i} is in no cluster")
 
     def image(self, cluster: int, local: int) -> tuple[np.ndarray, np.ndarray]:
-        g = self._b.cluster_geometry(cluster)
+        guest = local >= self._counts[cluster]  # a guest's record in this cluster's words (format 1.5)
+        g = self._b.guest_geometry(cluster) if guest else self._b.cluster_geometry(cluster)
         if g is None:
-            raise LookupError(f"cluster {cluster} has no geometric record")
+            raise LookupError(f"cluster {cluster} has no geometric record" + (" for its guests" if guest else ""))
+        if guest:
+            local -= int(self._counts[cluster])
         blk, a, z = g.locate(local)
-        key = (int(cluster), blk)
+        key = (int(cluster), int(guest), blk)
         with self._lock:
             got = self._blocks.get(key)
             if got is not None:
@@ -332,35 +336,40 @@ def verify(
     *,
     deadline: Optional[float] = None,
     memo: Optional[VerifyMemo] = None,
+    sources: Optional[Sequence[tuple[int, int]]] = None,
 ) -> Verification:
     """Verify the first ``config.top_n`` of ``candidates`` (global image indices, rank order).
 
     Anytime: before each candidate the ``deadline`` (a ``time.perf_counter()`` value) is checked, and the
     stage stops with ``budget_exhausted`` when it has passed; what was verified so far is returned.
-    ``memo``: this query's earlier calls' work, reused and extended.
+    ``memo``: this query's earlier calls' work, reused and extended.  ``sources[j]``: the (cluster, slot)
+    candidate j is checked in (a guest is checked in its host's words); default ``geometry.locate``.
     """
     t0 = time.perf_counter()
     todo = [int(c) for c in list(candidates)[: config.top_n]]
+    where = [tuple(int(v) for v in sources[j]) for j in range(len(todo))] if sources is not None \
+        else [geometry.locate(i) for i in todo]
     qpts = np.asarray(query.points, np.float32).reshape(-1, 2)
     out: list[HitVerification] = []
     exhausted = False
     memo = memo if memo is not None else VerifyMemo()
-    for image_index in todo:
-        if image_index in memo.outcomes:
-            out.append(memo.outcomes[image_index])
+    for image_index, (cluster, slot) in zip(todo, where):
+        key = (image_index, cluster)
+        if key in memo.outcomes:
+            out.append(memo.outcomes[key])
             continue
         if deadline is not None and time.perf_counter() >= deadline:
             exhausted = True
             break
-        out.append(_verify_one(query, qpts, image_index, geometry, config, memo.sides))
-        memo.outcomes[image_index] = out[-1]
+        out.append(_verify_one(query, qpts, image_index, cluster, slot, geometry, config, memo.sides))
+        memo.outcomes[key] = out[-1]
     return Verification(tuple(out), len(todo), exhausted, (time.perf_counter() - t0) * 1000.0, config.model, float(query.scale))
 
 
-def _verify_one(query: VerifyQuery, qpts: np.ndarray, image_index: int, geometry: GeometrySource,
-                config: VerifyConfig, sides: dict) -> HitVerification:
-    """One candidate: tentative matches through shared words, then the robust fit."""
-    cluster, local = geometry.locate(image_index)
+def _verify_one(query: VerifyQuery, qpts: np.ndarray, image_index: int, cluster: int, local: int,
+                geometry: GeometrySource, config: VerifyConfig, sides: dict) -> HitVerification:
+    """One candidate, checked in ``cluster`` (slot ``local``): tentative matches through shared words, then the
+    robust fit."""
     qw = query.words.get(cluster)
     if qw is None or qpts.shape[0] == 0:
         return HitVerification(image_index, 0, 0, False)

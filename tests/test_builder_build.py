@@ -304,9 +304,9 @@ def test_cli_build_and_report(tmp_path, vgg_model, synth_dataset, capsys):
     r = json.loads(rep.read_text())
     assert r["config"]["algorithm"] == "minibatch" and r["config"]["rootsift"] is False and r["config"]["seed"] == 5
     assert r["inputs"]["images"] == len(rows) and r["bundle_bytes"] == out.stat().st_size
-    # the build fits the router, then verification on held-out gallery frames, then writes the bundle again
-    assert set(r["stages"]) == {"inputs", "extract", "global", "decompose", "vocabulary", "fit_routing", "write",
-                                "fit_verification", "write_verified"}
+    # the build fits the router, indexes its guests, then verification on held-out gallery frames, then writes again
+    assert set(r["stages"]) == {"inputs", "extract", "global", "decompose", "vocabulary", "fit_routing", "redundancy",
+                                "write", "fit_verification", "write_verified"}
     with open_bundle(out) as b:
         assert b.local_config.rootsift is False and b.local_config.max_features == 100
         assert b.decomposition.algorithm == "minibatch" and b.decomposition.seed == 5
