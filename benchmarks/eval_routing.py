@@ -39,7 +39,7 @@ _LOAD_START = os.getloadavg()
 
 from vforest.builder.build import BuildConfig, build_bundle  # noqa: E402
 from vforest.builder.datasets import load_dataset, write_build_csv  # noqa: E402
-from vforest.builder.evaluation import _describe, _inverse, _match_bundle, describe_signature, evaluate_searches  # noqa: E402
+from vforest.builder.evaluation import _describe, _inverse, _match_bundle, clusters_holding, describe_signature, evaluate_searches  # noqa: E402
 from vforest.sdk import Index  # noqa: E402
 from vforest.sdk.routing import ImageRouter, distances_to, nearest_first  # noqa: E402
 
@@ -99,7 +99,7 @@ def reach_curves(ds, bundle: str, describe_cache: dict) -> dict:
         k = index.n_clusters
         ranges = [(int(b.cluster_info(c).image_start), int(b.cluster_info(c).image_count)) for c in range(k)]
         starts = np.array([s for s, _ in ranges] + [index.n_images], np.int64)
-        cluster_of = np.repeat(np.arange(k), [n for _, n in ranges])
+        holders = clusters_holding(index)
         routing = index.routing
         cnn = np.asarray(b.image_descriptors, np.float32)
         agg_rows = np.asarray(routing.aggregate.image_descriptors, np.float32) if routing and routing.aggregate else None
@@ -115,7 +115,7 @@ def reach_curves(ds, bundle: str, describe_cache: dict) -> dict:
         ranks: dict[str, list[int]] = {r: [] for r in ROUTERS if r == "centroid, CNN" or r in routers}
         for q in ds_b.queries:
             f = _describe(index, q.path, describe_cache, sig)
-            right = {int(cluster_of[inv[j]]) for j in ds_b.relevant(q) if inv[j] >= 0}
+            right = set().union(*(holders[inv[j]] for j in ds_b.relevant(q) if inv[j] >= 0))
             if not right:
                 continue
             mask = np.ones(index.n_images, bool)
