@@ -695,6 +695,7 @@ class Index:
             postings = int((off[wid + 1] - off[wid]).sum()) if len(wid) else 0
             local = np.asarray(local, np.int64)
             idx, slots, raw, population = start + local, local, np.asarray(raw, np.float64), count
+            member_hits = None
             guests = cl.guests
             if guests is not None:  # other clusters' images indexed here too (format 1.5): scored in this cluster's words
                 gimg = np.asarray(guests.images, np.int64)
@@ -703,10 +704,12 @@ class Index:
                 goff = guests.inverted.offsets
                 postings += int((goff[wid + 1] - goff[wid]).sum()) if len(wid) else 0
                 gl = np.asarray(gl, np.int64)
+                member_hits = int(idx.size)
                 idx, slots = np.concatenate([idx, gimg[gl]]), np.concatenate([slots, count + gl])
                 raw, population = np.concatenate([raw, np.asarray(graw, np.float64)]), count + guests.count
         return ClusterHits(cluster=c, image_indices=idx, scores=raw, image_count=population,
-                           query_words=np.asarray(words, np.int32), postings=postings, slots=slots)
+                           query_words=np.asarray(words, np.int32), postings=postings, slots=slots,
+                           member_hits=member_hits)
 
     def _merge(self, features: QueryFeatures, search: ClusterSearch, options: SearchOptions, filt=None) -> Candidates:
         """Stage 4: one ranking over the visited clusters (global descriptor only when BoW cannot rank)."""

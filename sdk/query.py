@@ -200,6 +200,7 @@ class ClusterHits:
     query_words: np.ndarray  # (n_keypoints,) int32: each query feature's word in this cluster's tree
     postings: int  # posting-list entries read
     slots: Optional[np.ndarray] = None  # (m,) int64 each hit's slot: member-local index, or members + j for guest j
+    member_hits: Optional[int] = None  # the first this many hits are members, the rest guests (None: all members)
 
 
 @dataclass(frozen=True)

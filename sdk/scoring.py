@@ -50,13 +50,22 @@ def hybrid_merge(
 
     ``image_descriptors`` is the bundle's (n_images, dim) table (float16 is fine); only the
     candidates' rows are read.  An image indexed in several visited clusters (a guest, format 1.5) appears
-    once, with its best score.
+    once: scored by its own cluster when that was visited, else by the first visited cluster hosting it (taking
+    the best of several scores would favour guests).
     """
-    parts = [(h.image_indices, cluster_z_scores(h.scores, h.image_count)) for h in visited if h.image_indices.size]
+    parts = [(h, cluster_z_scores(h.scores, h.image_count)) for h in visited if h.image_indices.size]
     if not parts:
         return np.zeros(0, np.int64), np.zeros(0, np.float64)
-    idx = np.concatenate([p[0] for p in parts]).astype(np.int64)
-    merged = np.concatenate([p[1] for p in parts])
+    idx = np.concatenate([h.image_indices for h, _ in parts]).astype(np.int64)
+    merged = np.concatenate([z for _, z in parts])
+    if len(parts) > 1 and any(h.member_hits is not None for h, _ in parts):
+        guest = np.concatenate([np.arange(h.image_indices.size) >= (h.image_indices.size if h.member_hits is None else h.member_hits)
+                                for h, _ in parts])
+        visit = np.concatenate([np.full(h.image_indices.size, j) for j, (h, _) in enumerate(parts)])
+        order = np.lexsort((visit, guest, idx))
+        _, first = np.unique(idx[order], return_index=True)
+        keep = np.sort(order[first])
+        idx, merged = idx[keep], merged[keep]
     if global_weight:
         q = np.asarray(query_global, np.float32).ravel()
         if image_descriptors.ndim != 2 or image_descriptors.shape[1] != q.shape[0]:
@@ -70,10 +79,4 @@ def hybrid_merge(
         merged = _z(merged) + float(global_weight) * _z(sim)
     merged = merged.astype(np.float32).astype(np.float64)  # float32 scores: near-ties fall to the lower index
     order = np.lexsort((idx, -merged))
-    idx, merged = idx[order], merged[order]
-    if len(parts) > 1:  # keep each image's first (best) entry
-        _, first = np.unique(idx, return_index=True)
-        if first.size < idx.size:
-            keep = np.sort(first)
-            idx, merged = idx[keep], merged[keep]
-    return idx, merged
+    return idx[order], merged[order]

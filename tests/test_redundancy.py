@@ -136,3 +136,23 @@ def test_no_frame_to_measure_reach_on_means_no_guests():
     fit, guests = fit_redundancy(lambda hosts: None, neighbours, image_cluster, 2)  # every place has one image
     assert fit.neighbours == 0 and fit.curve == [] and "no held-out frame" in fit.rule
     assert all(len(g) == 0 for g in guests)
+
+
+def test_merge_scores_an_image_by_its_own_cluster_when_both_were_visited():
+    from vforest.sdk.query import ClusterHits
+    from vforest.sdk.scoring import hybrid_merge
+
+    words = np.zeros(0, np.int32)
+    # cluster 0 owns images 0..3 and hosts image 5 (scored high there); cluster 1 owns 4..7
+    host = ClusterHits(cluster=0, image_indices=np.array([0, 1, 5]), scores=np.array([0.1, 0.2, 0.9]), image_count=5,
+                       query_words=words, postings=3, slots=np.array([0, 1, 4]), member_hits=2)
+    home = ClusterHits(cluster=1, image_indices=np.array([4, 5]), scores=np.array([0.3, 0.05]), image_count=4,
+                       query_words=words, postings=2)
+    dummy = np.zeros((8, 4), np.float32)
+    idx, merged = hybrid_merge([host, home], dummy[0], dummy, global_weight=0.0)
+    assert sorted(idx.tolist()) == [0, 1, 4, 5]  # once each
+    both = dict(zip(idx.tolist(), merged.tolist()))
+    assert idx[0] != 5 and both[5] < both[4]  # its own cluster's low score, not the host's high one
+    # with its own cluster not visited, the host's entry stands
+    idx2, _ = hybrid_merge([host], dummy[0], dummy, global_weight=0.0)
+    assert idx2[0] == 5
