@@ -38,8 +38,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     E.add_bundle_arguments(ap)
     ap.add_argument("--reuse", action="store_true", help="reuse bundles already built in --workdir")
+    ap.add_argument("--replot", action="store_true", help="only redraw eval_redundancy.png from the results JSON")
     ap.add_argument("datasets", nargs="*", default=list(DATASETS))
     args = ap.parse_args(argv)
+    if args.replot:
+        plot(json.loads((HERE / "results" / "eval_redundancy.json").read_text()))
+        return 0
     E.REUSE = args.reuse
     args.workdir.mkdir(parents=True, exist_ok=True)
     started, load0 = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), os.getloadavg()
@@ -66,6 +70,41 @@ def main(argv=None) -> int:
             eval_auto_stop._measure(ds, name, protocol, runs, describe_cache, rows)
     _write(argv if argv is not None else sys.argv[1:], started, load0, fits, reach, rows)
     return 0
+
+
+def plot(out: dict) -> None:
+    """eval_redundancy.png: per dataset with a curve, self-check reach@1 against guests per image (the build's fit,
+    the chosen point marked) and the query sets' reach@1 without and with the fitted guests."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    # a curve at 0 throughout had no held-out frame to measure (single-image places): nothing to draw
+    fits = {k: f for k, f in out["fits"].items() if any(c["reach_at_1"] for c in f["fit"].get("curve", []))}
+    if not fits:
+        return
+    fig, axes = plt.subplots(1, len(fits), figsize=(5.5 * len(fits), 4), squeeze=False)
+    for ax, (name, f) in zip(axes[0], fits.items()):
+        curve = f["fit"]["curve"]
+        x = [c["guests_per_image"] for c in curve]
+        ax.plot(x, [100 * c["reach_at_1"] for c in curve], "o-", label="self-check (held-out gallery frames)")
+        for c in curve:
+            ax.annotate(f"m={c['neighbours']}", (c["guests_per_image"], 100 * c["reach_at_1"]), fontsize=8)
+        chosen = next((c for c in curve if c["neighbours"] == f["fit"]["neighbours"]), curve[0])
+        for key, r in out["reach_at_1_2"].items():
+            if key.split(" ", 1)[0] == name and r.get("no redundancy") and r.get("fitted redundancy"):
+                ax.plot([0, chosen["guests_per_image"]], [100 * r["no redundancy"][0], 100 * r["fitted redundancy"][0]],
+                        "s--", label=f"{key.split(' ', 1)[1]} queries")
+        ax.axvline(chosen["guests_per_image"], color="k", ls=":", label=f"fitted: m={chosen['neighbours']}")
+        per = f.get("bytes_per_guest")
+        ax.set_xlabel("guests per image" + (f" (x {per / 1000:.1f} KB per guest)" if per else ""))
+        ax.set_ylabel("reach@1 (%)")
+        ax.set_title(f"{name}, k={f['k']}")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(HERE / "results" / "eval_redundancy.png", dpi=90)
+    plt.close(fig)
 
 
 def _write(argv, started, load0, fits, reach, rows) -> None:
@@ -100,7 +139,9 @@ def _write(argv, started, load0, fits, reach, rows) -> None:
     lines += ["", "## Through the shipped search, interleaved query by query", "",
               "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in rows]
+    lines += ["", "![reach@1 against guests per image](eval_redundancy.png)"]
     (res / "eval_redundancy.md").write_text("\n".join(lines) + "\n")
+    plot(out)
 
 
 if __name__ == "__main__":
