@@ -179,12 +179,7 @@ def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zst
     fbTree.AddChildrenSection(b, sec["children"])
     fbTree.AddNodeWordSection(b, sec["node_word"])
     tree_off = fbTree.End(b)
-    fbInverted.Start(b)
-    fbInverted.AddNnz(b, int(images.shape[0]))
-    fbInverted.AddOffsetsSection(b, sec["offsets"])
-    fbInverted.AddImagesSection(b, sec["images"])
-    fbInverted.AddWeightsSection(b, sec["weights"])
-    inv_off = fbInverted.End(b)
+    inv_off = _inverted_table(b, int(images.shape[0]), sec["offsets"], sec["images"], sec["weights"])
     geo_off = _geometry(b, s, i, cl.geometry, int(cl.image_count), n_words) if cl.geometry is not None else None
     guests = cl.guests if cl.guests is not None and np.asarray(cl.guests.images).size else None  # none: written as absent
     guests_off = _guests(b, s, i, cl, guests, n_words, idf, n_images, zstd) if guests is not None else None
@@ -203,6 +198,16 @@ def _cluster(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, zst
     if guests_off is not None:
         fbCluster.AddGuests(b, guests_off)
     return fbCluster.End(b)
+
+
+def _inverted_table(b: flatbuffers.Builder, nnz: int, offsets: int, images: int, weights: int) -> int:
+    """An InvertedFile table over already-added sections (a cluster's members, or its guests)."""
+    fbInverted.Start(b)
+    fbInverted.AddNnz(b, nnz)
+    fbInverted.AddOffsetsSection(b, offsets)
+    fbInverted.AddImagesSection(b, images)
+    fbInverted.AddWeightsSection(b, weights)
+    return fbInverted.End(b)
 
 
 def _guests(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, g: ClusterGuests, n_words: int, idf: np.ndarray,
@@ -239,12 +244,7 @@ def _guests(b: flatbuffers.Builder, s: _Sections, i: int, cl: ClusterIndex, g: C
     }
     geo_off = _geometry(b, s, i, g.geometry, count, n_words, prefix=f"geometry/{i}/guests", what=f"cluster {i} guests") \
         if g.geometry is not None else None
-    fbInverted.Start(b)
-    fbInverted.AddNnz(b, int(posted.shape[0]))
-    fbInverted.AddOffsetsSection(b, sec["offsets"])
-    fbInverted.AddImagesSection(b, sec["posted"])
-    fbInverted.AddWeightsSection(b, sec["weights"])
-    inv_off = fbInverted.End(b)
+    inv_off = _inverted_table(b, int(posted.shape[0]), sec["offsets"], sec["posted"], sec["weights"])
     fbGuests.Start(b)
     fbGuests.AddImagesSection(b, sec["images"])
     fbGuests.AddInverted(b, inv_off)
