@@ -156,3 +156,20 @@ def test_merge_scores_an_image_by_its_own_cluster_when_both_were_visited():
     # with its own cluster not visited, the host's entry stands
     idx2, _ = hybrid_merge([host], dummy[0], dummy, global_weight=0.0)
     assert idx2[0] == 5
+
+
+def test_an_orb_bundle_hosts_guests_in_its_binary_trees(tmp_path, vgg16_gem64):
+    from vforest.builder.build import BuildConfig, build_bundle
+
+    model, _ = vgg16_gem64
+    out = tmp_path / "orb.vfb"
+    cfg = BuildConfig.preset("compact", clusters=3, depth=3, zstd_level=3, self_test_queries=0, redundancy=2,
+                             features="orb")
+    report = build_bundle(DATA / "gallery", out, metadata_csv=DATA / "gallery.csv", model_path=model, config=cfg, progress=False)
+    assert report.routing["redundancy"]["guests"] > 0
+    with Index.open(out) as index:
+        assert index.bundle.local_config.kind == "orb" and index.bundle.n_guests == report.routing["redundancy"]["guests"]
+        for path in _queries()[:6]:
+            res = index.query(path, visit=index.n_clusters, top_k=index.n_images)
+            ids = [h.image_index for h in res.hits]
+            assert len(ids) == len(set(ids)) and res.place is not None
