@@ -587,6 +587,7 @@ def build_bundle(
         order = np.lexsort((np.arange(n), labels))
         starts = np.zeros(dec.k + 1, np.int64)
         starts[1:] = np.cumsum(dec.cluster_sizes)
+        local_b, keypoints_b = [local[i] for i in order], [keypoints[i] for i in order]  # in bundle order
 
     with times.stage("vocabulary"):
         from vforest.format.geometry import units_per_pixel_for
@@ -598,8 +599,7 @@ def build_bundle(
         bar = make_bar(dec.k, "vocabulary", bars, unit="tree")
         try:
             for c in range(dec.k):
-                members = order[starts[c] : starts[c + 1]]
-                descs = [local[i] for i in members]
+                descs = local_b[starts[c] : starts[c + 1]]
                 nonempty = [d for d in descs if d.shape[0] > 0]
                 total = int(sum(d.shape[0] for d in nonempty))
                 ndesc.append(total)
@@ -616,7 +616,7 @@ def build_bundle(
                         max_train_descriptors=config.max_train_descriptors,
                     )
                 clusters.append(build_cluster_index(tree, descs, int(starts[c]),
-                                                    keypoints=[keypoints[i] for i in members], units_per_pixel=units))
+                                                    keypoints=keypoints_b[starts[c] : starts[c + 1]], units_per_pixel=units))
                 words.append(int(tree.n_words))
                 bar.update(1)
         finally:
@@ -691,7 +691,6 @@ def build_bundle(
 
             places = [r.place for r in records]
             held = sample_held_out(places, config.routing_self_test, config.seed)
-            local_b = [local[i] for i in order]
             content.routing, report.routing, guests = fit_routing(
                 final[order], local_b, lcfg.descriptor_layout, starts, places, seed=config.seed,
                 held_out=held, with_aggregate=config.route_aggregate, distance=gcfg.distance,
@@ -699,7 +698,6 @@ def build_bundle(
         with times.stage("redundancy"):
             from .redundancy import guest_index
 
-            keypoints_b = [keypoints[i] for i in order]
             for c, g in enumerate(guests):
                 clusters[c].guests = guest_index(clusters[c], g, local_b, keypoints_b, units)
         warn = weak_routing_warning(report.routing["self_check"], dec.k)
@@ -710,8 +708,7 @@ def build_bundle(
         _write_bundle(out_path, content, config.zstd_level)
     if config.self_test_queries > 0 and config.verify_top_n > 0:
         with times.stage("fit_verification"):
-            vm, vrep = _fit_verification(out_path, content, config, final[order], [local[i] for i in order],
-                                         [keypoints[i] for i in order], model_path)
+            vm, vrep = _fit_verification(out_path, content, config, final[order], local_b, keypoints_b, model_path)
         report.verification = vrep
         content.verification = vm
         if content.routing is not None and vrep.get("r1_merged") is not None:
@@ -732,7 +729,7 @@ def build_bundle(
                 max_queries=config.level_calibration_queries, seed=config.seed,
                 model_path=None if config.embed_model else model_path)
     if features_out is not None:
-        features_out["local"] = [local[i] for i in order]
+        features_out["local"] = local_b
         features_out["global"] = final[order]
         features_out["starts"] = starts.copy()
     report.bundle_bytes = out_path.stat().st_size

@@ -17,7 +17,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from vforest.format.model import ClusterGuests, ClusterIndex, VocabularyTree
+from vforest.format.model import ClusterGuests, ClusterIndex
 from vforest.sdk.routing import ImageRouter
 
 # neighbours per image tried by the fit (0 = no redundancy)
@@ -86,71 +86,54 @@ def knee(points: Sequence[tuple[float, float]]) -> int:
 
 
 def fit_redundancy(reach_at_1, neighbours: np.ndarray, image_cluster: np.ndarray, n_clusters: int,
-                   candidates: Sequence[int] = CANDIDATE_NEIGHBOURS) -> tuple[RedundancyFit, list[np.ndarray]]:
+                   candidates: Sequence[int] = CANDIDATE_NEIGHBOURS,
+                   fixed: Optional[int] = None) -> tuple[RedundancyFit, list[np.ndarray]]:
     """The knee of reach@1 against guests added.  ``reach_at_1(hosts)`` measures the self-check's reach@1 when
     image i is also held by the clusters ``hosts[i]`` (None: no frame to measure it on, so no redundancy).
+    ``fixed``: take that many neighbours instead (``vforest build --redundancy M``), measured against none.
     Returns the fit and the chosen guest lists."""
     n = len(image_cluster)
+    if fixed is not None:
+        candidates = (0, int(fixed)) if fixed else (0,)
     if reach_at_1(hosts_of([np.zeros(0, np.int64)] * n_clusters, n)) is None:
-        return RedundancyFit(0, "no redundancy: no held-out frame has another image of its place to reach", []), \
-            [np.zeros(0, np.int64) for _ in range(n_clusters)]
+        m = int(fixed or 0)
+        why = f"set: {m} neighbour(s)" if fixed else "no redundancy"
+        return (RedundancyFit(m, f"{why}: no held-out frame has another image of its place to measure reach on", []),
+                guest_lists(neighbours, m, image_cluster, n_clusters))
     curve, lists = [], []
     for m in candidates:
         g = guest_lists(neighbours, m, image_cluster, n_clusters)
-        r = float(reach_at_1(hosts_of(g, n)))
         total = int(sum(len(x) for x in g))
-        curve.append({"neighbours": int(m), "guests": total, "guests_per_image": total / max(n, 1), "reach_at_1": r})
+        curve.append({"neighbours": int(m), "guests": total, "guests_per_image": total / max(n, 1),
+                      "reach_at_1": float(reach_at_1(hosts_of(g, n)))})
         lists.append(g)
-    j = knee([(c["guests"], c["reach_at_1"]) for c in curve])
-    gain = curve[j]["reach_at_1"] - curve[0]["reach_at_1"]
-    if gain < MIN_GAIN:
-        j = 0
-    c = curve[j]
-    rule = (f"knee of reach@1 against guests: {c['neighbours']} neighbour(s), {c['guests_per_image']:.2f} guests per "
-            f"image, self-check reach@1 {curve[0]['reach_at_1']:.3f} -> {c['reach_at_1']:.3f}")
-    if j == 0:
-        rule = (f"no redundancy: the best candidate gains {max(x['reach_at_1'] for x in curve) - curve[0]['reach_at_1']:.3f} "
-                f"reach@1 (self-check {curve[0]['reach_at_1']:.3f})" if gain < MIN_GAIN else rule)
+    if fixed is not None:
+        j, how = len(curve) - 1, "set"
+    else:
+        j, how = knee([(c["guests"], c["reach_at_1"]) for c in curve]), "knee of reach@1 against guests"
+        if curve[j]["reach_at_1"] - curve[0]["reach_at_1"] < MIN_GAIN:
+            j = 0
+    c, base = curve[j], curve[0]["reach_at_1"]
+    if j == 0 and fixed is None:
+        rule = (f"no redundancy: the best candidate gains {max(x['reach_at_1'] for x in curve) - base:.3f} reach@1 "
+                f"(self-check {base:.3f})")
+    else:
+        rule = (f"{how}: {c['neighbours']} neighbour(s), {c['guests_per_image']:.2f} guests per image, self-check "
+                f"reach@1 {base:.3f} -> {c['reach_at_1']:.3f}")
     return RedundancyFit(int(c["neighbours"]), rule, curve), lists[j]
-
-
-def fixed_redundancy(m: int, reach_at_1, neighbours: np.ndarray, image_cluster: np.ndarray,
-                     n_clusters: int) -> tuple[RedundancyFit, list[np.ndarray]]:
-    """A chosen ``m`` (``vforest build --redundancy M``), with the same report as the fit."""
-    fit, g = fit_redundancy(reach_at_1, neighbours, image_cluster, n_clusters, candidates=(0, int(m)) if m else (0,))
-    if not fit.curve:  # nothing to measure reach on: the guests are still the ones asked for
-        fit.neighbours, fit.rule = int(m), f"set: {m} neighbour(s) (no held-out frame to measure reach on)"
-        return fit, guest_lists(neighbours, m, image_cluster, n_clusters)
-    c = fit.curve[-1]
-    fit.neighbours, fit.rule = int(m), (f"set: {m} neighbour(s), {c['guests_per_image']:.2f} guests per image, "
-                                        f"self-check reach@1 {fit.curve[0]['reach_at_1']:.3f} -> {c['reach_at_1']:.3f}")
-    return fit, guest_lists(neighbours, m, image_cluster, n_clusters)
 
 
 def guest_index(host: ClusterIndex, guests: np.ndarray, descriptors: Sequence[np.ndarray],
                 keypoints: Optional[Sequence[np.ndarray]], units_per_pixel: int) -> Optional[ClusterGuests]:
     """The host cluster's record of its guests: their words in the host's tree, tf-idf weighted by the host's idf
     (so a guest scores as a member would), and their geometry in the host's words.  None when there are none."""
-    from vforest.format.geometry import make_cluster_geometry
-    from vforest.sdk.vocabulary import quantize
-
-    from .vocabulary import index_from_words
+    from .vocabulary import build_cluster_index
 
     guests = np.asarray(guests, np.int64)
     if guests.size == 0:
         return None
-    tree: VocabularyTree = host.tree
-    dtype = np.uint8 if getattr(tree, "kind", "float") == "binary" else np.float32
-    counts = np.array([np.asarray(descriptors[i]).shape[0] for i in guests], np.int64)
-    rows = [np.asarray(descriptors[i], dtype) for i, c in zip(guests, counts) if c > 0]
-    words = np.asarray(quantize(tree, np.concatenate(rows)) if rows else np.zeros(0, np.int32), np.int64)
-    g = guests.size
-    index = index_from_words(tree, words, counts, 0, idf=host.idf)
-    geometry = None
-    if keypoints is not None:
-        bounds = np.concatenate([[0], np.cumsum(counts)])
-        geometry = make_cluster_geometry([keypoints[i] for i in guests],
-                                         [words[bounds[j]:bounds[j + 1]].astype(np.int32) for j in range(g)],
-                                         units_per_pixel=units_per_pixel)
+    index = build_cluster_index(host.tree, [descriptors[i] for i in guests], 0, idf=host.idf,
+                                keypoints=None if keypoints is None else [keypoints[i] for i in guests],
+                                units_per_pixel=units_per_pixel)
     return ClusterGuests(images=guests.astype(np.uint32), inverted=index.inverted, image_norms_l1=index.image_norms_l1,
-                         image_norms_l2=index.image_norms_l2, geometry=geometry)
+                         image_norms_l2=index.image_norms_l2, geometry=index.geometry)

@@ -61,10 +61,9 @@ def _right_rank(order: np.ndarray, place_images: np.ndarray, image_cluster: np.n
     return next((k for k, c in enumerate(order) if int(c) in right), None)
 
 
-def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence[int],
-                  hosts: Optional[Sequence[np.ndarray]] = None) -> list[RouteSample]:
-    """Route each held-out frame (its own stored signals stand in for a photo) with itself excluded.  ``hosts[j]``:
-    the clusters that also hold image j as a guest (boundary redundancy)."""
+def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence[int]) -> list[RouteSample]:
+    """Route each held-out frame (its own stored signals stand in for a photo) with itself excluded (clusters
+    holding their members only; :func:`with_hosts` adds guests)."""
     image_cluster = np.repeat(np.arange(len(router.starts) - 1), np.diff(router.starts))
     by_place: dict[str, list[int]] = {}
     for j, p in enumerate(places):
@@ -79,7 +78,7 @@ def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence
         top = -np.sort(-r.image_scores[np.isfinite(r.image_scores)])[:TOP_IMAGES]
         others = np.array([j for j in by_place[places[i]] if j != i], np.int64)
         order = np.asarray(r.order)
-        out.append(RouteSample(r.cluster_scores[r.order], _right_rank(order, others, image_cluster, hosts),
+        out.append(RouteSample(r.cluster_scores[r.order], _right_rank(order, others, image_cluster, None),
                                top.astype(np.float32), order, others))
     return out
 
@@ -198,7 +197,7 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
     samples = route_samples(router, places, held_out)
     guests: list[np.ndarray] = [np.zeros(0, np.int64) for _ in range(k)]
     if redundancy != 0 and k > 1:
-        from .redundancy import CANDIDATE_NEIGHBOURS, fit_redundancy, fixed_redundancy, hosts_of, nearest_neighbours
+        from .redundancy import CANDIDATE_NEIGHBOURS, fit_redundancy, hosts_of, nearest_neighbours
 
         image_cluster = np.repeat(np.arange(k), np.diff(starts))
 
@@ -207,11 +206,8 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
             return float(np.mean([s.right_rank == 0 for s in ok])) if ok else None
 
         m_max = max(CANDIDATE_NEIGHBOURS) if redundancy == "auto" else int(redundancy)
-        neighbours = nearest_neighbours(router, m_max)
-        if redundancy == "auto":
-            fit, guests = fit_redundancy(reach_at_1, neighbours, image_cluster, k)
-        else:
-            fit, guests = fixed_redundancy(int(redundancy), reach_at_1, neighbours, image_cluster, k)
+        fit, guests = fit_redundancy(reach_at_1, nearest_neighbours(router, m_max), image_cluster, k,
+                                     fixed=None if redundancy == "auto" else int(redundancy))
         report["redundancy"] = {"neighbours": fit.neighbours, "rule": fit.rule, "curve": fit.curve,
                                 "guests": int(sum(len(g) for g in guests))}
         plain_max_visit = fit_auto(samples, k, target=auto_reach)[1]

@@ -233,8 +233,9 @@ def build_cluster_index(
     *,
     keypoints: list[np.ndarray] | None = None,
     units_per_pixel: int = 8,
+    idf: np.ndarray | None = None,
 ) -> ClusterIndex:
-    """tf-idf index of one cluster's images.
+    """tf-idf index of one cluster's images (``idf``: weight by this one, e.g. a host's for its guests).
 
     ``image_descriptors[i]``: (n_i, dim) descriptors of cluster-local image i (n_i may be 0).
     idf[w] = log(N / N_w) with N_w the number of images containing word w (0 when N_w = 0).
@@ -256,7 +257,7 @@ def build_cluster_index(
     nonempty = [np.asarray(d, dtype) for d in image_descriptors if np.asarray(d).shape[0] > 0]
     allx = np.concatenate(nonempty) if nonempty else np.zeros((0, tree.centres.shape[1]), dtype)
     words = quantize(tree, allx)
-    cluster = index_from_words(tree, words, counts, image_start)
+    cluster = index_from_words(tree, words, counts, image_start, idf=idf)
     if keypoints is not None:
         if len(keypoints) != n_img:
             raise VocabularyError(f"{len(keypoints)} keypoint arrays for {n_img} images")

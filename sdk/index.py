@@ -764,7 +764,7 @@ class Index:
     def _sources(self, search: ClusterSearch, images: np.ndarray) -> list[tuple[int, int]]:
         """Where each candidate is verified: its own cluster when that was visited, else the first visited cluster
         that holds it as a guest (in that cluster's words).  Depends only on the clusters visited and their order."""
-        visited = {h.cluster: h for h in search.visited}
+        visited = {h.cluster for h in search.visited}
         out = []
         for i in np.asarray(images, np.int64).tolist():
             c, local = self._geometry.locate(i)
