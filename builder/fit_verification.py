@@ -204,7 +204,8 @@ def run_self_test(index, features_of, held_out: Sequence[int], places: Sequence[
                   exclusions=None) -> list[SelfTestQuery]:
     """Query each held-out image (``features_of(i) -> QueryFeatures``) with itself excluded (or the images
     ``exclusions(i)`` lists), once per geometric model, through ``Index.search``; collect what the fit needs."""
-    from vforest.sdk.fusion import evidence_of, global_similarity
+    from vforest.sdk.fusion import evidence_of
+    from vforest.sdk.scoring import global_similarity
     from vforest.sdk.verify import VerifyConfig
 
     out = []

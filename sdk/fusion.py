@@ -146,16 +146,3 @@ def fuse(
     runner = ranked[1][1] if len(ranked) > 1 else 0.0
     conf = model.confidence(answer_features(pp, runner, best_inl[place], evidence))
     return FusedAnswer(order, p, place, float(pp), float(runner), best_inl[place], conf, dict(ranked))
-
-
-def global_similarity(query: np.ndarray, image_descriptors: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """Cosine similarity of the query's global descriptor to database images ``idx`` (float64)."""
-    q = np.asarray(query, np.float32).ravel()
-    idx = np.asarray(idx, np.int64)
-    if idx.size == 0:
-        return np.zeros(0, np.float64)
-    cand = np.asarray(image_descriptors[idx], np.float32)
-    qn = float(np.linalg.norm(q)) or 1.0
-    cn = np.linalg.norm(cand, axis=1)
-    cn[cn == 0] = 1.0
-    return ((cand @ q) / (cn * qn)).astype(np.float64)

@@ -50,11 +50,11 @@ from vforest.sdk.query import (
     SearchOptions,
     Stopwatch,
 )
-from vforest.sdk.fusion import FusionModel, evidence_of, fuse, global_similarity
+from vforest.sdk.fusion import FusionModel, evidence_of, fuse
 from vforest.sdk.result import Hit, QueryResult, StageTimings
 from vforest.sdk.verify import BundleGeometry, Verification, VerifyConfig, VerifyMemo, VerifyQuery, verify
 from vforest.sdk.routing import ImageRouter, auto_visit_count, distances_to, kth_best, nearest_first
-from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, hybrid_merge
+from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, global_similarity, hybrid_merge
 from vforest.sdk.vocabulary import bow_vector, prepare_tree, quantize, score_cluster
 
 __all__ = [
@@ -251,6 +251,8 @@ class Index:
                                if vm is not None else VerifyConfig())
         self._fusion, self._fusion_reason = FusionModel.from_verification(vm)
         self._router_lock = threading.Lock()
+        self._global_lock = threading.Lock()
+        self._global_rows: Any = None  # (float32 image descriptors, their norms), made on first query
         self._routing: Any = None  # (Routing or None, ImageRouter or None), read on first query (opening stays O(1))
         self._levels_lock = threading.Lock()
         self._hierarchy: Any = None  # PlaceHierarchy, built on first use (opening stays O(1))
@@ -573,12 +575,23 @@ class Index:
                     if routing is not None and routing.router == "images":
                         starts = np.array([s for s, _ in self._ranges] + [self._n_images], np.int64)
                         kind = "l1" if self._descriptor_distance == "l1" else "l2"
-                        signals = [(self._image_descriptors, kind)]
+                        signals = [(self._global_table()[0], kind)]
                         if routing.aggregate is not None:
                             signals.append((routing.aggregate.image_descriptors, "cos"))
                         router = ImageRouter(starts, signals)
                     self._routing = (routing, router)
         return self._routing
+
+    def _global_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """The image descriptors as float32 and their L2 norms, converted once (n x (dim + 1) x 4 bytes): the
+        merge, the fusion and the images router read them on every query, and float16 rows would be converted
+        each time."""
+        if self._global_rows is None:
+            with self._global_lock:
+                if self._global_rows is None:
+                    rows = np.ascontiguousarray(np.asarray(self._image_descriptors, np.float32))
+                    self._global_rows = (rows, np.linalg.norm(rows, axis=1))
+        return self._global_rows
 
     def _route(self, features: QueryFeatures, filt=None, exclude: Optional[np.ndarray] = None) -> Route:
         """Stage 2: the clusters to visit, best first, and how many "auto" visiting takes.
@@ -716,7 +729,8 @@ class Index:
         reason = search.global_only_reason
         if reason is None:
             w = DEFAULT_GLOBAL_WEIGHT if options.global_weight is None else options.global_weight
-            idx, scores = hybrid_merge(search.visited, features.global_descriptor, self._image_descriptors, w)
+            rows, norms = self._global_table()
+            idx, scores = hybrid_merge(search.visited, features.global_descriptor, rows, w, norms)
             if not len(idx):
                 reason = ("no database image in the searched clusters shares a visual word with the query; "
                           "ranked by the global descriptor only")
@@ -736,7 +750,7 @@ class Index:
         if not ranges:
             return np.zeros(0, np.int64), np.zeros(0, np.float64)
         idx = np.concatenate([np.arange(s, s + n, dtype=np.int64) for s, n in ranges])
-        block = np.asarray(self._image_descriptors[idx], dtype=np.float32)
+        block = self._global_table()[0][idx]
         sc = -distances_to(g[None], block, self._descriptor_distance)[0].astype(np.float64)
         order = np.lexsort((idx, -sc))
         return idx[order], sc[order]
@@ -792,7 +806,8 @@ class Index:
             if answer.fuse and self._fusion is not None and k:
                 m = max(k, min(options.top_k, len(idx)))  # candidates that can still become hits
                 places = [self._bundle.image(int(i)).place for i in idx[:m]]
-                gsim = global_similarity(features.global_descriptor, self._image_descriptors, idx[:m])
+                rows, norms = self._global_table()
+                gsim = global_similarity(features.global_descriptor, rows, idx[:m], norms)
                 ev = evidence_of(features.n_keypoints, int(self._local_config.max_features))
                 fused = fuse(places, scores[:m], gsim, inliers, k, ev, self._fusion)
                 head = fused.order

@@ -12,14 +12,14 @@ numpy only.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import numpy as np
 
 from vforest.sdk.query import ClusterHits
 from vforest.sdk.vocabulary import VocabularyError
 
-__all__ = ["DEFAULT_GLOBAL_WEIGHT", "cluster_z_scores", "hybrid_merge"]
+__all__ = ["DEFAULT_GLOBAL_WEIGHT", "cluster_z_scores", "global_similarity", "hybrid_merge"]
 
 DEFAULT_GLOBAL_WEIGHT = 0.75
 
@@ -35,6 +35,27 @@ def cluster_z_scores(scores: np.ndarray, image_count: int) -> np.ndarray:
     return (s - mean) / std
 
 
+def global_similarity(query: np.ndarray, image_descriptors: np.ndarray, idx: np.ndarray,
+                      image_norms: Optional[np.ndarray] = None) -> np.ndarray:
+    """(m,) float64 cosine similarity of the query's global descriptor to database images ``idx``.
+
+    ``image_descriptors``: the (n_images, dim) table, any float dtype (only ``idx``'s rows are read);
+    ``image_norms``: its (n_images,) row norms when precomputed (float32 rows and norms skip the per-query
+    float16 conversion, the merge's largest cost on a flat bundle)."""
+    q = np.asarray(query, np.float32).ravel()
+    idx = np.asarray(idx, np.int64)
+    if image_descriptors.ndim != 2 or image_descriptors.shape[1] != q.shape[0]:
+        raise VocabularyError(f"global descriptor dimension mismatch: query {q.shape[0]}, "
+                              f"database {image_descriptors.shape}")
+    if idx.size == 0:
+        return np.zeros(0, np.float64)
+    cand = np.asarray(image_descriptors[idx], np.float32)
+    qn = float(np.linalg.norm(q)) or 1.0
+    cn = np.linalg.norm(cand, axis=1) if image_norms is None else np.asarray(image_norms, np.float32)[idx]
+    cn = np.where(cn == 0, np.float32(1.0), cn)
+    return ((cand @ q) / (cn * qn)).astype(np.float64)
+
+
 def _z(x: np.ndarray) -> np.ndarray:
     sd = float(x.std()) if x.size else 0.0
     return (x - x.mean()) / sd if sd > 1e-12 else np.zeros_like(x)
@@ -45,11 +66,12 @@ def hybrid_merge(
     query_global: np.ndarray,
     image_descriptors: np.ndarray,
     global_weight: float = DEFAULT_GLOBAL_WEIGHT,
+    image_norms: Optional[np.ndarray] = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(image indices int64, merged scores float64), best first, ties by lower image index.
 
-    ``image_descriptors`` is the bundle's (n_images, dim) table (float16 is fine); only the
-    candidates' rows are read.  An image indexed in several visited clusters (a guest, format 1.5) appears
+    ``image_descriptors`` is the bundle's (n_images, dim) table (float16 is fine; ``image_norms``: see
+    :func:`global_similarity`); only the candidates' rows are read.  An image indexed in several visited clusters (a guest, format 1.5) appears
     once: scored by its own cluster when that was visited, else by the first visited cluster hosting it (taking
     the best of several scores would favour guests).
     """
@@ -67,15 +89,7 @@ def hybrid_merge(
         keep = np.sort(order[first])
         idx, merged = idx[keep], merged[keep]
     if global_weight:
-        q = np.asarray(query_global, np.float32).ravel()
-        if image_descriptors.ndim != 2 or image_descriptors.shape[1] != q.shape[0]:
-            raise VocabularyError(f"global descriptor dimension mismatch: query {q.shape[0]}, "
-                                  f"database {image_descriptors.shape}")
-        cand = np.asarray(image_descriptors[idx], np.float32)
-        qn = float(np.linalg.norm(q)) or 1.0
-        cn = np.linalg.norm(cand, axis=1)
-        cn[cn == 0] = 1.0
-        sim = ((cand @ q) / (cn * qn)).astype(np.float64)
+        sim = global_similarity(query_global, image_descriptors, idx, image_norms)
         merged = _z(merged) + float(global_weight) * _z(sim)
     merged = merged.astype(np.float32).astype(np.float64)  # float32 scores: near-ties fall to the lower index
     order = np.lexsort((idx, -merged))

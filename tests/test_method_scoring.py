@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vforest.sdk.query import ClusterHits
-from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, cluster_z_scores, hybrid_merge
+from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, cluster_z_scores, global_similarity, hybrid_merge
 from vforest.sdk.vocabulary import VocabularyError
 
 
@@ -66,3 +66,18 @@ def test_empty_and_mismatched_inputs():
 def test_ties_fall_to_the_lower_image_index():
     idx, _ = hybrid_merge([_hits(0, [5, 2, 9], [0.3, 0.3, 0.1])], np.ones(2, np.float32), np.ones((10, 2), np.float32))
     assert idx.tolist()[:2] == [2, 5]
+
+
+def test_float32_rows_with_precomputed_norms_merge_exactly_as_the_float16_table():
+    visited = two_scale_case()
+    rng = np.random.default_rng(2)
+    table = rng.standard_normal((150, 8)).astype(np.float16)
+    table[103] = 0  # a zero row: cosine 0 either way, no division by zero
+    rows = table.astype(np.float32)
+    q = rng.standard_normal(8).astype(np.float32)
+    slow = hybrid_merge(visited, q, table, DEFAULT_GLOBAL_WEIGHT)
+    fast = hybrid_merge(visited, q, rows, DEFAULT_GLOBAL_WEIGHT, np.linalg.norm(rows, axis=1))
+    assert np.array_equal(slow[0], fast[0]) and np.array_equal(slow[1], fast[1])
+    idx = np.array([103, 7, 120])
+    assert np.array_equal(global_similarity(q, table, idx), global_similarity(q, rows, idx, np.linalg.norm(rows, axis=1)))
+    assert global_similarity(q, rows, idx)[0] == 0.0
