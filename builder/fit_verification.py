@@ -80,7 +80,8 @@ def _answers(qs: Sequence[SelfTestQuery], model: str, coef: np.ndarray):
         a = fuse(q.candidate_places, q.merged, q.global_sim, q.inliers[model], q.n_verified, q.evidence, fm)
         if a.place is None:
             continue
-        feats.append(answer_features(a.place_probability, a.runner_up_probability, a.best_inliers, q.evidence))
+        feats.append(answer_features(a.place_probability, a.runner_up_probability, a.best_inliers, q.evidence,
+                                     a.rival_inliers))
         right.append(a.place == q.place)
     return np.asarray(feats).reshape(-1, len(CONFIDENCE_FEATURES)), np.asarray(right, bool)
 

@@ -35,7 +35,7 @@ __all__ = [
 ]
 
 FUSION_FEATURES = ("merged", "global", "log_inliers", "log_inliers_x_evidence", "global_x_evidence", "merged_x_evidence")
-CONFIDENCE_FEATURES = ("place_logit", "margin_logit", "log_inliers", "evidence")
+CONFIDENCE_FEATURES = ("place_logit", "margin_logit", "log_inliers", "evidence", "log_rival_inliers")
 _LOGIT_CLIP = 12.0
 
 
@@ -62,11 +62,14 @@ def candidate_features(merged: np.ndarray, global_sim: np.ndarray, inliers: np.n
     return np.stack([m, g, li, li * e, g * e, m * e], axis=1)
 
 
-def answer_features(place_prob: float, runner_up_prob: float, inliers: int, evidence: float) -> np.ndarray:
+def answer_features(place_prob: float, runner_up_prob: float, inliers: int, evidence: float,
+                    rival_inliers: int = 0) -> np.ndarray:
     """(len(CONFIDENCE_FEATURES),) features of an answer: its place's fused probability, the margin over the
-    runner-up place, the inliers of its best hit, the query's evidence."""
+    runner-up place, the inliers of its best hit, the query's evidence, and the most inliers any verified
+    candidate of another place has (geometry that also fits elsewhere, as on a look-alike floor)."""
     pl = _logit(place_prob)
-    return np.array([pl, pl - _logit(runner_up_prob), math.log1p(max(0, int(inliers))), float(evidence)], np.float64)
+    return np.array([pl, pl - _logit(runner_up_prob), math.log1p(max(0, int(inliers))), float(evidence),
+                     math.log1p(max(0, int(rival_inliers)))], np.float64)
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,8 @@ class FusionModel:
     """The fitted logistic coefficients (intercept first) read from a bundle's ``VerificationModel``."""
 
     fusion_coefficients: np.ndarray  # (1 + len(FUSION_FEATURES),)
-    confidence_coefficients: Optional[np.ndarray]  # (1 + len(CONFIDENCE_FEATURES),) or None: no calibration
+    confidence_coefficients: Optional[np.ndarray]  # (1 + len(confidence_columns),) or None: no calibration
+    confidence_columns: tuple[int, ...] = tuple(range(len(CONFIDENCE_FEATURES)))  # the bundle's features in CONFIDENCE_FEATURES
 
     @classmethod
     def from_verification(cls, vm) -> tuple[Optional["FusionModel"], Optional[str]]:
@@ -83,10 +87,14 @@ class FusionModel:
             return None, "the bundle has no fitted verification model"
         if tuple(vm.fusion_features) != FUSION_FEATURES or len(vm.fusion_coefficients) != len(FUSION_FEATURES) + 1:
             return None, f"the bundle's fusion model uses features {list(vm.fusion_features)}, this SDK knows {list(FUSION_FEATURES)}"
-        conf = None
-        if tuple(vm.confidence_features) == CONFIDENCE_FEATURES and len(vm.confidence_coefficients) == len(CONFIDENCE_FEATURES) + 1:
+        names = tuple(vm.confidence_features)
+        conf, cols = None, ()
+        # any subset of the known answer features, in any order (bundles before log_rival_inliers use four)
+        if names and set(names) <= set(CONFIDENCE_FEATURES) and len(set(names)) == len(names) \
+                and len(vm.confidence_coefficients) == len(names) + 1:
             conf = np.asarray(vm.confidence_coefficients, np.float64)
-        return cls(np.asarray(vm.fusion_coefficients, np.float64), conf), None
+            cols = tuple(CONFIDENCE_FEATURES.index(n) for n in names)
+        return cls(np.asarray(vm.fusion_coefficients, np.float64), conf, cols), None
 
     def candidate_probability(self, features: np.ndarray) -> np.ndarray:
         c = self.fusion_coefficients
@@ -96,7 +104,8 @@ class FusionModel:
         if self.confidence_coefficients is None:
             return None
         c = self.confidence_coefficients
-        return float(_sigmoid(c[0] + float(np.asarray(features, np.float64) @ c[1:])))
+        a = np.asarray(features, np.float64)[list(self.confidence_columns)]
+        return float(_sigmoid(c[0] + float(a @ c[1:])))
 
 
 @dataclass(frozen=True)
@@ -107,6 +116,7 @@ class FusedAnswer:
     place_probability: float  # noisy-or of the place's candidates among the first n_verified of ``order``
     runner_up_probability: float
     best_inliers: int  # inliers of the answer place's best candidate
+    rival_inliers: int  # most inliers of a verified candidate of another place
     confidence: Optional[float]  # calibrated P(answer right); None without a confidence model
     votes: dict  # place -> noisy-or probability, best first
 
@@ -126,7 +136,7 @@ def fuse(
     n = len(places)
     k = int(min(n_verified, n))
     if k == 0:
-        return FusedAnswer(np.arange(n), np.zeros(n), None, 0.0, 0.0, 0, None, {})
+        return FusedAnswer(np.arange(n), np.zeros(n), None, 0.0, 0.0, 0, 0, None, {})
     inl = np.zeros(n, np.float64)
     inl[:k] = np.asarray(inliers, np.float64)[:k]
     x = candidate_features(np.asarray(merged)[:n], np.asarray(global_sim)[:n], inl, evidence)
@@ -144,5 +154,6 @@ def fuse(
     ranked = sorted(score.items(), key=lambda kv: (-kv[1], first[kv[0]]))
     place, pp = ranked[0]
     runner = ranked[1][1] if len(ranked) > 1 else 0.0
-    conf = model.confidence(answer_features(pp, runner, best_inl[place], evidence))
-    return FusedAnswer(order, p, place, float(pp), float(runner), best_inl[place], conf, dict(ranked))
+    rival = max((v for pl, v in best_inl.items() if pl != place), default=0)
+    conf = model.confidence(answer_features(pp, runner, best_inl[place], evidence, rival))
+    return FusedAnswer(order, p, place, float(pp), float(runner), best_inl[place], rival, conf, dict(ranked))

@@ -74,6 +74,32 @@ def test_unknown_feature_names_are_not_applied():
     assert FusionModel.from_verification(None)[0] is None
 
 
+def test_confidence_models_use_their_own_subset_of_the_answer_features():
+    from vforest.format.model import VerificationModel
+
+    fusion = (0.0,) * (len(FUSION_FEATURES) + 1)
+    # a bundle written before log_rival_inliers: four features, still calibrated, the rival's inliers ignored
+    older = VerificationModel("homography", 4.0, 10, FUSION_FEATURES, fusion,
+                              ("evidence", "log_inliers", "margin_logit", "place_logit"), (-1.0, 0.5, 1.0, 0.0, 0.0))
+    fm, why = FusionModel.from_verification(older)
+    assert why is None and fm.confidence_coefficients is not None
+    from vforest.sdk.fusion import answer_features
+
+    a = answer_features(0.9, 0.1, 30, 0.8, rival_inliers=0)
+    b = answer_features(0.9, 0.1, 30, 0.8, rival_inliers=200)
+    expect = 1.0 / (1.0 + np.exp(-(-1.0 + 0.5 * 0.8 + np.log1p(30))))
+    assert fm.confidence(a) == pytest.approx(expect) and fm.confidence(b) == pytest.approx(expect)
+    # the current five: a rival place with as much geometry lowers the confidence when its weight is negative
+    names = CONFIDENCE_FEATURES
+    coef = (0.0,) + tuple(-1.0 if n == "log_rival_inliers" else 0.0 for n in names)
+    fm5, _ = FusionModel.from_verification(VerificationModel("homography", 4.0, 10, FUSION_FEATURES, fusion, names, coef))
+    assert fm5.confidence(b) < fm5.confidence(a) == pytest.approx(0.5)
+    # a name this SDK does not know: the answer is not calibrated
+    odd = VerificationModel("homography", 4.0, 10, FUSION_FEATURES, fusion, ("place_logit", "mystery"), (0.0, 1.0, 1.0))
+    fm_odd, why = FusionModel.from_verification(odd)
+    assert why is None and fm_odd.confidence_coefficients is None and fm_odd.confidence(a) is None
+
+
 def test_held_out_sample_only_has_places_with_a_second_image():
     places = ["a", "a", "b", "c", "c", "c"]
     held = sample_held_out(places, 10, 0)
