@@ -83,7 +83,9 @@ class BuildConfig:
     clusters: Union[int, str] = "auto"  # k, or "auto" (measured reach and images searched; elbow for the centroid router)
     algorithm: str = "kmeans++"  # "kmeans" (random init) | "kmeans++" | "minibatch"
     branching: int = 10  # vocabulary tree branching factor
-    depth: int = 4  # vocabulary tree depth (<= branching**depth words per tree)
+    # vocabulary tree depth (<= branching**depth words per tree), or "auto": 4, or 5 for ORB when held-out gallery
+    # frames measure it better (builder/fit_depth.py)
+    depth: Union[int, str] = "auto"
     # local features; None = the kind's default (vforest.builder.extract.FEATURE_DEFAULTS)
     features: str = DEFAULT_FEATURES  # "rootsift" (SIFT, float vocabulary tree) | "orb" (binary vocabulary tree)
     max_features: Optional[int] = None  # keypoints per image
@@ -150,8 +152,12 @@ class BuildConfig:
         else:
             need(isinstance(self.clusters, (int, np.integer)) and self.clusters >= 1, f"clusters must be >= 1, got {self.clusters!r}")
         need(isinstance(self.branching, int) and self.branching >= 2, f"branching must be an integer >= 2, got {self.branching!r}")
-        need(isinstance(self.depth, int) and 1 <= self.depth <= 12, f"depth must be an integer in 1..12, got {self.depth!r}")
-        need(self.branching ** self.depth <= 4_000_000, f"branching**depth = {self.branching ** self.depth} words per tree is too many (max 4,000,000)")
+        need(self.depth == "auto" or (isinstance(self.depth, int) and 1 <= self.depth <= 12),
+             f"depth must be an integer in 1..12 or 'auto', got {self.depth!r}")
+        from .fit_depth import DEPTH_CANDIDATES
+
+        deepest = self.depth if isinstance(self.depth, int) else max(max(c) for c in DEPTH_CANDIDATES.values())
+        need(self.branching ** deepest <= 4_000_000, f"branching**depth = {self.branching ** deepest} words per tree is too many (max 4,000,000)")
         need(self.max_features is None or (isinstance(self.max_features, int) and 1 <= self.max_features <= 100_000), f"max_features must be in 1..100000, got {self.max_features!r}")
         need(self.max_side is None or (isinstance(self.max_side, int) and 16 <= self.max_side <= 16384), f"max_side must be in 16..16384 pixels, got {self.max_side!r}")
         need(isinstance(self.workers, int) and 1 <= self.workers <= 256, f"workers must be in 1..256, got {self.workers!r}")
@@ -225,6 +231,8 @@ class BuildReport:
     hierarchy: dict = field(default_factory=dict)  # place levels: names, values per level, transit images, walks
     level_calibration: dict = field(default_factory=dict)  # per-level reliability fitted on held-out gallery frames
     routing: dict = field(default_factory=dict)  # the router's fit: aggregate, auto margin, self-check (routing_fit)
+    depth: int = 0  # the trees' depth (config's, or chosen by --depth auto)
+    depth_choice: dict = field(default_factory=dict)  # --depth auto: candidates, held-out R@1 per depth, rule (fit_depth)
 
     def deterministic_dict(self) -> dict:
         """What goes into the bundle: no timings, no output path, nothing from the wall clock."""
@@ -255,6 +263,8 @@ class BuildReport:
             },
             "global_dim": self.global_dim,
             "words_per_tree": self.words_per_tree,
+            "depth": self.depth,
+            "depth_choice": self.depth_choice,
             "descriptors_per_cluster": self.descriptors_per_cluster,
             "verification": self.verification,
             "routing": self.routing,
@@ -288,8 +298,10 @@ class BuildReport:
             f"global      {self.config['global_preset']}: {self.global_dim}-D, {self.model.get('architecture')} {self.model.get('pooling')}"
             + (" (RANDOM-INIT weights)" if str(self.model.get("weights", "")).startswith("random-init") else ""),
             f"clusters    k={self.k} ({self.algorithm}; {self.k_rule}), balance {self.balance:.3f}, sizes {min(self.cluster_sizes)}..{max(self.cluster_sizes)}",
-            f"words/tree  {wtxt}  (B={self.config['branching']}, L={self.config['depth']})",
+            f"words/tree  {wtxt}  (B={self.config['branching']}, L={self.depth or self.config['depth']})",
         ]
+        if self.depth_choice:
+            lines.append(f"depth       auto: {self.depth_choice['rule']}")
         if self.geometry_bytes:
             lines.append(f"geometry    {human_bytes(self.geometry_bytes / max(1, self.n_images))}/image (keypoints + words, zstd)")
         v = self.verification
@@ -589,6 +601,18 @@ def build_bundle(
         starts[1:] = np.cumsum(dec.cluster_sizes)
         local_b, keypoints_b = [local[i] for i in order], [keypoints[i] for i in order]  # in bundle order
 
+    depth, depth_choice = config.depth, {}
+    if depth == "auto":
+        with times.stage("depth"):
+            from .fit_depth import choose_depth
+            from .fit_verification import sample_held_out
+
+            input_places = [e.place for e in kept_entries]
+            depth, depth_choice = choose_depth(
+                local, input_places, sample_held_out(input_places, config.routing_self_test, config.seed),
+                local_config=lcfg, branching=config.branching, seed=config.seed,
+                max_train_descriptors=config.max_train_descriptors)
+
     with times.stage("vocabulary"):
         from vforest.format.geometry import units_per_pixel_for
 
@@ -605,13 +629,13 @@ def build_bundle(
                 ndesc.append(total)
                 tree_seed = int(np.random.SeedSequence([int(config.seed), c]).generate_state(1)[0])
                 if total == 0:
-                    tree = _leaf_tree(config.branching, config.depth, lcfg)
+                    tree = _leaf_tree(config.branching, depth, lcfg)
                     notes.append(f"cluster {c}: no local descriptors at all; its images are found by the global descriptor only")
                 else:
                     tree = train_tree(
                         np.concatenate(nonempty),
                         config.branching,
-                        config.depth,
+                        depth,
                         seed=tree_seed,
                         max_train_descriptors=config.max_train_descriptors,
                     )
@@ -666,6 +690,8 @@ def build_bundle(
         config=config.to_dict(),
         created_unix=created,
         sweep=[p.to_dict() for p in dres.sweep],
+        depth=int(depth),
+        depth_choice=depth_choice,
     )
     content = BundleContent(
         producer=_producer(),
@@ -752,6 +778,15 @@ def build_bundle(
 # ------------------------------------------------------------------------------------------------ CLI
 
 
+def _depth_arg(text: str):
+    if text == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer or 'auto', got {text!r}") from None
+
+
 def _clusters_arg(text: str):
     if text == "auto":
         return "auto"
@@ -800,7 +835,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--clusters", type=_clusters_arg, default=None, metavar="K|auto", help="number of clusters k (1 = flat BoW) or auto (default)")
     p.add_argument("--algorithm", choices=ALGORITHMS, default=None, help="decomposition (compact: kmeans++, paper: kmeans = random init)")
     p.add_argument("--branching", type=int, default=None, metavar="B", help="vocabulary tree branching (default 10)")
-    p.add_argument("--depth", type=int, default=None, metavar="L", help="vocabulary tree depth (default 4: <= B^L words per tree)")
+    p.add_argument("--depth", type=_depth_arg, default=None, metavar="L|auto",
+                   help="vocabulary tree depth (<= B^L words per tree); default auto: 4, or for orb 5 when held-out "
+                        "gallery frames find their place measurably more often with it")
     p.add_argument("--features", choices=FEATURE_KINDS, default=None,
                    help=f"local features: rootsift (float vocabulary tree) or orb (binary vocabulary tree); default {DEFAULT_FEATURES}")
     p.add_argument("--max-features", type=int, default=None, metavar="N", help="local features per image (default: the kind's)")

@@ -1,0 +1,85 @@
+"""``--depth auto``: the vocabulary depth from the gallery itself.
+
+One flat tree per candidate depth is trained on the whole gallery's local descriptors and indexed with the
+builder's own ``build_cluster_index``; every held-out gallery frame (``sample_held_out``: images whose place has
+another image) is then scored against the rest with the SDK's ``quantize`` / ``bow_vector`` / ``score_cluster``,
+the functions a query runs.  A deeper tree is taken only when its held-out frames beat the shallower tree's
+beyond chance: with ``b`` frames right only at the deeper depth and ``c`` right only at the shallower,
+``b - c > 2 sqrt(b + c)`` (a paired sign test, about 2.3 % one-sided).  Without held-out frames, the shallowest
+candidate.
+
+Candidates per descriptor layout: binary (ORB) nodes are 32 bytes, so depth 5 (up to 10^5 words per tree) stays
+small; float (SIFT) nodes are 128 floats, 16x larger, so RootSIFT keeps depth 4.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+DEPTH_CANDIDATES = {"bits-u8": (4, 5), "float32": (4,)}
+
+
+def held_out_r1(cluster, descriptors: Sequence[np.ndarray], places: Sequence[str], held_out: Sequence[int]) -> np.ndarray:
+    """(len(held_out),) bool: whether each held-out image's best BoW match, itself left out, shows its place."""
+    from vforest.sdk.vocabulary import bow_vector, quantize, score_cluster
+
+    right = np.zeros(len(held_out), bool)
+    for j, i in enumerate(held_out):
+        d = descriptors[int(i)]
+        if d.shape[0] == 0:
+            continue
+        word_ids, weights = bow_vector(quantize(cluster.tree, d), cluster.idf)
+        local, raw = score_cluster(cluster, word_ids, weights)
+        local, raw = np.asarray(local, np.int64), np.asarray(raw, np.float64)
+        keep = local != int(i)
+        if keep.any():
+            local, raw = local[keep], raw[keep]
+            best = local[np.lexsort((local, -raw))[0]]
+            right[j] = places[int(best)] == places[int(i)]
+    return right
+
+
+def deeper_wins(right_shallow: np.ndarray, right_deep: np.ndarray) -> bool:
+    """Paired sign test over the same held-out frames: ``b - c > 2 sqrt(b + c)``, b (c) frames right only with
+    the deeper (shallower) tree."""
+    a, d = np.asarray(right_shallow, bool), np.asarray(right_deep, bool)
+    b, c = int((d & ~a).sum()), int((~d & a).sum())
+    return b - c > 2.0 * math.sqrt(b + c)
+
+
+def choose_depth(descriptors: Sequence[np.ndarray], places: Sequence[str], held_out: Sequence[int], *,
+                 local_config, branching: int, seed: int, max_train_descriptors: int) -> tuple[int, dict]:
+    """(depth, report) for one gallery; ``descriptors[i]`` are image i's local descriptors (in the order of
+    ``places``), ``local_config`` the bundle's :class:`~vforest.format.model.LocalFeatureConfig`."""
+    from .vocabulary import build_cluster_index, tree_trainer
+
+    layout = local_config.descriptor_layout
+    candidates = DEPTH_CANDIDATES.get(layout, (4,))
+    report: dict = {"candidates": list(candidates), "held_out": int(len(held_out))}
+    if len(candidates) == 1:
+        report["rule"] = f"depth {candidates[0]}: the only candidate for {layout} descriptors"
+        return candidates[0], report
+    if len(held_out) == 0:
+        report["rule"] = f"depth {candidates[0]}: no held-out frame has another image of its place to measure on"
+        return candidates[0], report
+    train = tree_trainer(local_config)
+    nonempty = [d for d in descriptors if d.shape[0]]
+    if not nonempty:
+        report["rule"] = f"depth {candidates[0]}: the gallery has no local descriptors"
+        return candidates[0], report
+    pool = np.concatenate(nonempty)
+    right = {}
+    for depth in candidates:
+        tree = train(pool, branching, depth, seed=int(seed), max_train_descriptors=int(max_train_descriptors))
+        right[depth] = held_out_r1(build_cluster_index(tree, list(descriptors), 0), descriptors, places, held_out)
+    report["self_test_r1"] = {str(d): round(float(r.mean()), 4) for d, r in right.items()}
+    chosen = candidates[0]
+    for deeper in candidates[1:]:
+        if deeper_wins(right[chosen], right[deeper]):
+            chosen = deeper
+    report["rule"] = (f"depth {chosen}: held-out R@1 " + ", ".join(f"{r.mean():.3f} at {d}" for d, r in right.items())
+                      + f" over {len(held_out)} frames (a deeper tree only when it wins beyond chance)")
+    return chosen, report
