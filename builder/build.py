@@ -730,30 +730,35 @@ def build_bundle(
         if warn:
             notes.append(warn)
         content.build_report_json = json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":"))
-    with times.stage("write"):
-        _write_bundle(out_path, content, config.zstd_level)
-    if config.self_test_queries > 0 and config.verify_top_n > 0:
-        with times.stage("fit_verification"):
-            vm, vrep = _fit_verification(out_path, content, config, final[order], local_b, keypoints_b, model_path)
-        report.verification = vrep
-        content.verification = vm
-        if content.routing is not None and vrep.get("r1_merged") is not None:
-            # the self-check's R@1: held-out frames through the shipped search, routed and visited "auto"
-            check = {**report.routing["self_check"], "r_at_1": vrep["r1_merged"]}
-            if vrep.get("fitted"):
-                check["r_at_1_verified"] = vrep["models"][vrep["geometric_model"]]["r1_fused_oof"]
-            report.routing["self_check"] = check
-            content.routing.self_check_json = json.dumps(check, sort_keys=True, separators=(",", ":"))
-        content.build_report_json = json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":"))
-        with times.stage("write_verified"):  # the same bundle again, now with the fitted model
-            _write_bundle(out_path, content, config.zstd_level)
-    report.geometry_bytes = _geometry_bytes(out_path)
-    if hierarchy is not None:
-        with times.stage("level_calibration"):
-            _, report.level_calibration = calibrate_bundle(
-                out_path, [str(images_dir / e.source) for e in bundle_entries],
-                max_queries=config.level_calibration_queries, seed=config.seed,
-                model_path=None if config.embed_model else model_path)
+    # every write goes to a staged sibling, published to out_path only once complete: an interrupted or failed build
+    # leaves neither a partial bundle nor a changed old one
+    from vforest.format.atomic import staged_path
+
+    with staged_path(out_path) as staged:
+        with times.stage("write"):
+            _write_bundle(staged, content, config.zstd_level)
+        if config.self_test_queries > 0 and config.verify_top_n > 0:
+            with times.stage("fit_verification"):
+                vm, vrep = _fit_verification(staged, content, config, final[order], local_b, keypoints_b, model_path)
+            report.verification = vrep
+            content.verification = vm
+            if content.routing is not None and vrep.get("r1_merged") is not None:
+                # the self-check's R@1: held-out frames through the shipped search, routed and visited "auto"
+                check = {**report.routing["self_check"], "r_at_1": vrep["r1_merged"]}
+                if vrep.get("fitted"):
+                    check["r_at_1_verified"] = vrep["models"][vrep["geometric_model"]]["r1_fused_oof"]
+                report.routing["self_check"] = check
+                content.routing.self_check_json = json.dumps(check, sort_keys=True, separators=(",", ":"))
+            content.build_report_json = json.dumps(report.deterministic_dict(), sort_keys=True, separators=(",", ":"))
+            with times.stage("write_verified"):  # the same bundle again, now with the fitted model
+                _write_bundle(staged, content, config.zstd_level)
+        report.geometry_bytes = _geometry_bytes(staged)
+        if hierarchy is not None:
+            with times.stage("level_calibration"):
+                _, report.level_calibration = calibrate_bundle(
+                    staged, [str(images_dir / e.source) for e in bundle_entries],
+                    max_queries=config.level_calibration_queries, seed=config.seed,
+                    model_path=None if config.embed_model else model_path)
     if features_out is not None:
         features_out["local"] = local_b
         features_out["global"] = final[order]

@@ -131,6 +131,34 @@ def atomic_output(target: PathLike, *, clean_stale: bool = True) -> Iterator[Bin
         pass
 
 
+@contextlib.contextmanager
+def staged_path(target: PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``target`` for a writer that writes, rereads and rewrites a whole file by
+    name (the builder: bundle, self-test, bundle again); when the block ends normally the file there replaces
+    ``target`` atomically, and if the block raises (or is interrupted) it is removed and ``target`` is left
+    untouched.  The path has the helper's temporary-file name, so a killed writer's file is an orphan the next
+    write of ``target`` removes."""
+    target = Path(target)
+    parent = target.parent if str(target.parent) else Path(".")
+    remove_stale_temporaries(target)
+    tmp = parent / temp_name(target)
+    try:
+        yield tmp
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    try:  # make the rename durable; not all platforms allow opening a folder
+        dfd = os.open(parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
 def write_atomic(target: PathLike, data: Union[bytes, bytearray, memoryview, str], *, encoding: str = "utf-8") -> None:
     """Write ``data`` (bytes, or text encoded with ``encoding``) to ``target`` atomically."""
     payload = data.encode(encoding) if isinstance(data, str) else data

@@ -365,7 +365,32 @@ def test_cli_trace_writes_a_rerun_recording(tmp_path, vgg_model, synth_dataset):
     assert rrd.is_file() and rrd.stat().st_size > 1000
 
 
+def test_a_build_interrupted_after_its_first_write_publishes_nothing(tmp_path, vgg_model, synth_dataset, monkeypatch):
+    """The verification fit runs on a bundle already written once; an interrupt there must leave no bundle at the
+    output path (it would lack its fitted model) and keep an old one unchanged."""
+    import vforest.builder.build as B
+
+    root, csv_path, _ = synth_dataset
+    out = tmp_path / "out" / "site.vfb"
+    out.parent.mkdir()
+    out.write_bytes(b"the previous bundle")
+    seen = []
+
+    def interrupted(path, *args, **kwargs):
+        seen.append(path.is_file() and path != out)  # the first bundle exists, but elsewhere
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(B, "_fit_verification", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        B.build_bundle(root, out, metadata_csv=csv_path, model_path=vgg_model, progress=False,
+                       config=B.BuildConfig(clusters=2, branching=4, depth=2, zstd_level=3))
+    assert seen == [True]
+    assert out.read_bytes() == b"the previous bundle" and list(out.parent.iterdir()) == [out]
+
+
 def test_interrupted_build_leaves_no_partial_bundle(tmp_path, vgg_model, synth_dataset):
+    """Interrupted by SIGINT while a bundle is being written or fitted: the output path must not appear (or
+    only finished), and no temporary file may stay."""
     import signal
     import subprocess
     import sys
@@ -378,11 +403,21 @@ def test_interrupted_build_leaves_no_partial_bundle(tmp_path, vgg_model, synth_d
          "--clusters", "2", "--branching", "4", "--depth", "2", "--quiet"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )
-    time.sleep(2.5)
+    deadline = time.monotonic() + 120
+    written = lambda: out.exists() or list(tmp_path.glob(".int.vfb.*"))  # noqa: E731 - a bundle is being written
+    while proc.poll() is None and not written() and time.monotonic() < deadline:
+        time.sleep(0.01)
     if proc.poll() is not None:
         pytest.skip("the build finished before it could be interrupted")
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
+    if out.exists():  # only a finished bundle may be there: with its fitted verification model, nothing beside it
+        from vforest.format import open_bundle
+
+        with open_bundle(out) as b:
+            assert b.verification is not None, "a partial bundle was left at the output path"
+        assert list(tmp_path.iterdir()) == [out]
+        return
     # the console entry point ends an interrupted command by SIGINT (shell status 130), see sdk/cli.run
     assert proc.returncode == -signal.SIGINT, err.decode()[-500:]
     assert err.decode().strip().splitlines()[-1] == "vforest build: interrupted"
