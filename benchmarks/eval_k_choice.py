@@ -5,7 +5,8 @@
 
 Every bundle goes through ``evaluate_searches`` (``Index.describe`` once per query, then ``Index.search`` with the
 SDK's defaults), the bundles interleaved query by query so the machine's drift hits all alike; ie_tower on its
-given and cross-clip protocols, any other dataset on its given one.  Per bundle: R@1, coverage at 95 % precision, ECE,
+given and cross-clip protocols, any other dataset on its given one.  Per bundle: R@1, coverage at 95 % precision, ECE, the
+share answered at ``min_confidence=0.9`` and its precision,
 clusters visited, reach, and p50 of the search stage and of each of its parts (routing, descent, scoring, merge)
 and of verification.  Each index keeps all its decoded clusters (256 MB cache), so the search stage compares work,
 not cache misses.
@@ -26,6 +27,15 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 CACHE_BYTES = 256 << 20
 STAGES = ("search", "routing", "descent", "scoring", "merge", "verify")
+
+
+def _at_confidence(pc: dict, c: float) -> dict:
+    """Share of queries answered at confidence >= c (``min_confidence=c``) and the precision of those answers."""
+    above = [p for p in pc.get("curve", []) if p["threshold"] >= c]
+    if not above:
+        return {f"answered_at_{c:g}": 0.0, f"precision_at_{c:g}": None}
+    last = above[-1]
+    return {f"answered_at_{c:g}": round(100 * last["coverage"], 1), f"precision_at_{c:g}": round(100 * last["precision"], 1)}
 
 
 def main(argv=None) -> int:
@@ -54,6 +64,7 @@ def main(argv=None) -> int:
                    "recall_at_1": round(100 * out["recall@1"], 1),
                    "coverage_at_95": round(100 * out["precision_coverage"]["coverage_at_precision"]["0.95"], 1),
                    "ece": round(out["precision_coverage"]["ece"], 3),
+                   **_at_confidence(out["precision_coverage"], 0.9),
                    "clusters_visited": round(out["query"]["mean_clusters_visited"], 2),
                    "reach": round(100 * out["query"]["reach"], 1)}
             for stage in STAGES:

@@ -309,6 +309,9 @@ class BuildReport:
             fc = ", ".join(f"{k} {val:+.3g}" for k, val in v.get("fusion_coefficients", {}).items())
             lines.append(f"verify      {v['geometric_model']}, top {v['top_n']}, {v['threshold_px']:g} px; self-test {v['self_test_queries']} "
                          f"held-out frames: R@1 {100 * v['r1_merged']:.1f} merged -> {100 * v['models'][v['geometric_model']]['r1_fused_oof']:.1f} fused")
+            if v.get("self_test_walk_excluded"):
+                lines.append(f"            of them {v['self_test_walk_excluded']} searched with their whole walk left out (R@1 "
+                             f"{100 * v['r1_walk_excluded']:.1f}; {100 * v['r1_self_excluded']:.1f} with only the frame left out)")
             lines.append(f"fusion      {fc}")
             if "confidence_coefficients" in v:
                 cc = ", ".join(f"{k} {val:+.3g}" for k, val in v["confidence_coefficients"].items())
@@ -418,9 +421,14 @@ def _geometry_bytes(path: Path) -> int:
 
 
 def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfig, final: np.ndarray,
-                      local: list, keypoints: list, model_path: Path):
+                      local: list, keypoints: list, model_path: Path, walks: Optional[list] = None):
     """Self-test on held-out gallery frames through the SDK's search (bundle written once more, fast, beside the
-    output), then the logistic fits of :mod:`vforest.builder.fit_verification`."""
+    output), then the logistic fits of :mod:`vforest.builder.fit_verification`.
+
+    Each held-out frame is searched with itself left out; a frame whose walk (``walks``, bundle order; None where
+    unknown) has other gallery images is searched a second time with its whole walk left out, as a photo from a new
+    walk would be, and the fits see both.  Fitted on the first kind alone, the confidence was far too high for new
+    walks (benchmarks/results/eval_confidence_walks.md)."""
     import time
 
     from vforest.sdk import Index
@@ -443,12 +451,25 @@ def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfi
                                      descriptors=np.asarray(local[i]), timings={}, started=time.perf_counter())
 
             qs = run_self_test(index, features_of, held, places, top_n=config.verify_top_n, threshold_px=config.verify_threshold_px)
+            members: dict = {}
+            for i, w in enumerate(walks or ()):
+                if w:
+                    members.setdefault(w, []).append(i)
+            held_walk = [int(i) for i in held if walks and walks[int(i)] and len(members[walks[int(i)]]) > 1]
+            qs_walk = run_self_test(index, features_of, held_walk, places, top_n=config.verify_top_n,
+                                    threshold_px=config.verify_threshold_px,
+                                    exclusions=lambda i: members[walks[i]]) if held_walk else []
     finally:
         try:
             os.unlink(tmp)
         except OSError:
             pass
-    return fit_verification(qs, top_n=config.verify_top_n, threshold_px=config.verify_threshold_px)
+    vm, rep = fit_verification(qs + qs_walk, top_n=config.verify_top_n, threshold_px=config.verify_threshold_px)
+    rep["self_test_walk_excluded"] = len(qs_walk)
+    rep["r1_self_excluded"] = float(np.mean([q.candidate_places[0] == q.place for q in qs])) if qs else None
+    if qs_walk:
+        rep["r1_walk_excluded"] = float(np.mean([q.candidate_places[0] == q.place for q in qs_walk]))
+    return vm, rep
 
 
 def build_bundle(
@@ -739,13 +760,14 @@ def build_bundle(
             _write_bundle(staged, content, config.zstd_level)
         if config.self_test_queries > 0 and config.verify_top_n > 0:
             with times.stage("fit_verification"):
-                vm, vrep = _fit_verification(staged, content, config, final[order], local_b, keypoints_b, model_path)
+                vm, vrep = _fit_verification(staged, content, config, final[order], local_b, keypoints_b, model_path,
+                                             walks=[e.walk for e in bundle_entries])
             report.verification = vrep
             content.verification = vm
-            if content.routing is not None and vrep.get("r1_merged") is not None:
+            if content.routing is not None and vrep.get("r1_self_excluded") is not None:
                 # the self-check's R@1: held-out frames through the shipped search, routed and visited "auto"
-                check = {**report.routing["self_check"], "r_at_1": vrep["r1_merged"]}
-                if vrep.get("fitted"):
+                check = {**report.routing["self_check"], "r_at_1": vrep["r1_self_excluded"]}
+                if vrep.get("fitted") and not vrep.get("self_test_walk_excluded"):
                     check["r_at_1_verified"] = vrep["models"][vrep["geometric_model"]]["r1_fused_oof"]
                 report.routing["self_check"] = check
                 content.routing.self_check_json = json.dumps(check, sort_keys=True, separators=(",", ":"))

@@ -225,10 +225,11 @@ def read_metadata(csv_path: Path, levels: tuple[str, ...] = (), transit_pattern:
                         f"{name} line {lineno}: split {rec[cols['split']].strip()!r} for {image!r}: expected "
                         f"gallery (or empty) to build it, or query to hold it back"
                     )
-            entry = ImageEntry(source=image, image_id=image_id_of(image), place=place, position=position, heading=heading)
+            clip = rec[cols["clip"]].strip() if "clip" in cols else None
+            entry = ImageEntry(source=image, image_id=image_id_of(image), place=place, position=position, heading=heading,
+                               walk=walk_of(image, clip))
             if levels:
-                clip = rec[cols["clip"]].strip() if "clip" in cols else None
-                entry = dataclasses.replace(entry, levels=lv, transit=transit, walk=walk_of(image, clip))
+                entry = dataclasses.replace(entry, levels=lv, transit=transit)
             rows.append((lineno, entry))
         except MetadataError as exc:
             issues.append(Issue("bad_row", name, str(exc), line=lineno))

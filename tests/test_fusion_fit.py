@@ -118,3 +118,34 @@ def test_precision_coverage_curve():
     assert cov == sorted(cov) and cov[-1] == 1.0
     assert r["curve"][1] == {"threshold": 0.9, "coverage": pytest.approx(0.5), "precision": pytest.approx(2 / 3)}
     assert sum(b["n"] for b in r["reliability"]) == 6
+
+
+def test_the_build_fits_the_confidence_on_new_walk_searches_too(tmp_path, vgg16_gem64):
+    """The sample's file names carry their walk (``*_frame_N``): every held-out frame whose walk has other gallery
+    images is searched once more with that whole walk left out, and the fit sees both kinds."""
+    import csv
+    import shutil
+    from pathlib import Path
+
+    from vforest.builder.build import BuildConfig, build_bundle
+
+    data = Path(__file__).resolve().parents[1] / "examples" / "data"
+    rows = list(csv.DictReader(open(data / "gallery.csv", newline="")))
+    cfg = BuildConfig(features="orb", clusters=1, depth=3, max_side=240, max_features=200, zstd_level=3, embed_model=False)
+    rep = build_bundle(data / "gallery", tmp_path / "walks.vfb", metadata_csv=data / "gallery.csv",
+                       model_path=vgg16_gem64[0], config=cfg, progress=False).verification
+    assert rep["self_test_walk_excluded"] > 0
+    held = sample_held_out([r["place"] for r in rows], cfg.self_test_queries, cfg.seed)
+    assert rep["self_test_queries"] == rep["self_test_walk_excluded"] + len(held)
+    assert rep["r1_walk_excluded"] < rep["r1_self_excluded"]  # a new walk is harder: its neighbours are gone
+    # the same images under names that say nothing about their walk: only the frame itself is left out
+    plain = tmp_path / "plain"
+    plain.mkdir()
+    with open(plain / "places.csv", "w") as f:
+        f.write("image,place\n")
+        for i, r in enumerate(rows):
+            shutil.copy(data / "gallery" / r["image"], plain / f"img{i:03d}.jpg")
+            f.write(f"img{i:03d}.jpg,{r['place']}\n")
+    rep = build_bundle(plain, tmp_path / "plain.vfb", metadata_csv=plain / "places.csv", model_path=vgg16_gem64[0],
+                       config=cfg, progress=False).verification
+    assert rep["self_test_walk_excluded"] == 0 and "r1_walk_excluded" not in rep
