@@ -92,6 +92,18 @@ def _remove_stale(parent: Path, target_name: str | None) -> list[Path]:
     return removed
 
 
+def _fsync_folder(parent: Path) -> None:
+    """Make a rename in ``parent`` durable (best effort: not all platforms allow opening a folder)."""
+    try:
+        dfd = os.open(parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+
+
 @contextlib.contextmanager
 def atomic_output(target: PathLike, *, clean_stale: bool = True) -> Iterator[BinaryIO]:
     """Yield a binary file; when the block ends normally it replaces ``target`` atomically.
@@ -102,45 +114,29 @@ def atomic_output(target: PathLike, *, clean_stale: bool = True) -> Iterator[Bin
     writer of many files in one folder cleans it once with :func:`remove_stale_temporaries_in`).
     """
     target = Path(target)
-    parent = target.parent if str(target.parent) else Path(".")
-    if clean_stale:
-        remove_stale_temporaries(target)
-    tmp = parent / temp_name(target)
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)  # umask applies
-    except OSError as exc:
-        why = "its folder does not exist" if isinstance(exc, FileNotFoundError) else (exc.strerror or str(exc))
-        raise type(exc)(exc.errno, f"cannot write {target}: {why}") from None
-    try:
+    with staged_path(target, clean_stale=clean_stale) as tmp:
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)  # umask applies
+        except OSError as exc:
+            why = "its folder does not exist" if isinstance(exc, FileNotFoundError) else (exc.strerror or str(exc))
+            raise type(exc)(exc.errno, f"cannot write {target}: {why}") from None
         with os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    try:  # make the rename durable; not all platforms allow opening a folder
-        dfd = os.open(parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
 
 
 @contextlib.contextmanager
-def staged_path(target: PathLike) -> Iterator[Path]:
+def staged_path(target: PathLike, *, clean_stale: bool = True) -> Iterator[Path]:
     """Yield a temporary path beside ``target`` for a writer that writes, rereads and rewrites a whole file by
     name (the builder: bundle, self-test, bundle again); when the block ends normally the file there replaces
     ``target`` atomically, and if the block raises (or is interrupted) it is removed and ``target`` is left
     untouched.  The path has the helper's temporary-file name, so a killed writer's file is an orphan the next
-    write of ``target`` removes."""
+    write of ``target`` removes (``clean_stale``: as for :func:`atomic_output`)."""
     target = Path(target)
     parent = target.parent if str(target.parent) else Path(".")
-    remove_stale_temporaries(target)
+    if clean_stale:
+        remove_stale_temporaries(target)
     tmp = parent / temp_name(target)
     try:
         yield tmp
@@ -149,14 +145,7 @@ def staged_path(target: PathLike) -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
-    try:  # make the rename durable; not all platforms allow opening a folder
-        dfd = os.open(parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
+    _fsync_folder(parent)
 
 
 def write_atomic(target: PathLike, data: Union[bytes, bytearray, memoryview, str], *, encoding: str = "utf-8") -> None:
