@@ -1,11 +1,12 @@
 """``--depth auto``: the vocabulary depth from the gallery itself.
 
 One flat tree per candidate depth is trained on the whole gallery's local descriptors and indexed with the
-builder's own ``build_cluster_index``; every held-out gallery frame (``sample_held_out``: images whose place has
+builder's own ``index_from_words``; every held-out gallery frame (``sample_held_out``: images whose place has
 another image) is then scored against the rest with the SDK's ``quantize`` / ``bow_vector`` / ``score_cluster``,
-the functions a query runs.  A deeper tree is taken only when its held-out frames beat the shallower tree's
-beyond chance: with ``b`` frames right only at the deeper depth and ``c`` right only at the shallower,
-``b - c > 2 sqrt(b + c)`` (a paired sign test, about 2.3 % one-sided).  Without held-out frames, the shallowest
+the functions a query runs (its words come from the one quantisation the index is built from).  A deeper
+tree is taken only when its held-out frames beat the shallower tree's beyond chance: with ``b`` frames right
+only at the deeper depth and ``c`` right only at the shallower, ``b - c > 2 sqrt(b + c)`` (a paired sign test,
+about 2.3 % one-sided).  Without held-out frames, the shallowest
 candidate.
 
 Candidates per descriptor layout: binary (ORB) nodes are 32 bytes, so depth 5 (up to 10^5 words per tree) stays
@@ -22,16 +23,17 @@ import numpy as np
 DEPTH_CANDIDATES = {"bits-u8": (4, 5), "float32": (4,)}
 
 
-def held_out_r1(cluster, descriptors: Sequence[np.ndarray], places: Sequence[str], held_out: Sequence[int]) -> np.ndarray:
-    """(len(held_out),) bool: whether each held-out image's best BoW match, itself left out, shows its place."""
-    from vforest.sdk.vocabulary import bow_vector, quantize, score_cluster
+def held_out_r1(cluster, image_words: Sequence[np.ndarray], places: Sequence[str], held_out: Sequence[int]) -> np.ndarray:
+    """(len(held_out),) bool: whether each held-out image's best BoW match, itself left out, shows its place.
+    ``image_words[i]``: the words of image i's descriptors in ``cluster``'s tree (the ones it was indexed with)."""
+    from vforest.sdk.vocabulary import bow_vector, score_cluster
 
     right = np.zeros(len(held_out), bool)
     for j, i in enumerate(held_out):
-        d = descriptors[int(i)]
-        if d.shape[0] == 0:
+        words = image_words[int(i)]
+        if words.size == 0:
             continue
-        word_ids, weights = bow_vector(quantize(cluster.tree, d), cluster.idf)
+        word_ids, weights = bow_vector(words, cluster.idf)
         local, raw = score_cluster(cluster, word_ids, weights)
         local, raw = np.asarray(local, np.int64), np.asarray(raw, np.float64)
         keep = local != int(i)
@@ -54,7 +56,9 @@ def choose_depth(descriptors: Sequence[np.ndarray], places: Sequence[str], held_
                  local_config, branching: int, seed: int, max_train_descriptors: int) -> tuple[int, dict]:
     """(depth, report) for one gallery; ``descriptors[i]`` are image i's local descriptors (in the order of
     ``places``), ``local_config`` the bundle's :class:`~vforest.format.model.LocalFeatureConfig`."""
-    from .vocabulary import build_cluster_index, tree_trainer
+    from vforest.sdk.vocabulary import quantize
+
+    from .vocabulary import index_from_words, tree_trainer
 
     layout = local_config.descriptor_layout
     candidates = DEPTH_CANDIDATES.get(layout, (4,))
@@ -71,10 +75,14 @@ def choose_depth(descriptors: Sequence[np.ndarray], places: Sequence[str], held_
         report["rule"] = f"depth {candidates[0]}: the gallery has no local descriptors"
         return candidates[0], report
     pool = np.concatenate(nonempty)
+    counts = np.array([d.shape[0] for d in descriptors], np.int64)
+    bounds = np.concatenate([[0], np.cumsum(counts)])
     right = {}
     for depth in candidates:
         tree = train(pool, branching, depth, seed=int(seed), max_train_descriptors=int(max_train_descriptors))
-        right[depth] = held_out_r1(build_cluster_index(tree, list(descriptors), 0), descriptors, places, held_out)
+        words = quantize(tree, pool)  # once: the index and the held-out queries share them
+        image_words = [words[bounds[i]:bounds[i + 1]] for i in range(len(descriptors))]
+        right[depth] = held_out_r1(index_from_words(tree, words, counts, 0), image_words, places, held_out)
     report["self_test_r1"] = {str(d): round(float(r.mean()), 4) for d, r in right.items()}
     chosen = candidates[0]
     for deeper in candidates[1:]:
