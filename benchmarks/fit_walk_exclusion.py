@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from vforest.builder.fit_verification import fit_verification, run_self_test, sample_held_out
-from vforest.builder.hierarchy import walk_of
+from vforest.builder.hierarchy import walk_mates, walk_of
 from vforest.format import open_bundle, write_bundle
 from vforest.sdk import Index
 
@@ -30,14 +30,11 @@ def main(argv=None) -> int:
     ix = Index.open(bundle, threads=2)
     recs = list(ix.bundle.images())
     places = [r.place for r in recs]
-    walks = [walk_of(r.source, None) for r in recs]
-    members: dict = {}
-    for i, w in enumerate(walks):
-        members.setdefault(w, []).append(i)
+    mates = walk_mates([walk_of(r.source, None) for r in recs])
     t0 = time.time()
     qs = run_self_test(ix, lambda i: ix.describe(str(DATA / recs[i].source)), sample_held_out(places, 300, 0), places,
                        top_n=10, threshold_px=4.0,
-                       exclusions=(lambda i: members[walks[i]] if walks[i] else [i]) if mode == "walk" else None)
+                       exclusions=(lambda i: mates[i] if mates[i] is not None else [i]) if mode == "walk" else None)
     print("self-test", len(qs), round(time.time() - t0), "s; R@1", np.mean([q.candidate_places[0] == q.place for q in qs]))
     vm, rep = fit_verification(qs, top_n=10, threshold_px=4.0)
     print({k: v for k, v in rep.items() if not isinstance(v, (list, dict))})

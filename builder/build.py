@@ -435,6 +435,7 @@ def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfi
     from vforest.sdk.query import QueryFeatures
 
     from .fit_verification import fit_verification, run_self_test, sample_held_out
+    from .hierarchy import walk_mates
 
     places = [r.place for r in content.images]
     held = sample_held_out(places, config.self_test_queries, config.seed)
@@ -451,14 +452,11 @@ def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfi
                                      descriptors=np.asarray(local[i]), timings={}, started=time.perf_counter())
 
             qs = run_self_test(index, features_of, held, places, top_n=config.verify_top_n, threshold_px=config.verify_threshold_px)
-            members: dict = {}
-            for i, w in enumerate(walks or ()):
-                if w:
-                    members.setdefault(w, []).append(i)
-            held_walk = [int(i) for i in held if walks and walks[int(i)] and len(members[walks[int(i)]]) > 1]
+            mates = walk_mates(walks) if walks else [None] * len(places)
+            held_walk = [int(i) for i in held if mates[int(i)] is not None and len(mates[int(i)]) > 1]
             qs_walk = run_self_test(index, features_of, held_walk, places, top_n=config.verify_top_n,
                                     threshold_px=config.verify_threshold_px,
-                                    exclusions=lambda i: members[walks[i]]) if held_walk else []
+                                    exclusions=lambda i: mates[i]) if held_walk else []
     finally:
         try:
             os.unlink(tmp)
@@ -577,6 +575,11 @@ def build_bundle(
         final = final16.astype(np.float32)
 
     n = len(kept)
+    # held-out gallery frames (input order): the reach check of --clusters auto and --depth auto measure on them
+    from .fit_verification import sample_held_out
+
+    input_places = [e.place for e in kept_entries]
+    held_in = sample_held_out(input_places, config.routing_self_test, config.seed)
     with times.stage("decompose"):
         k_req = config.clusters
         if not isinstance(k_req, str) and k_req > n:
@@ -591,11 +594,7 @@ def build_bundle(
         bar = make_bar(n_sweep, "choose k", bars and n_sweep > 0, unit="k")
         reach_check = {}
         if k_req == "auto" and config.router == "images" and config.routing_self_test > 0:
-            from .fit_verification import sample_held_out
-
-            input_places = [e.place for e in kept_entries]
-            reach_check = dict(places=input_places, auto_reach=float(config.auto_reach),
-                               held_out=sample_held_out(input_places, config.routing_self_test, config.seed))
+            reach_check = dict(places=input_places, auto_reach=float(config.auto_reach), held_out=held_in)
         try:
             dres = run_decomposition(
                 final,
@@ -626,11 +625,9 @@ def build_bundle(
     if depth == "auto":
         with times.stage("depth"):
             from .fit_depth import choose_depth
-            from .fit_verification import sample_held_out
 
-            input_places = [e.place for e in kept_entries]
             depth, depth_choice = choose_depth(
-                local, input_places, sample_held_out(input_places, config.routing_self_test, config.seed),
+                local, input_places, held_in,
                 local_config=lcfg, branching=config.branching, seed=config.seed,
                 max_train_descriptors=config.max_train_descriptors)
 
@@ -733,7 +730,6 @@ def build_bundle(
                             "transit_images": int((hierarchy.image_flags & 1).sum()), "walks": len(hierarchy.walk_names)}
     if config.router == "images" and dec.k > 1:
         with times.stage("fit_routing"):
-            from .fit_verification import sample_held_out
             from .routing_fit import fit_routing, weak_routing_warning
 
             places = [r.place for r in records]

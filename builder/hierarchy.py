@@ -93,6 +93,16 @@ def walk_of(source: str, clip: Optional[str]) -> Optional[str]:
     return m.group(1) if m else None
 
 
+def walk_mates(walks: Sequence[Optional[str]]) -> list[Optional[np.ndarray]]:
+    """Per image, the indices (int64) of every image of its walk, itself included; None where the walk is unknown."""
+    members: dict[str, list[int]] = {}
+    for i, w in enumerate(walks):
+        if w:
+            members.setdefault(w, []).append(i)
+    groups = {w: np.asarray(m, np.int64) for w, m in members.items()}
+    return [groups[w] if w else None for w in walks]
+
+
 def compile_transit_pattern(text: Optional[str]) -> Optional[re.Pattern]:
     if text is None or text == "":
         return None
