@@ -6,6 +6,8 @@
         --bundle rootsift:k21=k21.vfb    (a name other than KIND[:flat] adds a configuration)
     ... --bundle orb:route-only=forest.vfb --query-option orb:route-only:stop_confidence=1.0
         (keyword arguments of Index.query for one configuration)
+    ... --bundle orb:b60=orb.vfb --bundle rootsift:b60=rootsift.vfb --query-option orb:b60:budget_ms=60 \
+        --query-option rootsift:b60:budget_ms=60    (equal latency budget: results/query_budget.md)
 
 * Queries: ie_tower ``split == "query"`` (504 frames); a query is correct at rank 1 when the top
   hit shares its place (label, area).
@@ -18,7 +20,9 @@
   one query to the next), so the machine's drift hits all configurations alike.
 * Per configuration: every stage's p50/p95 (as ``QueryResult.timings`` names them), the search
   stage, end to end, and R@1.  Targets (issue 14): ORB end to end p95 <= 60 ms with R@1 >= the
-  RootSIFT forest's in the same run.
+  RootSIFT forest's in the same run.  A configuration with ``budget_ms`` also reports the share of answers
+  that came late, the share whose search the deadline cut short, and R@1 counting a late answer as
+  wrong ("in time"); the summary names the most accurate in time at each budget.
 
 Writes ``benchmarks/results/query_features.json`` (``--out``) and a Markdown table next to it, with
 the date and the load average.  Needs ../shared/datasets/ie_tower (or VFOREST_DATA).
@@ -146,6 +150,7 @@ def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, w
     stages = {n: {} for n in names}
     correct = {n: 0 for n in names}
     visited = {n: [] for n in names}
+    budget = {n: {"late": 0, "cut": 0, "right_in_time": 0} for n in names}  # counted for budgeted configurations
     t_start = time.time()
     for i, (src, place) in enumerate(queries):
         for j in range(len(names)):
@@ -153,22 +158,30 @@ def run_interleaved(configs: dict, queries, image_root: Path, *, threads: int, w
             r = indexes[n].query(str(image_root / src), top_k=5, **opts.get(n, {}))
             for k, v in _timings(r).items():
                 stages[n].setdefault(k, []).append(v)
-            correct[n] += bool(r.hits) and r.hits[0].place == place
+            right = bool(r.hits) and r.hits[0].place == place
+            correct[n] += right
             visited[n].append(len(r.clusters_visited))
+            limit = opts.get(n, {}).get("budget_ms")
+            if limit is not None:
+                late = r.timings["total"] > float(limit)
+                budget[n]["late"] += late
+                budget[n]["cut"] += bool(r.budget_exhausted)
+                budget[n]["right_in_time"] += right and not late
         if checkpoint is not None and (i + 1) % 10 == 0:
-            checkpoint(_rows(names, indexes, configs, stages, correct, visited, i + 1))
+            checkpoint(_rows(names, indexes, configs, stages, correct, visited, i + 1, budget, opts))
         if (i + 1) % 50 == 0:
             print(f"[bench] {i + 1}/{len(queries)} ({time.time() - t_start:.0f} s, load {os.getloadavg()[0]:.1f}) " + "  ".join(
                 f"{n}: R@1 {correct[n] / (i + 1):.3f} p50 {pct(stages[n]['total'], 50):.0f} ms" for n in names), flush=True)
-    out = _rows(names, indexes, configs, stages, correct, visited, len(queries))
+    out = _rows(names, indexes, configs, stages, correct, visited, len(queries), budget, opts)
     for ix in indexes.values():
         ix.close()
     return out
 
 
-def _rows(names, indexes, configs, stages, correct, visited, n_done: int) -> dict:
+def _rows(names, indexes, configs, stages, correct, visited, n_done: int, budget=None, opts=None) -> dict:
     out = {}
     for n in names:
+        limit = (opts or {}).get(n, {}).get("budget_ms")
         ix = indexes[n]
         out[n] = {
             "bundle": str(configs[n]),
@@ -182,6 +195,12 @@ def _rows(names, indexes, configs, stages, correct, visited, n_done: int) -> dic
             "recall_at_1": round(correct[n] / max(n_done, 1), 4),
             "latency_ms": {k: {"p50": round(pct(v, 50), 3), "p95": round(pct(v, 95), 3)} for k, v in stages[n].items()},
         }
+        if limit is not None:
+            b = budget[n]
+            out[n]["budget"] = {  # "late": the answer came after budget_ms; "cut": the deadline shortened the search
+                "budget_ms": float(limit), "late_share": round(b["late"] / max(n_done, 1), 4),
+                "search_cut_share": round(b["cut"] / max(n_done, 1), 4),
+                "recall_at_1_in_time": round(b["right_in_time"] / max(n_done, 1), 4)}
     return out
 
 
@@ -202,6 +221,14 @@ def markdown(result: dict) -> str:
     for n, r in rows.items():
         cells = [f"{r['latency_ms'][s]['p50']:.1f} / {r['latency_ms'][s]['p95']:.1f}" if s in r["latency_ms"] else "-" for s in stage_names]
         lines.append(f"| {n} | {r['recall_at_1']:.3f} | " + " | ".join(cells) + " |")
+    budgeted = {n: r["budget"] for n, r in rows.items() if "budget" in r}
+    if budgeted:
+        lines += ["", "Budgeted configurations (`budget_ms`): the share of answers that came after the budget, the share "
+                  "whose search the deadline shortened, and R@1 counting a late answer as wrong.", "",
+                  "| configuration | budget_ms | R@1 | late | search cut short | R@1 in time |", "| --- | --- | --- | --- | --- | --- |"]
+        for n, b in budgeted.items():
+            lines.append(f"| {n} | {b['budget_ms']:g} | {rows[n]['recall_at_1']:.3f} | {100 * b['late_share']:.1f} % | "
+                         f"{100 * b['search_cut_share']:.1f} % | {b['recall_at_1_in_time']:.3f} |")
     lines += ["", "Targets: " + "; ".join(f"{k}: {v}" for k, v in result["summary"].items()), ""]
     return "\n".join(lines)
 
@@ -291,6 +318,12 @@ def report(rows: dict, args, started: str, load0, n_planned: int, done: bool) ->
         summary["orb_forest_recall_at_1"] = rows["orb:forest"]["recall_at_1"]
         summary["rootsift_forest_recall_at_1"] = rows["rootsift:forest"]["recall_at_1"]
         summary["orb_recall_meets_rootsift"] = rows["orb:forest"]["recall_at_1"] >= rows["rootsift:forest"]["recall_at_1"]
+    by_budget: dict = {}  # equal latency budget (the issue's rule for the default kind): R@1 of answers given in time
+    for name, row in rows.items():
+        if "budget" in row:
+            by_budget.setdefault(f"{row['budget']['budget_ms']:g} ms", {})[name] = row["budget"]["recall_at_1_in_time"]
+    for label, recalls in by_budget.items():
+        summary[f"most_accurate_at_{label.replace(' ', '_')}"] = max(recalls, key=recalls.get)
     result = {
         "benchmark": "bench_query (interleaved feature kinds)",
         "dataset": "ie_tower given split",
