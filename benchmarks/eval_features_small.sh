@@ -6,7 +6,7 @@
 # Results: benchmarks/results/eval_features_small.md (written by hand from the JSON files in $O).
 set -e
 M=/tmp/vforest_cache/eval_effnet_gem.onnx
-O=/tmp/vforest_cache/orb_small
+O=/tmp/vforest_cache/orb_small; mkdir -p $O
 D=/work/shared/datasets
 for kind in orb rootsift; do
 for set in ukbench_subset vprbench_corridor; do

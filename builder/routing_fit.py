@@ -22,6 +22,8 @@ from typing import Optional, Sequence
 import numpy as np
 
 from vforest.format.model import LocalAggregate, Routing
+from vforest.format.validate import MAX_AUTO_IMAGES
+from vforest.sdk.query import DEFAULT_VISIT
 from vforest.sdk.routing import ImageRouter, auto_visit_count, kth_best
 
 # "auto" visits enough clusters to reach the answer for this share of held-out frames: a speed/accuracy choice
@@ -92,10 +94,13 @@ def with_hosts(samples: Sequence[RouteSample], starts: np.ndarray, hosts: Sequen
 
 def fit_auto(samples: Sequence[RouteSample], n_clusters: int, target: float = AUTO_REACH) -> tuple[int, int]:
     """(auto_images, auto_max_visit): the fewest best-ranked images whose clusters reach ``target`` of the
-    reachable frames, and the most clusters any frame then visits."""
+    reachable frames, and the most clusters any frame then visits.  With no reachable frame there is nothing to
+    fit: "auto" then visits the clusters a bundle without fitted routing visits (:data:`DEFAULT_VISIT`)."""
     need = np.array([s.images_needed() for s in samples if s.right_rank is not None], np.int64)
-    if need.size == 0 or n_clusters <= 1:
+    if n_clusters <= 1:
         return 1, 1
+    if need.size == 0:
+        return MAX_AUTO_IMAGES, min(DEFAULT_VISIT, n_clusters)
     covered = max(1, int(np.ceil(target * need.size - 1e-9)))  # frames the choice must reach
     m = int(np.sort(need)[covered - 1])
     return m, int(max(s.visits(m, n_clusters) for s in samples))

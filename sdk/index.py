@@ -622,8 +622,12 @@ class Index:
         if router is None:
             return Route(order=order, scores=scores)
         n_auto = auto_visit_count(scores[order], kth_best(routed.image_scores, routing.auto_images), routing.auto_max_visit)
-        why = (f"auto: the {n_auto} cluster(s) holding the {routing.auto_images} best-ranked images "
-               f"(fitted; at most {routing.auto_max_visit})")
+        if routing.auto_images >= self._n_images:  # the build had nothing to fit a margin on (SPEC.md §3.5)
+            why = (f"auto: the {n_auto} nearest cluster(s) (no fitted margin: the build had no held-out frame "
+                   f"with another image of its place)")
+        else:
+            why = (f"auto: the {n_auto} cluster(s) holding the {routing.auto_images} best-ranked images "
+                   f"(fitted; at most {routing.auto_max_visit})")
         return Route(order=order, scores=scores, router=routing.router, auto_visit=n_auto, auto_reason=why,
                      auto_max_visit=routing.auto_max_visit)
 

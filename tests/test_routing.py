@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from vforest.builder.routing_fit import RouteSample, fit_auto, route_samples, self_check, weak_routing_warning
+from vforest.format.validate import MAX_AUTO_IMAGES
+from vforest.sdk.query import DEFAULT_VISIT
 from vforest.sdk.routing import (
     ImageRouter,
     auto_visit_count,
@@ -104,6 +106,16 @@ def _sample(n_images_before_right: int, right_rank: int = 1):
     top = np.linspace(10.0, 0.0, 50).astype(np.float32)
     ordered = np.array([top[0]] + [top[n_images_before_right]] * right_rank + [top[-1]], np.float32)
     return RouteSample(ordered if right_rank else ordered[:1], right_rank, top)
+
+
+def test_fit_auto_without_reachable_frames_visits_the_default_nearest_clusters():
+    # no held-out frame has another image of its place (e.g. one image per place): nothing to fit, so "auto" must
+    # not shrink to one cluster; it visits as many as a bundle without fitted routing
+    lonely = [RouteSample(np.array([10.0, 1.0], np.float32), None, np.linspace(10, 0, 50).astype(np.float32))] * 5
+    for samples in (lonely, []):
+        assert fit_auto(samples, 2) == (MAX_AUTO_IMAGES, 2)
+        assert fit_auto(samples, 25) == (MAX_AUTO_IMAGES, DEFAULT_VISIT)
+    assert fit_auto(lonely, 1) == (1, 1)
 
 
 def test_fit_auto_takes_the_fewest_images_that_reach_the_target():

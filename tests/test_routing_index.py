@@ -210,3 +210,27 @@ def test_auto_goes_on_while_no_answer_is_verified(deep):
         if "stopped: the answer was verified after" in res.visit_reason:
             assert res.verified
     assert went_on, "no sample query went past its route's count: the extension is untested"
+
+
+def test_auto_without_fitting_evidence_visits_the_default_nearest_clusters(tmp_path, vgg16_gem64):
+    # one image per place: no held-out frame can find another image of its place, so the margin is not fitted
+    # and "auto" visits the default nearest clusters instead of shrinking to one
+    from vforest.builder.build import BuildConfig, build_bundle
+    from vforest.format.validate import MAX_AUTO_IMAGES
+    from vforest.sdk.query import DEFAULT_VISIT
+
+    rows = list(csv.DictReader(open(DATA / "gallery.csv", newline="")))[:40]
+    meta = tmp_path / "lonely.csv"
+    with open(meta, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["image", "place"])
+        w.writerows([r["image"], f"place{i}"] for i, r in enumerate(rows))
+    out = tmp_path / "lonely.vfb"
+    cfg = BuildConfig.preset("compact", clusters=4, depth=2, zstd_level=1)
+    report = build_bundle(DATA / "gallery", out, metadata_csv=meta, model_path=vgg16_gem64[0], config=cfg, progress=False)
+    assert report.routing["self_check"]["queries"] == 0
+    with Index.open(out, threads=2) as idx:
+        assert (idx.routing.auto_images, idx.routing.auto_max_visit) == (MAX_AUTO_IMAGES, min(DEFAULT_VISIT, idx.n_clusters))
+        res = idx.query(DATA / "gallery" / rows[0]["image"], stop_confidence=1.0)
+        assert len(res.clusters_visited) == min(DEFAULT_VISIT, idx.n_clusters) > 1
+        assert "no fitted margin" in res.visit_reason
