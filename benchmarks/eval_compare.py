@@ -83,8 +83,9 @@ def build(ds: Dataset, bb: Backbone, k: int, words: int, workdir: Path, *, max_t
     if not csv_path.exists():
         write_build_csv(ds, csv_path)
     out = workdir / f"{bb.label.split()[0]}_{bb.preset}_k{k}_w{words}.vfb".replace("/", "_")
+    # every row on the same features: RootSIFT, the paper's (both presets; the build default is ORB)
     cfg = BuildConfig.preset(bb.preset, clusters=k, branching=b, depth=d, max_train_descriptors=max_train,
-                             zstd_level=3, **(local or {}))
+                             zstd_level=3, **{"features": "rootsift", **(local or {})})
     rep = build_bundle(ds.image_root, out, metadata_csv=csv_path, model_path=bb.model_path, config=cfg,
                        progress=False, feature_cache=feature_cache)
     vocab_s = rep.stages.get("vocabulary", {}).get("seconds", 0.0) + rep.stages.get("decompose", {}).get("seconds", 0.0)

@@ -55,7 +55,8 @@ def data_root() -> str:
 
 def build(name: str, protocol: str, k, model: str, workdir: Path, cache: Path, log=print, tag: str = "",
           **config) -> tuple[str, dict]:
-    """``{name}_k{k}{tag}.vfb`` in ``workdir``; ``config``: further BuildConfig settings (e.g. view_scales)."""
+    """``{name}_k{k}{tag}.vfb`` in ``workdir``; ``config``: further BuildConfig settings (e.g. view_scales;
+    ``features`` defaults to rootsift here)."""
     ds = load_dataset(name, data_root(), protocol=protocol)
     csv_path = workdir / f"{name}.csv"
     if not csv_path.exists():
@@ -71,7 +72,9 @@ def build(name: str, protocol: str, k, model: str, workdir: Path, cache: Path, l
                           "stages": {}}
     t0 = time.perf_counter()
     rep = build_bundle(ds.image_root, out, metadata_csv=csv_path, model_path=model,
-                       config=BuildConfig(clusters=k, zstd_level=3, **config), progress=False, feature_cache=cache)
+                       # RootSIFT unless told: the features every results file of these scripts was measured on
+                       config=BuildConfig(clusters=k, zstd_level=3, **{"features": "rootsift", **config}), progress=False,
+                       feature_cache=cache)
     log(f"built {out.name}: k={rep.k} in {time.perf_counter() - t0:.0f} s")
     return str(out), {"k": rep.k, "routing": rep.routing, "bytes": rep.bundle_bytes, "stages": rep.stages}
 

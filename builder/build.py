@@ -87,7 +87,7 @@ class BuildConfig:
     # frames measure it better (builder/fit_depth.py)
     depth: Union[int, str] = "auto"
     # local features; None = the kind's default (vforest.builder.extract.FEATURE_DEFAULTS)
-    features: str = DEFAULT_FEATURES  # "rootsift" (SIFT, float vocabulary tree) | "orb" (binary vocabulary tree)
+    features: str = DEFAULT_FEATURES  # "orb" (binary vocabulary tree) | "rootsift" (SIFT, float vocabulary tree)
     max_features: Optional[int] = None  # keypoints per image
     max_side: Optional[int] = None  # images downscaled so the longer side is <= this before local features
     rootsift: Optional[bool] = None  # SIFT only: False = plain SIFT descriptors
@@ -127,12 +127,12 @@ class BuildConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "BuildConfig":
-        """Named presets. ``compact`` (default): GeM + PCA-whitening + L2, k-means++, auto k, B=10, L=4.
-        ``paper`` (the DCNN-vForest paper): flattened pool5, L1, no whitening, k-means (random init)."""
+        """Named presets. ``compact`` (default): GeM + PCA-whitening + L2, k-means++, auto k, B=10, depth auto, ORB.
+        ``paper`` (the DCNN-vForest paper): flattened pool5, L1, no whitening, k-means (random init), SIFT."""
         if name == "compact":
             cfg = cls()
         elif name == "paper":
-            cfg = cls(global_preset="paper", algorithm="kmeans", whiten=False)
+            cfg = cls(global_preset="paper", algorithm="kmeans", whiten=False, features="rootsift")
         else:
             raise BuildError(f"unknown preset {name!r}; use one of {', '.join(PRESETS)}")
         unknown = set(overrides) - set(cls.__dataclass_fields__)

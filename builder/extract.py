@@ -299,7 +299,7 @@ def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None, *, lev
 
 #: ``vforest build --features`` -> what it extracts.  The kind is recorded in the bundle.
 FEATURE_KINDS = ("rootsift", "orb")
-DEFAULT_FEATURES = "rootsift"
+DEFAULT_FEATURES = "orb"  # more accurate in time at every latency budget measured (benchmarks/results/query_budget.md)
 #: per-kind defaults of the settings a build leaves unset (chosen by benchmarks/sweep_features.py)
 FEATURE_DEFAULTS = {
     "rootsift": {"max_features": 1000, "max_side": 640},
@@ -341,7 +341,8 @@ def local_feature_config(cfg) -> LocalFeatureConfig:
         if cfg.rootsift is not None:
             raise BuildError("rootsift / --no-rootsift is a SIFT setting; ORB descriptors are binary (drop it, or use --features rootsift)")
         if views:
-            raise BuildError("view_scales / --views is a SIFT setting; ORB builds its own pyramid (--orb-levels, --orb-scale-factor)")
+            raise BuildError("view_scales / --views is a SIFT setting; ORB builds its own pyramid (--orb-levels, --orb-scale-factor); "
+                                 "for views use --features rootsift")
         orb = {f: (getattr(cfg, f) if getattr(cfg, f) is not None else dflt[f]) for f in _ORB_ONLY}
         lc = LocalFeatureConfig(kind="orb", rootsift=False, descriptor_dim=32, descriptor_layout="bits-u8",
                                 orb_scale_factor=float(orb["orb_scale_factor"]), orb_n_levels=int(orb["orb_n_levels"]),

@@ -62,13 +62,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--arch", default="efficientnet-lite0", choices=["efficientnet-lite0", "vgg16"])
     ap.add_argument("--clusters", type=int, default=3, help="k of the decomposition")
     ap.add_argument("--depth", type=int, default=3, help="vocabulary tree depth (branching 10)")
+    ap.add_argument("--features", choices=("orb", "rootsift"), default=None, help="local features (default: the build's, orb)")
     ap.add_argument("--visit", type=visit_arg, default="auto", metavar="L|auto",
                     help="clusters visited per query: 'auto' (default: the router's fitted margins) or l")
     args = ap.parse_args(argv)
 
     from vforest.sdk import Index
 
-    bundle_path = build_sample_index(args.out, args.arch, args.clusters, args.depth)
+    bundle_path = build_sample_index(args.out, args.arch, args.clusters, args.depth, features=args.features)
     queries = list(csv.DictReader(open(DATA / "queries.csv", newline="")))
     correct = 0
     with Index.open(bundle_path, threads=2) as index:

@@ -442,3 +442,12 @@ def test_split_column_builds_the_gallery_only(tmp_path, vgg_model, synth_dataset
     with open_bundle(out) as b:
         assert {r.source for r in b.images()} == {r[0] for r in rows} - held
         assert json.loads(b.build_report_json)["inputs"]["held_back"] == 2
+
+
+def test_default_features_are_orb_and_the_paper_preset_keeps_sift():
+    # ORB is the default because it is the more accurate at equal latency budget (README, query_budget.md)
+    assert BuildConfig().local_config().kind == "orb"
+    assert BuildConfig.preset("compact").local_config().descriptor_layout == "bits-u8"
+    paper = BuildConfig.preset("paper").local_config()
+    assert (paper.kind, paper.rootsift, paper.descriptor_layout) == ("sift", True, "float32")
+    assert BuildConfig.preset("paper", features="orb").local_config().kind == "orb"

@@ -109,13 +109,15 @@ def test_the_sdk_describes_a_multi_view_bundle_with_every_view(tmp_path):
 
 
 def test_build_config_and_cli_views(tmp_path):
-    assert BuildConfig(view_scales=SSMV).local_config().view_scales == SSMV
-    assert BuildConfig(view_scales=(1,)).local_config().view_scales == ()  # one view: written as none
-    assert BuildConfig(view_scales=["1", "0.5"]).local_config().view_scales == (1.0, 0.5)
+    sift = BuildConfig(features="rootsift").local_config()
+    assert sift.kind == "sift"
+    assert BuildConfig(features="rootsift", view_scales=SSMV).local_config().view_scales == SSMV
+    assert BuildConfig(features="rootsift", view_scales=(1,)).local_config().view_scales == ()  # one view: written as none
+    assert BuildConfig(features="rootsift", view_scales=["1", "0.5"]).local_config().view_scales == (1.0, 0.5)
     for bad, msg in (((1.0, 0.5, 0.7), "strictly decreasing"), ((1.0, 0.9, 0.8, 0.7, 0.6), "at most 4"),
                      ((0.7,), "first view must be 1.0"), ((1.0, 0.0), r"in \(0, 1\]"), (("x",), "must be numbers")):
         with pytest.raises(BuildError, match=msg) as ei:
-            BuildConfig(view_scales=bad).validate()
+            BuildConfig(features="rootsift", view_scales=bad).validate()
         assert "\n" not in str(ei.value)
 
 
@@ -127,10 +129,15 @@ def test_cli_views_errors_are_one_line(tmp_path, capsys, views, msg):
 
     (tmp_path / "img").mkdir()
     model = tmp_path / "missing.onnx"  # a valid --views gets as far as the model
-    rc = vforest(["build", str(tmp_path / "img"), "--model", str(model), "-o", str(tmp_path / "x.vfb"), "--views", views])
+    args = ["build", str(tmp_path / "img"), "--model", str(model), "-o", str(tmp_path / "x.vfb"), "--views", views]
+    rc = vforest(args + ["--features", "rootsift"])
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1, err
     assert (msg or "missing.onnx") in err
+    if not msg:  # valid views with the default features (ORB): refused, and the line says what to add
+        assert vforest(args) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and "use --features rootsift" in err, err
 
 
 def test_feature_cache_key_includes_the_views(tmp_path, vgg16_gem64):
@@ -155,7 +162,7 @@ def test_build_with_views_end_to_end(tmp_path, vgg16_gem64):
     reports = {}
     for name, views in (("one", ()), ("ssmv", SSMV)):
         reports[name] = build_bundle(root, tmp_path / f"{name}.vfb", metadata_csv=csv_path, model_path=model_path,
-                                     config=fast_config(clusters=1, view_scales=views), progress=False, feature_cache=cache)
+                                     config=fast_config(clusters=1, features="rootsift", view_scales=views), progress=False, feature_cache=cache)
     assert sum(reports["ssmv"].descriptors_per_cluster) > sum(reports["one"].descriptors_per_cluster)
     assert reports["ssmv"].config["view_scales"] == list(SSMV) and reports["one"].config["view_scales"] == []
     with open_bundle(tmp_path / "ssmv.vfb") as b:

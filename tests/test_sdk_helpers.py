@@ -194,7 +194,8 @@ def builder_bundle(workdir: Path, ukbench_root: Path | None, model_path: Path, *
 
     ``model_path``: the session's random-init VGG16 export (conftest's ``vgg16_gem64``).  It routes by the
     nearest centroid (``router="centroids"``), the fixed-visit mechanics these tests check; the fitted
-    "images" router and "auto" visiting are tests/test_routing_index.py's."""
+    "images" router and "auto" visiting are tests/test_routing_index.py's.  RootSIFT, not the default ORB: these
+    tests also check the float trees' cache layouts; tests/test_builder_build.py builds the default kind."""
     key = ("bundle", clusters)
     if key not in _MEMO:
         from vforest.builder.build import BuildConfig, build_bundle
@@ -202,7 +203,7 @@ def builder_bundle(workdir: Path, ukbench_root: Path | None, model_path: Path, *
         workdir = Path(workdir)
         images_dir, csv_path, rows = dataset_images(workdir, ukbench_root)
         cfg = BuildConfig.preset("compact", clusters=clusters, branching=6, depth=3, max_features=400, max_side=400,
-                                 zstd_level=3, embed_model=True, router="centroids")
+                                 zstd_level=3, embed_model=True, router="centroids", features="rootsift")
         out = workdir / f"site_k{clusters}.vfb"
         build_bundle(images_dir, out, metadata_csv=csv_path, model_path=Path(model_path), config=cfg,
                      progress=False)
