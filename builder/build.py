@@ -309,6 +309,8 @@ class BuildReport:
             fc = ", ".join(f"{k} {val:+.3g}" for k, val in v.get("fusion_coefficients", {}).items())
             lines.append(f"verify      {v['geometric_model']}, top {v['top_n']}, {v['threshold_px']:g} px; self-test {v['self_test_queries']} "
                          f"held-out frames: R@1 {100 * v['r1_merged']:.1f} merged -> {100 * v['models'][v['geometric_model']]['r1_fused_oof']:.1f} fused")
+            if v.get("geometric_model_rule"):
+                lines.append(f"            model {v['geometric_model_rule']}")
             if v.get("self_test_walk_excluded"):
                 lines.append(f"            of them {v['self_test_walk_excluded']} searched with their whole walk left out (R@1 "
                              f"{100 * v['r1_walk_excluded']:.1f}; {100 * v['r1_self_excluded']:.1f} with only the frame left out)")

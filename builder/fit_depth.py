@@ -15,10 +15,11 @@ small; float (SIFT) nodes are 128 floats, 16x larger, so RootSIFT keeps depth 4.
 
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import numpy as np
+
+from .metrics import wins_beyond_chance
 
 DEPTH_CANDIDATES = {"bits-u8": (4, 5), "float32": (4,)}
 
@@ -42,14 +43,6 @@ def held_out_r1(cluster, image_words: Sequence[np.ndarray], places: Sequence[str
             best = local[np.lexsort((local, -raw))[0]]
             right[j] = places[int(best)] == places[int(i)]
     return right
-
-
-def deeper_wins(right_shallow: np.ndarray, right_deep: np.ndarray) -> bool:
-    """Paired sign test over the same held-out frames: ``b - c > 2 sqrt(b + c)``, b (c) frames right only with
-    the deeper (shallower) tree."""
-    a, d = np.asarray(right_shallow, bool), np.asarray(right_deep, bool)
-    b, c = int((d & ~a).sum()), int((~d & a).sum())
-    return b - c > 2.0 * math.sqrt(b + c)
 
 
 def choose_depth(descriptors: Sequence[np.ndarray], places: Sequence[str], held_out: Sequence[int], *,
@@ -86,7 +79,7 @@ def choose_depth(descriptors: Sequence[np.ndarray], places: Sequence[str], held_
     report["self_test_r1"] = {str(d): round(float(r.mean()), 4) for d, r in right.items()}
     chosen = candidates[0]
     for deeper in candidates[1:]:
-        if deeper_wins(right[chosen], right[deeper]):
+        if wins_beyond_chance(right[chosen], right[deeper]):
             chosen = deeper
     report["rule"] = (f"depth {chosen}: held-out R@1 " + ", ".join(f"{r.mean():.3f} at {d}" for d, r in right.items())
                       + f" over {len(held_out)} frames (a deeper tree only when it wins beyond chance)")

@@ -5,7 +5,8 @@ search (its stored features stand in for a photo).  Its top-N merged candidates 
 geometric models; a candidate is a positive when it shows the same place.  Then:
 
 1. per model, a logistic fusion of :data:`vforest.sdk.fusion.FUSION_FEATURES`; the model (homography or
-   fundamental matrix) whose fused answers are right more often out of fold (2-fold by query) is kept;
+   fundamental matrix) is chosen by its fused answers out of fold (2-fold by query): the homography, unless the
+   fundamental matrix is right for more frames beyond chance (it costs several times more per candidate);
 2. a logistic confidence on :data:`vforest.sdk.fusion.CONFIDENCE_FEATURES` of the out-of-fold answers, so
    it is calibrated on answers the fusion did not see.
 
@@ -30,6 +31,8 @@ from vforest.sdk.fusion import (
     candidate_features,
     fuse,
 )
+
+from .metrics import wins_beyond_chance
 
 MIN_CLASS_SAMPLES = 10
 
@@ -74,16 +77,32 @@ def _candidate_xy(qs: Sequence[SelfTestQuery], model: str) -> tuple[np.ndarray, 
 
 
 def _answers(qs: Sequence[SelfTestQuery], model: str, coef: np.ndarray):
+    """(features, right) of the answered queries, and right per query (an unanswered query is not right)."""
     fm = FusionModel(coef, None)
-    feats, right = [], []
-    for q in qs:
+    feats, right, per_query = [], [], np.zeros(len(qs), bool)
+    for i, q in enumerate(qs):
         a = fuse(q.candidate_places, q.merged, q.global_sim, q.inliers[model], q.n_verified, q.evidence, fm)
         if a.place is None:
             continue
         feats.append(answer_features(a.place_probability, a.runner_up_probability, a.best_inliers, q.evidence,
                                      a.rival_inliers))
         right.append(a.place == q.place)
-    return np.asarray(feats).reshape(-1, len(CONFIDENCE_FEATURES)), np.asarray(right, bool)
+        per_query[i] = right[-1]
+    return np.asarray(feats).reshape(-1, len(CONFIDENCE_FEATURES)), np.asarray(right, bool), per_query
+
+
+def _choose_model(usable: dict, models: Sequence[str]) -> tuple[str, str]:
+    """The first usable model of ``models`` (the cheapest to fit: homography), unless another one's fused answers
+    are right for more held-out frames beyond chance (:func:`wins_beyond_chance`, paired over the same frames).
+    A fundamental-matrix fit costs several times a homography's per candidate, so a tie keeps the homography."""
+    order = [m for m in models if m in usable]
+    chosen = order[0]
+    for alt in order[1:]:
+        if wins_beyond_chance(usable[chosen]["oof_right_by_query"], usable[alt]["oof_right_by_query"]):
+            chosen = alt
+    rates = ", ".join(f"{m} {usable[m]['r1_fused_oof']:.3f}" for m in order)
+    return chosen, (f"{chosen}: held-out fused R@1 {rates} over {usable[order[0]]['oof_right_by_query'].size} frames "
+                    f"({order[0]} unless another model wins beyond chance)")
 
 
 def _folds(n: int) -> list[np.ndarray]:
@@ -127,30 +146,34 @@ def fit_verification(
         if min(n_pos, n_neg) < MIN_CLASS_SAMPLES:
             entry["skipped"] = f"too few positives / negatives ({n_pos} / {n_neg}; need {MIN_CLASS_SAMPLES} each)"
             continue
-        oof_feats, oof_right = [], []
+        oof_feats, oof_right, by_query = [], [], np.zeros(len(qs), bool)
         for k, test in enumerate(folds):
             train = folds[1 - k]
             xt, yt = _candidate_xy([qs[i] for i in train], model)
             if min(int(yt.sum()), int((~yt).sum())) < 2:
                 xt, yt = x, y
             coef = _fit_logistic(xt, yt)
-            f, r = _answers([qs[i] for i in test], model, coef)
+            f, r, per_query = _answers([qs[i] for i in test], model, coef)
             oof_feats.append(f)
             oof_right.append(r)
+            by_query[test] = per_query
         entry["oof_feats"] = np.concatenate(oof_feats)
         entry["oof_right"] = np.concatenate(oof_right)
+        entry["oof_right_by_query"] = by_query
         entry["r1_fused_oof"] = float(entry["oof_right"].mean()) if entry["oof_right"].size else 0.0
         entry["coefficients"] = _fit_logistic(x, y)
         entry["r1_inliers_only"] = float(np.mean([
             q.candidate_places[int(np.argmax(q.inliers[model][:q.n_verified]))] == q.place for q in qs if q.n_verified
         ]))
     usable = {m: e for m, e in per_model.items() if "coefficients" in e}
-    report["models"] = {m: {k: v for k, v in e.items() if k not in ("oof_feats", "oof_right", "coefficients")} for m, e in per_model.items()}
+    report["models"] = {m: {k: v for k, v in e.items() if k not in ("oof_feats", "oof_right", "oof_right_by_query", "coefficients")}
+                        for m, e in per_model.items()}
     if not usable:
         report["fitted"] = False
         report["reason"] = "; ".join(f"{m}: {e.get('skipped')}" for m, e in per_model.items())
         return None, report
-    chosen = max(usable, key=lambda m: (usable[m]["r1_fused_oof"], m == models[0]))
+    chosen, rule = _choose_model(usable, models)
+    report["geometric_model_rule"] = rule
     e = usable[chosen]
     af, ar = e["oof_feats"], e["oof_right"]
     conf_coef: Optional[np.ndarray] = None

@@ -43,6 +43,7 @@ Latency
 
 from __future__ import annotations
 
+import math
 from typing import Iterable, Mapping, Optional, Sequence
 
 import numpy as np
@@ -161,3 +162,13 @@ def chance_recall(n_relevant: Sequence[int], n_gallery: int, k: int) -> float:
             p_miss *= max(0.0, (n_gallery - r - i) / (n_gallery - i))
         out.append(1.0 - p_miss)
     return float(np.mean(out))
+
+
+def wins_beyond_chance(right_base: np.ndarray, right_alt: np.ndarray) -> bool:
+    """Paired sign test over the same queries: ``b - c > 2 sqrt(b + c)``, b (c) the queries right only with the
+    alternative (only with the base).  Build-time choices take a costlier alternative only when this holds."""
+    a, d = np.asarray(right_base, bool), np.asarray(right_alt, bool)
+    if a.shape != d.shape:
+        raise ValueError(f"paired results differ in shape: {a.shape} and {d.shape}")
+    b, c = int((d & ~a).sum()), int((~d & a).sum())
+    return b - c > 2.0 * math.sqrt(b + c)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from vforest.builder.build import BuildConfig, BuildError
-from vforest.builder.fit_depth import DEPTH_CANDIDATES, choose_depth, deeper_wins
+from vforest.builder.fit_depth import DEPTH_CANDIDATES, choose_depth
+from vforest.builder.metrics import wins_beyond_chance
 from vforest.format.model import LocalFeatureConfig
 
 ORB = LocalFeatureConfig(kind="orb", rootsift=False, descriptor_dim=32, descriptor_layout="bits-u8")
@@ -28,14 +29,14 @@ def gallery_of_prototypes(n_places: int, images_per_place: int = 2, per_image: i
 
 def test_the_deeper_tree_is_taken_only_beyond_chance():
     shallow = np.zeros(100, bool)
-    assert deeper_wins(shallow, np.r_[np.ones(30, bool), np.zeros(70, bool)])  # 30 - 0 > 2 sqrt(30)
-    assert not deeper_wins(shallow, np.r_[np.ones(3, bool), np.zeros(97, bool)])  # 3 > 2 sqrt(3) fails
+    assert wins_beyond_chance(shallow, np.r_[np.ones(30, bool), np.zeros(70, bool)])  # 30 - 0 > 2 sqrt(30)
+    assert not wins_beyond_chance(shallow, np.r_[np.ones(3, bool), np.zeros(97, bool)])  # 3 > 2 sqrt(3) fails
     idx = np.arange(100)
     # shallow right on 0..9, deep on 5..29: b = 20, c = 5, and 15 > 2 sqrt(25)
-    assert deeper_wins(idx < 10, (idx >= 5) & (idx < 30))
+    assert wins_beyond_chance(idx < 10, (idx >= 5) & (idx < 30))
     # shallow right on 0..9, deep on 4..13: b = 4, c = 4
-    assert not deeper_wins(idx < 10, (idx >= 4) & (idx < 14))
-    assert not deeper_wins(np.ones(50, bool), np.ones(50, bool))  # a tie keeps the shallower tree
+    assert not wins_beyond_chance(idx < 10, (idx >= 4) & (idx < 14))
+    assert not wins_beyond_chance(np.ones(50, bool), np.ones(50, bool))  # a tie keeps the shallower tree
 
 
 def test_a_gallery_that_needs_more_words_gets_the_deeper_tree():

@@ -57,6 +57,24 @@ def test_fit_learns_evidence_dependent_weights_and_beats_the_merged_order():
     assert expected_calibration_error(np.array(conf), np.array(right)) < 0.1
 
 
+def test_the_costlier_fundamental_model_is_kept_only_when_it_wins_beyond_chance():
+    import dataclasses
+
+    qs = synthetic_queries(400)
+    # the same inliers under both models: a tie keeps the homography (several times cheaper per candidate)
+    same = [dataclasses.replace(q, inliers={"homography": q.inliers["homography"], "fundamental": q.inliers["homography"]})
+            for q in qs]
+    vm, rep = fit_verification(same, top_n=10, threshold_px=4.0)
+    assert vm.geometric_model == "homography" and rep["geometric_model_rule"].startswith("homography: ")
+    # homography inliers that carry no signal: the fundamental matrix's answers are right far more often
+    rng = np.random.default_rng(5)
+    blind = [dataclasses.replace(q, inliers={"homography": rng.integers(0, 9, q.n_verified).astype(float),
+                                             "fundamental": q.inliers["fundamental"]}) for q in qs]
+    vm, rep = fit_verification(blind, top_n=10, threshold_px=4.0)
+    assert vm.geometric_model == "fundamental" and rep["geometric_model_rule"].startswith("fundamental: ")
+    assert rep["models"]["fundamental"]["r1_fused_oof"] > rep["models"]["homography"]["r1_fused_oof"]
+
+
 def test_too_few_positives_is_not_fitted():
     qs = synthetic_queries(30)
     for q in qs:
