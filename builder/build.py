@@ -336,6 +336,11 @@ class BuildReport:
                 r1 = f", R@1 {100 * sc['r_at_1']:.1f}" if "r_at_1" in sc else ""
                 lines.append(f"self-check  {sc['queries']} held-out frames: reach@1 {100 * sc['reach_at_1']:.1f}, auto reach "
                              f"{100 * sc['reach_auto']:.1f} visiting {sc['mean_visit_auto']:.2f} clusters on average{r1}")
+            if sc.get("new_walk_queries"):
+                r1 = f", R@1 {100 * sc['new_walk_r_at_1']:.1f}" if "new_walk_r_at_1" in sc else ""
+                lines.append(f"            {sc['new_walk_queries']} of them with their walk left out (new walks): reach@1 "
+                             f"{100 * sc['new_walk_reach_at_1']:.1f}, auto reach {100 * sc['new_walk_reach_auto']:.1f} "
+                             f"visiting {sc['new_walk_mean_visit_auto']:.2f} clusters{r1}")
         if self.hierarchy:
             h = self.hierarchy
             lines.append(f"levels      {'/'.join(h['levels'])}: {', '.join(str(v) for v in h['values'])} values; "
@@ -739,7 +744,8 @@ def build_bundle(
             content.routing, report.routing, guests = fit_routing(
                 final[order], local_b, lcfg.descriptor_layout, starts, places, seed=config.seed,
                 held_out=held, with_aggregate=config.route_aggregate, distance=gcfg.distance,
-                auto_reach=float(config.auto_reach), redundancy=config.redundancy)
+                auto_reach=float(config.auto_reach), redundancy=config.redundancy,
+                walks=[e.walk for e in bundle_entries])
         with times.stage("redundancy"):
             from .redundancy import guest_index
 
@@ -765,6 +771,8 @@ def build_bundle(
             if content.routing is not None and vrep.get("r1_self_excluded") is not None:
                 # the self-check's R@1: held-out frames through the shipped search, routed and visited "auto"
                 check = {**report.routing["self_check"], "r_at_1": vrep["r1_self_excluded"]}
+                if "r1_walk_excluded" in vrep and "new_walk_queries" in check:
+                    check["new_walk_r_at_1"] = vrep["r1_walk_excluded"]
                 if vrep.get("fitted") and not vrep.get("self_test_walk_excluded"):
                     check["r_at_1_verified"] = vrep["models"][vrep["geometric_model"]]["r1_fused_oof"]
                 report.routing["self_check"] = check

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -63,9 +63,11 @@ def _right_rank(order: np.ndarray, place_images: np.ndarray, image_cluster: np.n
     return next((k for k, c in enumerate(order) if int(c) in right), None)
 
 
-def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence[int]) -> list[RouteSample]:
-    """Route each held-out frame (its own stored signals stand in for a photo) with itself excluded (clusters
-    holding their members only; :func:`with_hosts` adds guests)."""
+def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence[int],
+                  exclusions: Optional[Callable[[int], np.ndarray]] = None) -> list[RouteSample]:
+    """Route each held-out frame (its own stored signals stand in for a photo) with itself excluded, or with the
+    images ``exclusions(i)`` names (e.g. its whole walk, as a photo from a new walk); clusters hold their members
+    only (:func:`with_hosts` adds guests)."""
     image_cluster = np.repeat(np.arange(len(router.starts) - 1), np.diff(router.starts))
     by_place: dict[str, list[int]] = {}
     for j, p in enumerate(places):
@@ -74,11 +76,12 @@ def route_samples(router: ImageRouter, places: Sequence[str], held_out: Sequence
     mask = np.ones(len(places), bool)
     for i in held_out:
         i = int(i)
-        mask[i] = False
+        gone = np.asarray([i] if exclusions is None else exclusions(i), np.int64)
+        mask[gone] = False
         r = router.route(router.rows_of(i), mask)
-        mask[i] = True
+        others = np.array([j for j in by_place[places[i]] if mask[j]], np.int64)
+        mask[gone] = True
         top = -np.sort(-r.image_scores[np.isfinite(r.image_scores)])[:TOP_IMAGES]
-        others = np.array([j for j in by_place[places[i]] if j != i], np.int64)
         order = np.asarray(r.order)
         out.append(RouteSample(r.cluster_scores[r.order], _right_rank(order, others, image_cluster, None),
                                top.astype(np.float32), order, others))
@@ -171,21 +174,50 @@ def choose_k_by_reach(points, target: float = AUTO_REACH) -> Optional[tuple[int,
 
 
 def weak_routing_warning(check: dict, n_clusters: int) -> Optional[str]:
-    """The plain-words warning the build prints when routing is weak (None when it is not)."""
-    r = check.get("reach_at_1")
-    if r is None or n_clusters <= 1 or r >= WEAK_REACH:
+    """The plain-words warning the build prints when routing is weak (None when it is not): for the held-out
+    frames, else for the same frames with their whole walk left out (photos from a walk the gallery lacks)."""
+    if n_clusters <= 1:
         return None
-    return (f"routing found the right cluster for {100 * r:.0f} % of self-test frames: use fewer clusters "
-            f"(--clusters) or visit more (--visit)")
+    r = check.get("reach_at_1")
+    if r is not None and r < WEAK_REACH:
+        return (f"routing found the right cluster for {100 * r:.0f} % of self-test frames: use fewer clusters "
+                f"(--clusters) or visit more (--visit)")
+    w = check.get("new_walk_reach_at_1")
+    if w is not None and w < WEAK_REACH:
+        return (f"for photos from walks not in the gallery, routing found the right cluster for {100 * w:.0f} % of "
+                f"self-test frames (their walk left out): use fewer clusters (--clusters) or visit more (--visit)")
+    return None
+
+
+def new_walk_check(router: ImageRouter, places: Sequence[str], held_out: Sequence[int], walks: Sequence[Optional[str]],
+                   auto_images: int, max_visit: int, starts: np.ndarray, hosts=None) -> dict:
+    """The self-check again, each held-out frame routed with its whole walk left out (bundle order; ``walks`` None
+    where unknown; frames without walk mates are skipped): what photos from a new walk see.  Keys prefixed
+    ``new_walk_``; empty when no frame has walk mates."""
+    from .hierarchy import walk_mates
+
+    mates = walk_mates(walks)
+    frames = [int(i) for i in held_out if mates[int(i)] is not None and len(mates[int(i)]) > 1]
+    if not frames:
+        return {}
+    samples = route_samples(router, places, frames, exclusions=lambda i: mates[i])
+    if hosts is not None:
+        samples = with_hosts(samples, starts, hosts)
+    check = self_check(samples, auto_images, max_visit)
+    if not check.get("queries"):
+        return {}
+    return {"new_walk_" + k: v for k, v in check.items() if k in ("queries", "reach_at_1", "reach_auto", "mean_visit_auto")}
 
 
 def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layout: str, starts: np.ndarray,
                 places: Sequence[str], *, seed: int, held_out: Sequence[int], with_aggregate: bool = True,
-                distance: str = "l2", auto_reach: float = AUTO_REACH,
-                redundancy="auto") -> tuple[Routing, dict, list[np.ndarray]]:
+                distance: str = "l2", auto_reach: float = AUTO_REACH, redundancy="auto",
+                walks: Optional[Sequence[Optional[str]]] = None) -> tuple[Routing, dict, list[np.ndarray]]:
     """The bundle's :class:`Routing` (images router; aggregate trained on ``local`` when ``with_aggregate``), the
     report (aggregate size, redundancy curve, fitted margin, self-check) and each cluster's guests (bundle order;
-    ``redundancy``: "auto" fits the neighbours per image (:mod:`.redundancy`), an int sets them, 0 adds none)."""
+    ``redundancy``: "auto" fits the neighbours per image (:mod:`.redundancy`), an int sets them, 0 adds none).
+    With ``walks`` (bundle order) the self-check also routes the held-out frames with their walk left out
+    (:func:`new_walk_check`); the fitted margin stays the one from frames with only themselves left out."""
     agg: Optional[LocalAggregate] = None
     report: dict = {"router": "images", "held_out": len(held_out), "auto_reach_target": float(auto_reach)}
     signals = [np.asarray(image_descriptors, np.float32)]
@@ -223,6 +255,11 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
         # verification can still send an unverified query one cluster further (SPEC.md §3.5)
         max_visit = max(max_visit, plain_max_visit)
     check = self_check(samples, auto_images, max_visit)
+    if walks is not None and k > 1:
+        from .redundancy import hosts_of
+
+        hosts = hosts_of(guests, int(starts[-1])) if any(len(g) for g in guests) else None
+        check.update(new_walk_check(router, places, held_out, walks, auto_images, max_visit, starts, hosts))
     report.update(auto_images=auto_images, auto_max_visit=max_visit, self_check=check)
     routing = Routing(router="images", aggregate=agg, auto_images=auto_images, auto_max_visit=max(1, min(max_visit, k)),
                       self_check_json=json.dumps(check, sort_keys=True, separators=(",", ":")))

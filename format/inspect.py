@@ -98,7 +98,7 @@ def describe(b: Bundle) -> dict[str, Any]:
 
 
 #: Keys of Routing.self_check_json that inspect summarises, in print order.
-SELF_CHECK_KEYS = ("reach_at_1", "r_at_1", "queries")
+SELF_CHECK_KEYS = ("reach_at_1", "r_at_1", "queries", "new_walk_reach_at_1", "new_walk_r_at_1", "new_walk_queries")
 
 
 def _routing_info(b: Bundle) -> Optional[dict[str, Any]]:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vforest.builder.routing_fit import RouteSample, fit_auto, route_samples, self_check, weak_routing_warning
+from vforest.builder.routing_fit import (RouteSample, fit_auto, new_walk_check, route_samples, self_check,
+                                         weak_routing_warning)
 from vforest.format.validate import MAX_AUTO_IMAGES
 from vforest.sdk.query import DEFAULT_VISIT
 from vforest.sdk.routing import (
@@ -141,3 +142,24 @@ def test_route_samples_exclude_the_frame_itself():
     r = ImageRouter(starts, [(rows, "l2")])
     out = route_samples(r, places, [0, 1])
     assert [s.right_rank for s in out] == [0, 0]
+
+
+def test_new_walk_check_leaves_the_whole_walk_out_and_warns_when_routing_is_weak():
+    # place "a" frames 0, 1 come from walk w1, in cluster 0.  Left out alone, each finds its walk mate there.  With
+    # walk w1 left out, the nearest image is frame 2 (place b, cluster 0); place a's other image, frame 3, is in
+    # cluster 1, which the route ranks second
+    starts = np.array([0, 3, 5])
+    rows = _unit(np.array([[1, 0, 0], [1, 0.05, 0], [0.9, 0.4, 0], [0, 1, 0], [0, 0, 1]], np.float32))
+    places, walks = ["a", "a", "b", "a", "b"], ["w1", "w1", "w2", "w2", "w1"]
+    r = ImageRouter(starts, [(rows, "l2")])
+    held = [0, 1]
+    plain = self_check(route_samples(r, places, held), 1, 2)
+    assert plain["reach_at_1"] == 1.0
+    check = new_walk_check(r, places, held, walks, 1, 2, starts)
+    assert check == {"new_walk_queries": 2, "new_walk_reach_at_1": 0.0, "new_walk_reach_auto": 0.0,
+                     "new_walk_mean_visit_auto": 1.0}
+    assert new_walk_check(r, places, held, walks, 5, 2, starts)["new_walk_reach_auto"] == 1.0  # visiting two reaches it
+    assert weak_routing_warning(plain, 2) is None
+    warn = weak_routing_warning({**plain, **check}, 2)
+    assert "walks not in the gallery" in warn and "0 %" in warn
+    assert new_walk_check(r, places, held, [None] * 5, 1, 2, starts) == {}  # walks unknown: nothing to add

@@ -47,6 +47,10 @@ def test_the_build_fits_and_stores_the_router(routed, index):
     assert 0.0 <= check["reach_at_1"] <= check["reach_auto"] <= 1.0 and check["queries"] > 0
     assert "r_at_1" in check  # from the verification self-test, through the shipped search
     assert "routing     images (CNN + vlad" in report.summary()
+    # the sample's names carry their walks: the same frames routed with their whole walk left out
+    assert check["new_walk_queries"] > 0 and 0.0 <= check["new_walk_reach_at_1"] <= 1.0
+    assert 0.0 <= check["new_walk_r_at_1"] <= 1.0
+    assert "with their walk left out (new walks): reach@1" in report.summary()
 
 
 def test_auto_is_the_default_and_says_why_it_stopped(index):
@@ -114,7 +118,8 @@ def test_cli_visit_auto_and_inspect_show_the_router(routed, capsys):
     assert query_main([str(path), str(q)]) == 0
     assert "(auto: the " in capsys.readouterr().out
     assert inspect_main([str(path)]) == 0
-    assert "router=images" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "router=images" in out and "new_walk_reach_at_1=" in out
 
 
 def test_threads_sharing_the_routed_index_answer_as_serial(routed):
