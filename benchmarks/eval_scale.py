@@ -3,8 +3,8 @@ at n = 2k, 10k, 50k, 100k database images.  SYNTHETIC databases (say so when quo
 
 How the synthetic databases are made (same statistics as ie_tower):
 
-* vocabulary trees are real: hierarchical k-means (builder.vocabulary.train_vocabulary_tree)
-  on real ie_tower RootSIFT descriptors (method engineer's cache), W = 1,000 and 10,000 words;
+* vocabulary trees are real: the builder's trainer for the feature kind (``--features``: hierarchical
+  k-means on RootSIFT, or k-majority on ORB bits) on real ie_tower descriptors, W = 1,000 and 10,000 words;
 * the number of SIFT descriptors per image is drawn from the real ie_tower per-image counts;
 * each descriptor's visual word is drawn from the real ie_tower word-frequency distribution
   of that tree (quantised real gallery descriptors), images independent of each other;
@@ -30,7 +30,8 @@ idf, inverted files, norms; uncompressed).  Resident memory = the decoded index 
 needs (flat: the whole inverted file; forest: the l visited clusters), i.e. what the index's
 cluster cache must hold.  Accuracy is NOT measured here.
 
-    python benchmarks/eval_scale.py --out benchmarks/results [--sizes 2000,10000,50000,100000]
+    python benchmarks/eval_scale.py --out benchmarks/results [--sizes 2000,10000,50000,100000] [--features orb]
+        (rootsift writes eval_scale.*, another kind eval_scale_KIND.*)
 """
 
 from __future__ import annotations
@@ -78,18 +79,16 @@ GLOBAL_DIM = 64  # synthetic global descriptors (routing and the hybrid merge re
 AUTO_IMAGES, AUTO_MAX_VISIT = 4, 4
 
 
-def local_features_sample(rng, n_gallery: int, n_queries: int):
-    """RootSIFT of a seeded sample of ie_tower gallery frames and of evenly spread query frames,
-    extracted as Index.describe does (sdk.features, LocalFeatureConfig defaults)."""
+def local_features_sample(rng, n_gallery: int, n_queries: int, cfg):
+    """Local features (``cfg``, a LocalFeatureConfig) of a seeded sample of ie_tower gallery frames and of
+    evenly spread query frames, extracted as Index.describe does (sdk.features)."""
     import eval_common as EC
-    from vforest.format.model import LocalFeatureConfig
-    from vforest.sdk.features import SiftExtractor, load_image, resize_max_side
+    from vforest.sdk.features import load_image, make_extractor, resize_max_side
 
     rows = EC.ie_tower_rows()
     gal = [r for r in rows if r["split"] == "gallery"]
     qry = [r for r in rows if r["split"] == "query"]
-    cfg = LocalFeatureConfig()
-    ex = SiftExtractor(cfg)
+    ex = make_extractor(cfg)
 
     def extract(r):
         small, _ = resize_max_side(load_image(EC.data_dir() / r["image_path"]), int(cfg.max_side))
@@ -100,13 +99,14 @@ def local_features_sample(rng, n_gallery: int, n_queries: int):
     return g, q
 
 
-def synthetic_bundle(path: Path, n: int, k: int, tree, p_word, rng, counts_pool, model_path: Path) -> list[ClusterIndex]:
+def synthetic_bundle(path: Path, n: int, k: int, tree, p_word, rng, counts_pool, model_path: Path,
+                     local_config) -> list[ClusterIndex]:
     """A real bundle on disk: k balanced clusters over the same real tree, synthetic word streams,
     random global descriptors around random centroids, and the real embedded model."""
     from vforest.builder.extract import load_model
     from vforest.format import write_bundle
     from vforest.format.model import (BundleContent, Decomposition, GlobalDescriptorConfig, ImageRecord,
-                                      LocalAggregate, LocalFeatureConfig, Routing)
+                                      LocalAggregate, Routing)
 
     onnx_bytes, model = load_model(model_path)
     sizes = np.full(k, n // k)
@@ -128,7 +128,7 @@ def synthetic_bundle(path: Path, n: int, k: int, tree, p_word, rng, counts_pool,
             preset="compact", distance="l2", l2_normalize=True, dim=GLOBAL_DIM,
             whitening_mean=np.zeros(out_dim, np.float32),
             whitening_matrix=(rng.standard_normal((GLOBAL_DIM, out_dim)) / np.sqrt(out_dim)).astype(np.float32)),
-        local_config=LocalFeatureConfig(),
+        local_config=local_config,
         decomposition=Decomposition(algorithm="kmeans++", k=k, distance="l2", centroids=centroids,
                                     cluster_sizes=sizes.astype(np.int64), balance=float(n / (k * sizes.max())),
                                     distortion=0.0, seed=0),
@@ -138,35 +138,41 @@ def synthetic_bundle(path: Path, n: int, k: int, tree, p_word, rng, counts_pool,
         image_descriptors=desc.astype(np.float16), onnx_model=onnx_bytes, build_report_json="{}")
     if k > 1:  # the shipped router: clusters of the nearest images by CNN + a (random) 128-D VLAD aggregate
         words, dim = 64, 128
-        codebook = rng.standard_normal((words, 128)).astype(np.float32)
-        proj = (rng.standard_normal((dim, words * 128)) / np.sqrt(words * 128)).astype(np.float32)
+        d_in = local_config.descriptor_dim * (8 if local_config.descriptor_layout == "bits-u8" else 1)  # bits unpacked
+        codebook = rng.standard_normal((words, d_in)).astype(np.float32)
+        proj = (rng.standard_normal((dim, words * d_in)) / np.sqrt(words * d_in)).astype(np.float32)
         agg = rng.standard_normal((n, dim)).astype(np.float32)
         agg /= np.linalg.norm(agg, axis=1, keepdims=True)
         content.routing = Routing(router="images", aggregate=LocalAggregate(
-            kind="vlad", codebook=codebook, projection_mean=np.zeros(words * 128, np.float32), projection=proj,
+            kind="vlad", codebook=codebook, projection_mean=np.zeros(words * d_in, np.float32), projection=proj,
             image_descriptors=agg.astype(np.float16)), auto_images=AUTO_IMAGES, auto_max_visit=min(k, AUTO_MAX_VISIT),
             self_check_json="{}")
     write_bundle(path, content, zstd_level=1)
     return clusters
 
 
-def run(sizes, n_queries=40, seed=0, log=print, workdir: Path = Path("/tmp/vforest_cache/eval_scale")):
+def run(sizes, n_queries=40, seed=0, log=print, workdir: Path = Path("/tmp/vforest_cache/eval_scale"),
+        features: str = "rootsift"):
     import eval_common as EC
-    from vforest.builder.vocabulary import train_vocabulary_tree
+    from vforest.builder.build import BuildConfig
+    from vforest.builder.vocabulary import tree_trainer
     from vforest.sdk import Index, QueryFeatures
     from vforest.sdk.vocabulary import quantize
 
+    workdir = workdir / features
     workdir.mkdir(parents=True, exist_ok=True)
     model_path, _ = EC.export("effnet_gem")
     rng = np.random.default_rng(seed)
-    gal, queries = local_features_sample(rng, n_gallery=420, n_queries=n_queries)
+    lc = BuildConfig(features=features).local_config()
+    train_tree = tree_trainer(lc)
+    gal, queries = local_features_sample(rng, n_gallery=420, n_queries=n_queries, cfg=lc)
     counts_pool = np.array([len(d) for d in gal])
     train = np.concatenate(gal[:120])
     sample = np.concatenate(gal[120:])
     trees = {}
     for w, (b, d) in {1000: (10, 3), 10000: (10, 4)}.items():
         t0 = time.perf_counter()
-        trees[w] = train_vocabulary_tree(train, b, d, seed=seed, max_train_descriptors=50_000)
+        trees[w] = train_tree(train, b, d, seed=seed, max_train_descriptors=50_000)
         pw = np.bincount(quantize(trees[w], sample), minlength=trees[w].n_words).astype(np.float64) + 0.5
         trees[w] = (trees[w], pw / pw.sum())
         log(f"tree W={w}: {trees[w][0].n_words} words ({time.perf_counter() - t0:.0f} s)")
@@ -181,7 +187,7 @@ def run(sizes, n_queries=40, seed=0, log=print, workdir: Path = Path("/tmp/vfore
                 tree, pw = trees[w]
                 path = workdir / f"n{n}_k{kk}_w{w}.vfb"
                 t0 = time.perf_counter()
-                clusters = synthetic_bundle(path, n, kk, tree, pw, rng, counts_pool, model_path)
+                clusters = synthetic_bundle(path, n, kk, tree, pw, rng, counts_pool, model_path, lc)
                 total = (sum(cluster_bytes(c) for c in clusters) if kk > 1 else cluster_bytes(clusters[0]))
                 postings = int(sum(int(c.inverted.offsets[-1]) for c in clusters))
                 del clusters
@@ -255,16 +261,19 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     ap.add_argument("--sizes", default="2000,10000,50000,100000")
     ap.add_argument("--queries", type=int, default=40)
+    ap.add_argument("--features", choices=("rootsift", "orb"), default="rootsift",
+                    help="local-feature kind of the trees, queries and bundles (default rootsift: eval_scale.*)")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    stem = "eval_scale" if a.features == "rootsift" else f"eval_scale_{a.features}"
     t0 = time.time()
-    rows = run([int(s) for s in a.sizes.split(",")], a.queries,
+    rows = run([int(s) for s in a.sizes.split(",")], a.queries, features=a.features,
                log=lambda s: print(f"[{time.time() - t0:6.0f}s] {s}", flush=True))
-    (out / "eval_scale_rows.json").write_text(json.dumps(rows, indent=1))
-    plot(rows, out / "eval_scale.png")
-    md = ["# Scale: flat BoW vs DCNN-vForest (SYNTHETIC databases with ie_tower statistics)", "",
-          f"Generated by `python benchmarks/eval_scale.py --sizes {a.sizes}` "
+    (out / f"{stem}_rows.json").write_text(json.dumps(rows, indent=1))
+    plot(rows, out / f"{stem}.png")
+    md = [f"# Scale: flat BoW vs DCNN-vForest, {a.features} (SYNTHETIC databases with ie_tower statistics)", "",
+          f"Generated by `python benchmarks/eval_scale.py --sizes {a.sizes} --features {a.features}` "
           f"({time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}), {a.queries} real ie_tower query images' "
           "descriptors per point, 2 shared CPU cores (noisy). See the script's docstring for how the databases are "
           "synthesised (real trees, real per-image descriptor counts and word frequencies, images independent). "
@@ -273,7 +282,7 @@ def main(argv=None) -> int:
           "search stage from `Index.search` on real bundles, configurations interleaved query by query; load "
           f"average {os.getloadavg()[0]:.1f} at the end of the run; BLAS threads "
           f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}.", "",
-          "![scale](eval_scale.png)", "",
+          f"![scale]({stem}.png)", "",
           "| n | method | k | words/tree | l | search p50 ms | search p95 ms | index MB | resident/query MB | postings |",
           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -287,7 +296,7 @@ def main(argv=None) -> int:
             if flat:
                 md.append(f"- n={n}, l={r['l']} (mean {r['mean_visited']:.2f} clusters): flat / forest = "
                           f"{flat['search_ms_p50'] / r['search_ms_p50']:.1f}x p50, {flat['search_ms_mean'] / r['search_ms_mean']:.1f}x mean")
-    (out / "eval_scale.md").write_text("\n".join(md) + "\n")
+    (out / f"{stem}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0
 
