@@ -442,7 +442,7 @@ def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfi
     from vforest.sdk.query import QueryFeatures
 
     from .fit_verification import fit_verification, run_self_test, sample_held_out
-    from .hierarchy import walk_mates
+    from .hierarchy import walk_mates, with_walk_mates
 
     places = [r.place for r in content.images]
     held = sample_held_out(places, config.self_test_queries, config.seed)
@@ -460,7 +460,7 @@ def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfi
 
             qs = run_self_test(index, features_of, held, places, top_n=config.verify_top_n, threshold_px=config.verify_threshold_px)
             mates = walk_mates(walks) if walks else [None] * len(places)
-            held_walk = [int(i) for i in held if mates[int(i)] is not None and len(mates[int(i)]) > 1]
+            held_walk = with_walk_mates(held, mates)
             qs_walk = run_self_test(index, features_of, held_walk, places, top_n=config.verify_top_n,
                                     threshold_px=config.verify_threshold_px,
                                     exclusions=lambda i: mates[i]) if held_walk else []

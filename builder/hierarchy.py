@@ -103,6 +103,12 @@ def walk_mates(walks: Sequence[Optional[str]]) -> list[Optional[np.ndarray]]:
     return [groups[w] if w else None for w in walks]
 
 
+def with_walk_mates(frames: Sequence[int], mates: Sequence[Optional[np.ndarray]]) -> list[int]:
+    """The ``frames`` whose walk (``mates``, from :func:`walk_mates`) has other images: those a "new walk" self-test
+    can search with their whole walk left out."""
+    return [int(i) for i in frames if mates[int(i)] is not None and len(mates[int(i)]) > 1]
+
+
 def compile_transit_pattern(text: Optional[str]) -> Optional[re.Pattern]:
     if text is None or text == "":
         return None

@@ -194,10 +194,10 @@ def new_walk_check(router: ImageRouter, places: Sequence[str], held_out: Sequenc
     """The self-check again, each held-out frame routed with its whole walk left out (bundle order; ``walks`` None
     where unknown; frames without walk mates are skipped): what photos from a new walk see.  Keys prefixed
     ``new_walk_``; empty when no frame has walk mates."""
-    from .hierarchy import walk_mates
+    from .hierarchy import walk_mates, with_walk_mates
 
     mates = walk_mates(walks)
-    frames = [int(i) for i in held_out if mates[int(i)] is not None and len(mates[int(i)]) > 1]
+    frames = with_walk_mates(held_out, mates)
     if not frames:
         return {}
     samples = route_samples(router, places, frames, exclusions=lambda i: mates[i])
