@@ -6,7 +6,8 @@
 Every bundle goes through ``evaluate_searches`` (``Index.describe`` once per query, then ``Index.search`` with the
 SDK's defaults), the bundles interleaved query by query so the machine's drift hits all alike; ie_tower on its
 given and cross-clip protocols, any other dataset on its given one.  Per bundle: R@1, coverage at 95 % precision, ECE, the
-share answered at ``min_confidence=0.9`` and its precision,
+share answered at ``min_confidence=0.9`` and its precision, R@1 paired against the first bundle named (queries right
+only with it / only with the first, and whether that differs beyond chance),
 clusters visited, reach, and p50 of the search stage and of each of its parts (routing, descent, scoring, merge)
 and of verification.  Each index keeps all its decoded clusters (256 MB cache), so the search stage compares work,
 not cache misses.
@@ -23,6 +24,8 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 CACHE_BYTES = 256 << 20
@@ -36,6 +39,18 @@ def _at_confidence(pc: dict, c: float) -> dict:
         return {f"answered_at_{c:g}": 0.0, f"precision_at_{c:g}": None}
     last = above[-1]
     return {f"answered_at_{c:g}": round(100 * last["coverage"], 1), f"precision_at_{c:g}": round(100 * last["precision"], 1)}
+
+
+def _paired(base, other) -> dict:
+    """R@1 against the first bundle on the same queries: b (c) right only with this bundle (only with the first),
+    and whether either side wins beyond chance (``b - c > 2 sqrt(b + c)``, the builder's test)."""
+    from vforest.builder.metrics import wins_beyond_chance
+
+    if len(base) != len(other):
+        return {"vs_first_b_c": None, "vs_first_beyond_chance": None}
+    a, d = np.asarray(base, bool), np.asarray(other, bool)
+    b, c = int((d & ~a).sum()), int((~d & a).sum())
+    return {"vs_first_b_c": f"{b}/{c}", "vs_first_beyond_chance": wins_beyond_chance(a, d) or wins_beyond_chance(d, a)}
 
 
 def main(argv=None) -> int:
@@ -57,6 +72,7 @@ def main(argv=None) -> int:
         ds = load_dataset(args.dataset, data_root(), protocol=protocol)
         outs = evaluate_searches(ds, [(path, {}) for _, path in named], top_k=5, describe_cache=cache,
                                  cache_bytes=CACHE_BYTES)
+        first = outs[0]["right_at_1"]
         for (name, path), out in zip(named, outs):
             lat = out["latency_ms"]
             row = {"protocol": protocol, "bundle": name, "k": out["bundle"]["n_clusters"],
@@ -66,7 +82,8 @@ def main(argv=None) -> int:
                    "ece": round(out["precision_coverage"]["ece"], 3),
                    **_at_confidence(out["precision_coverage"], 0.9),
                    "clusters_visited": round(out["query"]["mean_clusters_visited"], 2),
-                   "reach": round(100 * out["query"]["reach"], 1)}
+                   "reach": round(100 * out["query"]["reach"], 1),
+                   **_paired(first, out["right_at_1"])}
             for stage in STAGES:
                 row[f"{stage}_ms_p50"] = round(lat[stage]["p50"], 2) if stage in lat else None
             rows.append(row)

@@ -80,6 +80,7 @@ def score_rankings(
         **{f"recall@{k}": v for k, v in rec.items()},
         f"mAP@{top_k}": M.mean_average_precision(hits_all, n_rel),
         "chance": {f"recall@{k}": M.chance_recall(n_rel, len(dataset.gallery), k) for k in ks},
+        "right_at_1": [bool(h.size and h[0]) for h in hits_all],  # per query, for paired comparisons
     }
     if is_ukb:
         out["ukbench_score"] = M.ukbench_score(group_hits)
