@@ -42,6 +42,7 @@ def test_eval_cli_ukbench_sane_numbers(ukb_bundle, capsys):
     assert res["recall@1"] > 3 * res["chance"]["recall@1"], res
     assert res["recall@1"] >= res["chance"]["recall@1"] and res["recall@10"] >= res["recall@5"] >= res["recall@1"]
     assert res["ukbench_score"] > 1.8, res
+    assert len(res["right_at_1"]) == 56 and sum(res["right_at_1"]) == round(56 * res["recall@1"])  # per query, paired tests
     assert 0.0 < res["mAP@10"] <= 1.0
     lat = res["latency_ms"]
     assert lat["total"]["p50"] > 0 and lat["search"]["p95"] >= lat["search"]["p50"]
