@@ -120,7 +120,8 @@ def prepare_binary_tree(tree) -> PreparedBinaryTree:
     words = as_words(centres)
     t = PreparedBinaryTree()
     t.blocks = np.ascontiguousarray(words[filled].transpose(0, 2, 1))  # (n_internal, words, branching)
-    t.ch, t.row, t.node_word, t.is_leaf = filled, row, node_word.astype(np.int32), is_leaf
+    # int32 ids (the bundle stores them as int32): half the bytes of the cached descent tables
+    t.ch, t.row, t.node_word, t.is_leaf = filled.astype(np.int32), row.astype(np.int32), node_word.astype(np.int32), is_leaf
     t.n_bytes = int(centres.shape[1])
     t.branching, t.depth = int(tree.branching), int(tree.depth)
     t.n_words = int(is_leaf.sum())

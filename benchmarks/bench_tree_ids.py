@@ -1,0 +1,111 @@
+"""Binary descent tables with int32 against int64 node ids, under the SDK's default 64 MB cluster cache.
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/bench_tree_ids.py ORB_FOREST.vfb [--queries N]
+
+Two indexes on one ORB forest bundle: the shipped one (``PreparedBinaryTree`` child ids and rows as int32) and one
+whose cache widens them to int64, the layout before 2026-12-20, counting the extra bytes against the same cap.
+Every ie_tower query is described once and searched by both, the order alternating query by query. Reports the
+descent and search-stage p50 / p95 and the cache's misses, hits and entries. Writes
+``benchmarks/results/tree_ids.{json,md}`` with the date and the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import datetime as dt
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("VFOREST_DATA", ROOT.parent / "shared" / "datasets")) / "ie_tower" / "data"
+
+
+def wide_cache(bundle, cap: int):
+    """The SDK's cluster cache, but with int64 child ids and rows in each prepared binary tree."""
+    import vforest.sdk.index as I
+
+    class Wide(I._ClusterCache):
+        def get(self, c):
+            with self._lock:
+                hit = self._d.get(c)
+                if hit is not None:
+                    self._d.move_to_end(c)
+                    self.hits += 1
+                    return hit[0]
+                self.misses += 1
+            cl = self._bundle.cluster(c)
+            t = I.prepare_tree(cl.tree, compact=self.compact)
+            t.ch, t.row = t.ch.astype(np.int64), t.row.astype(np.int64)
+            t.nbytes = int(sum(a.nbytes for a in (t.blocks, t.ch, t.row, t.node_word, t.is_leaf)))
+            cl = dataclasses.replace(cl, tree=t)
+            n = I._cluster_nbytes(cl)
+            with self._lock:
+                if n <= self.cap:
+                    self._d[c] = (cl, n)
+                    self.size += n
+                    while self.size > self.cap:
+                        _, (_, m) = self._d.popitem(last=False)
+                        self.size -= m
+            return cl
+
+    return Wide(bundle, cap)
+
+
+def main(argv=None) -> int:
+    from vforest.sdk import Index
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bundle", help="an ORB forest bundle of the ie_tower gallery")
+    ap.add_argument("--queries", type=int, default=504)
+    ap.add_argument("--cache-mb", type=int, default=64)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "tree_ids")
+    args = ap.parse_args(argv)
+    rows = list(csv.DictReader(open(DATA / "metadata" / "dataset.csv", newline="")))
+    queries = [r["image_path"] for r in rows if r["split"].strip() == "query"][: args.queries]
+    started, load0 = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), os.getloadavg()
+    shipped = Index.open(args.bundle, threads=2, cache_bytes=args.cache_mb << 20)
+    if shipped.bundle.local_config.descriptor_layout != "bits-u8":
+        sys.exit("not an ORB bundle: its trees are not binary")
+    wide = Index.open(args.bundle, threads=2, cache_bytes=args.cache_mb << 20)
+    wide._clusters = wide_cache(wide.bundle, args.cache_mb << 20)
+    runs = {"int32 (shipped)": (shipped, [], []), "int64 (before)": (wide, [], [])}
+    names = list(runs)
+    for i, q in enumerate(queries):
+        f = shipped.describe(str(DATA / q))
+        for name in (names if i % 2 == 0 else names[::-1]):
+            ix, descent, search = runs[name]
+            r = ix.search(f)
+            descent.append(r.timings["descent"])
+            search.append(r.timings.search)
+    out = {"started": started, "finished": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+           "load_start": load0, "load_end": os.getloadavg(), "bundle": args.bundle, "queries": len(queries),
+           "cache_mb": args.cache_mb, "rows": []}
+    for name, (ix, descent, search) in runs.items():
+        st = ix.cache_stats()
+        out["rows"].append({"ids": name, "descent_p50": round(float(np.percentile(descent, 50)), 2),
+                            "descent_p95": round(float(np.percentile(descent, 95)), 2),
+                            "search_p50": round(float(np.percentile(search, 50)), 2),
+                            "search_p95": round(float(np.percentile(search, 95)), 2),
+                            "misses": st["misses"], "hits": st["hits"], "entries": st["entries"]})
+        ix.close()
+    args.out.with_suffix(".json").write_text(json.dumps(out, indent=1) + "\n")
+    cols = list(out["rows"][0])
+    md = [f"# Binary descent tables: int32 against int64 node ids ({args.cache_mb} MB cluster cache)", "",
+          f"Measured {out['started']} .. {out['finished']}; load average {[round(x, 2) for x in load0]} at the start, "
+          f"{[round(x, 2) for x in out['load_end']]} at the end, 2 threads. `{Path(args.bundle).name}`, {len(queries)} "
+          "ie_tower queries, each described once and searched by both indexes, alternating. p50 / p95 in ms.", "",
+          "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    md += ["| " + " | ".join(str(r[c]) for c in cols) + " |" for r in out["rows"]]
+    args.out.with_suffix(".md").write_text("\n".join(md) + "\n")
+    print("\n".join(md))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
