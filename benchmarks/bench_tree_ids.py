@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import datetime as dt
 import json
 import os
@@ -31,27 +30,11 @@ def wide_cache(bundle, cap: int):
     import vforest.sdk.index as I
 
     class Wide(I._ClusterCache):
-        def get(self, c):
-            with self._lock:
-                hit = self._d.get(c)
-                if hit is not None:
-                    self._d.move_to_end(c)
-                    self.hits += 1
-                    return hit[0]
-                self.misses += 1
-            cl = self._bundle.cluster(c)
-            t = I.prepare_tree(cl.tree, compact=self.compact)
+        def _prepare(self, cl):
+            cl = super()._prepare(cl)
+            t = cl.tree
             t.ch, t.row = t.ch.astype(np.int64), t.row.astype(np.int64)
             t.nbytes = int(sum(a.nbytes for a in (t.blocks, t.ch, t.row, t.node_word, t.is_leaf)))
-            cl = dataclasses.replace(cl, tree=t)
-            n = I._cluster_nbytes(cl)
-            with self._lock:
-                if n <= self.cap:
-                    self._d[c] = (cl, n)
-                    self.size += n
-                    while self.size > self.cap:
-                        _, (_, m) = self._d.popitem(last=False)
-                        self.size -= m
             return cl
 
     return Wide(bundle, cap)

@@ -196,8 +196,7 @@ class _ClusterCache:
                 self.hits += 1
                 return hit[0]
             self.misses += 1
-        cl = self._bundle.cluster(c)
-        cl = dataclasses.replace(cl, tree=prepare_tree(cl.tree, compact=self.compact))
+        cl = self._prepare(self._bundle.cluster(c))
         n = _cluster_nbytes(cl)
         with self._lock:
             hit = self._d.get(c)
@@ -210,6 +209,10 @@ class _ClusterCache:
                     _, (_, m) = self._d.popitem(last=False)
                     self.size -= m
         return cl
+
+    def _prepare(self, cl):
+        """A decoded cluster as it is cached: its tree replaced by the descent tables."""
+        return dataclasses.replace(cl, tree=prepare_tree(cl.tree, compact=self.compact))
 
     def stats(self) -> dict:
         with self._lock:
