@@ -678,10 +678,11 @@ def build_bundle(
             e = kept_entries[i]
             bundle_entries.append(e)
             records.append(ImageRecord(image_id=e.image_id, place=e.place, source=e.source, cluster=int(c), position=e.position, heading=e.heading))
+    walks_b = [e.walk for e in bundle_entries]  # bundle order; None where unknown
     hierarchy = None
     if levels:
         hierarchy = make_hierarchy(levels, [e.levels for e in bundle_entries], [e.transit for e in bundle_entries],
-                                   [e.walk for e in bundle_entries], [e.source for e in bundle_entries])
+                                   walks_b, [e.source for e in bundle_entries])
 
     created = _created_unix(images_dir, [e.source for e in kept_entries], [csv_path, model_path])
     skipped = [i for i in issues if i.kind in SKIP_KINDS]
@@ -745,7 +746,7 @@ def build_bundle(
                 final[order], local_b, lcfg.descriptor_layout, starts, places, seed=config.seed,
                 held_out=held, with_aggregate=config.route_aggregate, distance=gcfg.distance,
                 auto_reach=float(config.auto_reach), redundancy=config.redundancy,
-                walks=[e.walk for e in bundle_entries])
+                walks=walks_b)
         with times.stage("redundancy"):
             from .redundancy import guest_index
 
@@ -765,7 +766,7 @@ def build_bundle(
         if config.self_test_queries > 0 and config.verify_top_n > 0:
             with times.stage("fit_verification"):
                 vm, vrep = _fit_verification(staged, content, config, final[order], local_b, keypoints_b, model_path,
-                                             walks=[e.walk for e in bundle_entries])
+                                             walks=walks_b)
             report.verification = vrep
             content.verification = vm
             if content.routing is not None and vrep.get("r1_self_excluded") is not None:

@@ -233,6 +233,7 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
     k = len(starts) - 1
     samples = route_samples(router, places, held_out)
     guests: list[np.ndarray] = [np.zeros(0, np.int64) for _ in range(k)]
+    hosts = None  # per image, the clusters that hold it as a guest
     if redundancy != 0 and k > 1:
         from .redundancy import CANDIDATE_NEIGHBOURS, fit_redundancy, hosts_of, nearest_neighbours
 
@@ -248,7 +249,8 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
         report["redundancy"] = {"neighbours": fit.neighbours, "rule": fit.rule, "curve": fit.curve,
                                 "guests": int(sum(len(g) for g in guests))}
         plain_max_visit = fit_auto(samples, k, target=auto_reach)[1]
-        samples = with_hosts(samples, starts, hosts_of(guests, int(starts[-1])))
+        hosts = hosts_of(guests, int(starts[-1]))
+        samples = with_hosts(samples, starts, hosts)
     auto_images, max_visit = fit_auto(samples, k, target=auto_reach)
     if guests and any(len(g) for g in guests):
         # guests let "auto" reach the target in fewer clusters; the cap keeps the room the clusters alone need, so
@@ -256,9 +258,6 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
         max_visit = max(max_visit, plain_max_visit)
     check = self_check(samples, auto_images, max_visit)
     if walks is not None and k > 1:
-        from .redundancy import hosts_of
-
-        hosts = hosts_of(guests, int(starts[-1])) if any(len(g) for g in guests) else None
         check.update(new_walk_check(router, places, held_out, walks, auto_images, max_visit, starts, hosts))
     report.update(auto_images=auto_images, auto_max_visit=max_visit, self_check=check)
     routing = Routing(router="images", aggregate=agg, auto_images=auto_images, auto_max_visit=max(1, min(max_visit, k)),
