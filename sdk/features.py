@@ -183,27 +183,47 @@ def _strongest(kps, desc, cap: int):
     return [kps[i] for i in order], desc[order]
 
 
+def orb_levels(height: int, width: int, scale_factor: float, n_levels: int) -> int:
+    """How many of ORB's ``n_levels`` pyramid levels an image of ``height`` x ``width`` holds: level l is the image
+    shrunk by ``scale_factor ** l``, and OpenCV's ORB raises on a level that rounds to zero pixels (a thin or tiny
+    image).  Levels under one pixel on a side are dropped; they could hold no keypoint anyway."""
+    side = float(min(int(height), int(width)))
+    n = 1
+    while n < int(n_levels) and side / float(scale_factor) ** n >= 1.0:
+        n += 1
+    return n
+
+
 class OrbExtractor:
     """OpenCV ORB (oriented FAST + rotated BRIEF, 256 bits packed in 32 bytes) with the config's settings."""
 
     def __init__(self, config: LocalFeatureConfig):
         self.config = _checked(config, "orb")
-        self._orb = cv2.ORB_create(
-            nfeatures=int(config.max_features),
-            scaleFactor=float(config.orb_scale_factor),
-            nlevels=int(config.orb_n_levels),
-            edgeThreshold=int(config.orb_edge_threshold),
-            firstLevel=0,
-            WTA_K=2,
-            scoreType=cv2.ORB_HARRIS_SCORE,
-            patchSize=int(config.orb_patch_size),
-            fastThreshold=int(config.orb_fast_threshold),
-        )
+        self._by_levels: dict = {}  # pyramid levels -> cv2.ORB (fewer levels only for thin or tiny images)
+        self._detector(int(config.orb_n_levels))  # the usual one, made up front
+
+    def _detector(self, n_levels: int):
+        orb = self._by_levels.get(n_levels)
+        if orb is None:
+            c = self.config
+            orb = self._by_levels[n_levels] = cv2.ORB_create(
+                nfeatures=int(c.max_features),
+                scaleFactor=float(c.orb_scale_factor),
+                nlevels=int(n_levels),
+                edgeThreshold=int(c.orb_edge_threshold),
+                firstLevel=0,
+                WTA_K=2,
+                scoreType=cv2.ORB_HARRIS_SCORE,
+                patchSize=int(c.orb_patch_size),
+                fastThreshold=int(c.orb_fast_threshold),
+            )
+        return orb
 
     def extract(self, bgr: np.ndarray) -> LocalFeatures:
         small, scale = resize_max_side(bgr, self.config.max_side)
         grey = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
-        kps, desc = self._orb.detectAndCompute(grey, None)
+        n = orb_levels(grey.shape[0], grey.shape[1], self.config.orb_scale_factor, self.config.orb_n_levels)
+        kps, desc = self._detector(n).detectAndCompute(grey, None)
         if desc is None or len(kps) == 0:
             return LocalFeatures(np.zeros((0, 4), np.float32), np.zeros((0, 32), np.uint8), scale)
         kps, desc = _strongest(kps, desc, self.config.max_features)

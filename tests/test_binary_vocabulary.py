@@ -14,10 +14,10 @@ from vforest.format import open_bundle, write_bundle
 from vforest.format.errors import CorruptBundleError, InvalidContentError
 from vforest.format.model import LocalFeatureConfig, VocabularyTree
 from vforest.format.testing import make_synthetic_content
-from vforest.format.validate import check_cluster_arrays
+from vforest.format.validate import check_cluster_arrays, check_local_config
 import vforest.sdk.binary_tree as bt
 from vforest.sdk.binary_tree import as_words, hamming, popcount_bitwise_count, popcount_lut
-from vforest.sdk.features import FeatureConfigError, OrbExtractor, make_extractor
+from vforest.sdk.features import FeatureConfigError, OrbExtractor, make_extractor, orb_levels
 from vforest.sdk.vocabulary import VocabularyError, prepare_tree, quantize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -260,6 +260,45 @@ def test_orb_extractor_packs_256_bits_and_keypoints_in_original_pixels():
     assert e.descriptors.shape == (0, 32) and e.descriptors.dtype == np.uint8
 
 
+def test_orb_pyramid_levels_stop_before_a_level_under_one_pixel():
+    assert orb_levels(480, 640, 1.2, 8) == 8
+    assert orb_levels(1, 640, 1.2, 8) == 1  # a 1-pixel-high image has its first level only
+    assert orb_levels(2, 640, 2.0, 8) == 2  # 2 px, 1 px; the next would be 0.5 px
+    assert orb_levels(640, 640, 4.0, 8) == 5  # 640 / 4**4 = 2.5 px; 4**5 would leave 0.6 px
+
+
+@pytest.mark.parametrize("shape", [(1, 640), (640, 1), (1, 1), (4, 4000), (3, 3)])
+@pytest.mark.parametrize("pyramid", [(1.2, 8, 31, 31), (4.0, 8, 0, 2), (1.5, 32, 255, 255), (4.0, 32, 31, 31)])
+def test_orb_extracts_from_thin_or_tiny_images_and_any_valid_pyramid(shape, pyramid):
+    """OpenCV's ORB raises on a pyramid level that rounds to zero pixels (a 1-pixel-high image does that at the default
+    8 levels); the extractor never lets it, whatever a valid bundle's pyramid is."""
+    import cv2
+
+    with pytest.raises(cv2.error):  # what the extractor guards against: OpenCV's ORB on its own
+        cv2.ORB_create(nlevels=8).detectAndCompute(np.zeros((1, 640), np.uint8), None)
+    sf, levels, edge, patch = pyramid
+    cfg = dataclasses.replace(ORB, orb_scale_factor=sf, orb_n_levels=levels, orb_edge_threshold=edge, orb_patch_size=patch)
+    assert check_local_config(cfg) is None
+    img = np.random.default_rng(0).integers(0, 256, shape + (3,), dtype=np.uint8)
+    f = OrbExtractor(cfg).extract(img)
+    assert f.descriptors.dtype == np.uint8 and f.descriptors.shape[1] == 32
+    assert f.keypoints.shape == (f.descriptors.shape[0], 4)
+
+
+def test_orb_on_a_normal_photo_uses_every_configured_level():
+    """The guard changes nothing for an image the whole pyramid fits: same features as OpenCV's ORB itself."""
+    import cv2
+
+    img = cv2.imread(str(DATA / "gallery" / "f03_hallway_alt_frame_000001.jpg"))
+    f = OrbExtractor(ORB).extract(img)
+    grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    kps, desc = cv2.ORB_create(nfeatures=ORB.max_features, scaleFactor=ORB.orb_scale_factor, nlevels=ORB.orb_n_levels,
+                               edgeThreshold=ORB.orb_edge_threshold, patchSize=ORB.orb_patch_size,
+                               fastThreshold=ORB.orb_fast_threshold, scoreType=cv2.ORB_HARRIS_SCORE).detectAndCompute(grey, None)
+    assert len(kps) > 100 and f.descriptors.shape[0] == min(len(kps), ORB.max_features)
+    assert set(map(bytes, f.descriptors)) <= set(map(bytes, desc))
+
+
 @pytest.mark.parametrize("features", ["orb", "rootsift"])
 def test_a_bundle_of_each_kind_answers_the_quickstart_queries(tmp_path, vgg16_gem64, features):
     """Flat BoW (k = 1) so the local features decide; the CNN is a random-init stand-in."""
@@ -275,6 +314,8 @@ def test_a_bundle_of_each_kind_answers_the_quickstart_queries(tmp_path, vgg16_ge
         assert index.bundle.local_config.kind == ("orb" if features == "orb" else "sift")
         assert index.bundle.cluster(0).tree.kind == ("binary" if features == "orb" else "float")
         right = sum(index.query(DATA / "queries" / q["image"], top_k=5).place == q["place"] for q in queries)
+        thin = index.query(np.full((1, 640, 3), 90, np.uint8), top_k=5)  # no local feature fits: the global descriptor answers
+        assert thin.n_keypoints == 0 and thin.used_global_only and thin.hits
     # six places, chance 1/6: the local features alone must do far better.  9 of 16 has probability 4e-4
     # under chance; the exact count moves by one or two with the CPU's float kernels (k-means training)
     assert right >= 9, f"{features}: {right}/16"
