@@ -1,6 +1,6 @@
 """Long structure-aware fuzz run over bundles (format/fuzz.py); results in benchmarks/results/fuzz_bundles.{md,json}.
 
-    nice -n 10 .venv/bin/python benchmarks/fuzz_bundles.py --cases 100000 --workers 1
+    nice -n 10 .venv/bin/python benchmarks/fuzz_bundles.py --cases 100000 --workers 1 [--seeds k2o]
 
 Each case: a seed bundle mutated with checksums recomputed, run through Index.open + two queries
 and, when accepted, inspect's full verify, in a child under a 4 GiB address-space limit with a
@@ -50,6 +50,7 @@ def write_results(out: Path, meta: dict, report, findings: list) -> None:
         child_baseline_rss_mb=report.baseline_peak_mb,
         max_case_ms=report.max_case_ms,
         mutations=report.mutations,
+        seeds=report.seeds,
         findings=findings[:50],
         over_rss_cases=report.over_rss[:20],
         load_end=list(os.getloadavg()),
@@ -90,6 +91,8 @@ def write_results(out: Path, meta: dict, report, findings: list) -> None:
         "|---|---|",
     ]
     lines += [f"| {k} | {json.dumps(v, sort_keys=True)} |" for k, v in sorted(report.mutations.items())]
+    lines += ["", "Outcomes per seed bundle (format/fuzz.py SEED_SPECS):", "", "| seed | outcomes |", "|---|---|"]
+    lines += [f"| {k} | {json.dumps(v, sort_keys=True)} |" for k, v in sorted(report.seeds.items())]
     if findings:
         lines += ["", "Findings (first 20):", ""] + [f"- case {f.get('case')}: {f.get('outcome')}: {f.get('mutation', '')[:160]} -> {f.get('message', '')[:200]}" for f in findings[:20]]
     out.with_suffix(".md").write_text("\n".join(lines) + "\n")
@@ -107,7 +110,9 @@ def main() -> None:
     ap.add_argument("--timeout", type=float, default=30.0)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/vforest_cache/fuzz_bundles"))
     ap.add_argument("--out", type=Path, default=HERE / "results" / "fuzz_bundles")
+    ap.add_argument("--seeds", default=None, help="comma-separated seed bundles to mutate (default: all of SEED_SPECS)")
     args = ap.parse_args()
+    seed_names = tuple(x for x in args.seeds.split(",") if x) if args.seeds else None
     meta = {
         "started": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "_t0": time.time(),
         "load_start": [round(x, 2) for x in os.getloadavg()], "command": "python benchmarks/fuzz_bundles.py " + " ".join(
@@ -129,12 +134,16 @@ def main() -> None:
             break
         n = min(args.flush, args.cases - done)
         part = run_fuzz(n, workdir=args.workdir, master_seed=args.master_seed, first_case=args.first_case + done, batch=args.batch,
-                        workers=args.workers, timeout_s=args.timeout, limit_bytes=meta["limit_bytes"], rss_limit_mb=meta["rss_limit_mb"])
+                        workers=args.workers, timeout_s=args.timeout, limit_bytes=meta["limit_bytes"], rss_limit_mb=meta["rss_limit_mb"],
+                        seed_names=seed_names)
         for k, v in part.counts.items():
             total.counts[k] = total.counts.get(k, 0) + v
         for k, v in part.mutations.items():
             for o, m in v.items():
                 total.mutations.setdefault(k, {})[o] = total.mutations.setdefault(k, {}).get(o, 0) + m
+        for k, v in part.seeds.items():
+            for o, m in v.items():
+                total.seeds.setdefault(k, {})[o] = total.seeds.setdefault(k, {}).get(o, 0) + m
         for k, v in part.refused_project_types.items():
             total.refused_project_types[k] = total.refused_project_types.get(k, 0) + v
         total.cases += part.cases

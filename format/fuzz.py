@@ -31,7 +31,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -49,17 +49,27 @@ SEED_SPECS = {  # name -> make_queryable_content kwargs; k3 carries a format 1.2
     "k1": dict(n_images=10, n_clusters=1, dim=8, seed=12, branching=3, depth=2, words_per_image=12,
                view_scales=(1.0, 0.7071, 0.5)),
     "k4b2": dict(n_images=20, n_clusters=4, dim=8, seed=13, branching=2, depth=4, words_per_image=10),
+    # k2o: ORB local features (binary trees of packed bits, a bit-width aggregate), routing and guests: the default kind
+    "k2o": dict(n_images=20, n_clusters=2, dim=8, seed=15, branching=4, depth=3, words_per_image=20, routing=True, guests=3,
+                local_kind="orb"),
 }
 
 
-def make_seeds(workdir: Path) -> dict[str, str]:
-    """Write the seed bundles (queryable: real tiny ONNX model embedded); name -> path."""
+def make_seeds(workdir: Path, names: Optional[Sequence[str]] = None) -> dict[str, str]:
+    """Write the seed bundles (queryable: real tiny ONNX model embedded); name -> path.  ``names``: only those of
+    :data:`SEED_SPECS` (a case's seed and mutations depend on the set: a found case is replayed with the set it was
+    found with)."""
+    unknown = sorted(set(names or ()) - set(SEED_SPECS))
+    if unknown:
+        raise ValueError(f"unknown fuzz seeds {unknown}; known: {sorted(SEED_SPECS)}")
     from .testing import make_queryable_content
     from .writer import write_bundle
 
     workdir.mkdir(parents=True, exist_ok=True)
     out = {}
     for name, kw in SEED_SPECS.items():
+        if names is not None and name not in names:
+            continue
         p = workdir / f"seed_{name}.vfb"
         if not p.exists():
             kw = dict(kw)
@@ -247,11 +257,17 @@ def mutate_wide_tree(rng: np.random.Generator, bp: BundleParts) -> str:
     wide = int(rng.choice([ch.shape[1] + 1, 64, 65, 256, 4096, 1 << 16]))
     big = np.full((ch.shape[0], wide), -1, np.int32)
     big[:, : ch.shape[1]] = ch
-    if rng.random() < 0.5:
-        big = big[:, rng.permutation(wide)]  # same tree, children in other slots
+    permuted = rng.random() < 0.5
+    if permuted:
+        big = big[:, rng.permutation(wide)]  # same children in other slots
     bp.set_array(ci, big, codec="zstd")
     bp.set_field(f"clusters/{c}/tree/branching", wide)
-    return f"wide tree: cluster {c} branching {ch.shape[1]} -> {wide}" + (" (valid: must not change answers)" if wide <= 64 else "")
+    # descent breaks ties by the lower slot (SPEC.md 3.3): moving children to other slots changes which child wins a
+    # tie, and Hamming distances (binary trees) tie often; squared L2 between distinct float centres practically never
+    binary = bp.array(int(bp.get_field(f"clusters/{c}/tree/centres_section"))).dtype == np.uint8
+    neutral = wide <= 64 and not (permuted and binary)
+    return (f"wide tree: cluster {c} branching {ch.shape[1]} -> {wide}" + (", slots permuted" if permuted else "")
+            + (" (valid: must not change answers)" if neutral else ""))
 
 
 def mutate_ranges(rng: np.random.Generator, bp: BundleParts) -> str:
@@ -503,11 +519,14 @@ class FuzzReport:
     mutations: dict = field(default_factory=dict)  # mutator -> outcome -> count
     baseline_peak_mb: float = 0.0
     refused_project_types: dict = field(default_factory=dict)
+    seeds: dict = field(default_factory=dict)  # seed -> outcome -> count
 
     def add(self, rec: dict, rss_limit_mb: float) -> None:
         self.cases += 1
         o = rec["outcome"]
         self.counts[o] = self.counts.get(o, 0) + 1
+        per_seed = self.seeds.setdefault(rec.get("seed", "?"), {})
+        per_seed[o] = per_seed.get(o, 0) + 1
         pk = float(rec.get("peak_mb", 0.0))
         self.max_peak_mb = max(self.max_peak_mb, pk)
         self.max_case_ms = max(self.max_case_ms, float(rec.get("ms", 0.0)))
@@ -540,12 +559,14 @@ def run_fuzz(
     workers: int = 1,
     on_record: Optional[Callable[[dict], None]] = None,
     nice: int = 0,
+    seed_names: Optional[Sequence[str]] = None,
 ) -> FuzzReport:
-    """Run cases ``first_case .. first_case + n_cases - 1`` in child processes (``workers`` at once)."""
+    """Run cases ``first_case .. first_case + n_cases - 1`` in child processes (``workers`` at once), over the seeds
+    ``seed_names`` (default: every one of :data:`SEED_SPECS`)."""
     tmp = tempfile.TemporaryDirectory(prefix="vforest_fuzz_") if workdir is None else None
     wd = Path(tmp.name) if tmp is not None else Path(workdir)
     try:
-        seeds = make_seeds(wd / "seeds")
+        seeds = make_seeds(wd / "seeds", seed_names)
         report = FuzzReport()
         todo = list(range(first_case, first_case + n_cases))
         chunks = [todo[i : i + batch] for i in range(0, len(todo), batch)]

@@ -33,9 +33,12 @@ from .model import (
 )
 
 
-def make_tree(rng: np.random.Generator, branching: int, depth: int, descriptor_dim: int = 128, prune: float = 0.15) -> VocabularyTree:
-    """A vocabulary tree in breadth-first order; each non-root node stops early with probability ``prune``."""
-    centres: list[np.ndarray] = [np.zeros(descriptor_dim, dtype=np.float32)]
+def make_tree(rng: np.random.Generator, branching: int, depth: int, descriptor_dim: int = 128, prune: float = 0.15,
+              kind: str = "float") -> VocabularyTree:
+    """A vocabulary tree in breadth-first order; each non-root node stops early with probability ``prune``.
+    ``kind`` "binary": ORB-style centres of ``descriptor_dim`` random bytes (packed bits)."""
+    binary = kind == "binary"
+    centres: list[np.ndarray] = [np.zeros(descriptor_dim, dtype=np.uint8 if binary else np.float32)]
     children: list[list[int]] = [[-1] * branching]
     node_word: list[int] = [-1]
     level = [(0, 0)]  # (node, depth of node)
@@ -49,8 +52,11 @@ def make_tree(rng: np.random.Generator, branching: int, depth: int, descriptor_d
                 continue
             for j in range(branching):
                 c = len(centres)
-                v = np.abs(rng.standard_normal(descriptor_dim)).astype(np.float32)
-                centres.append(np.sqrt(v / v.sum()))  # RootSIFT-like: non-negative, unit L2
+                if binary:
+                    centres.append(rng.integers(0, 256, descriptor_dim, dtype=np.uint8))
+                else:
+                    v = np.abs(rng.standard_normal(descriptor_dim)).astype(np.float32)
+                    centres.append(np.sqrt(v / v.sum()))  # RootSIFT-like: non-negative, unit L2
                 children.append([-1] * branching)
                 node_word.append(-1)
                 children[node][j] = c
@@ -59,9 +65,10 @@ def make_tree(rng: np.random.Generator, branching: int, depth: int, descriptor_d
     return VocabularyTree(
         branching=branching,
         depth=depth,
-        centres=np.asarray(centres, dtype=np.float16),
+        centres=np.asarray(centres, dtype=np.uint8 if binary else np.float16),
         children=np.asarray(children, dtype=np.int32),
         node_word=np.asarray(node_word, dtype=np.int32),
+        kind=kind,
     )
 
 
@@ -203,6 +210,7 @@ def make_synthetic_content(
     routing: bool = False,
     hierarchy: bool = False,
     guests: int = 0,
+    local_kind: str = "sift",
 ) -> BundleContent:
     """A valid, deterministic (given ``seed``) BundleContent.
 
@@ -210,10 +218,14 @@ def make_synthetic_content(
     descriptor); it is not a runnable model unless you pass real ONNX bytes.
     ``routing`` adds a format 1.2 :func:`make_routing` (SIFT-width aggregate); ``hierarchy`` a
     :func:`make_hierarchy` (format 1.3 fields set); ``guests`` gives every cluster up to that many guests
-    (format 1.5, :func:`add_guests`).
+    (format 1.5, :func:`add_guests`).  ``local_kind`` "orb": ORB local features (format 1.4 binary trees of packed
+    bits, a bit-width aggregate), with a small ORB border and patch so that images of a few dozen pixels have keypoints.
     """
     if n_clusters < 1 or n_images < n_clusters:
         raise ValueError("need n_clusters >= 1 and n_images >= n_clusters")
+    if local_kind not in ("sift", "orb"):
+        raise ValueError(f"local_kind must be 'sift' or 'orb', got {local_kind!r}")
+    orb = local_kind == "orb"
     rng = np.random.default_rng(seed)
     out_dim = dim * 2 if whitening else dim
     # cluster sizes: every cluster non-empty, otherwise random
@@ -227,7 +239,8 @@ def make_synthetic_content(
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
     distortion = float(((desc - centroids[labels]) ** 2).sum())
     clusters = [
-        make_cluster(rng, make_tree(rng, branching, depth), int(bounds[c]), int(sizes[c]), words_per_image) for c in range(n_clusters)
+        make_cluster(rng, make_tree(rng, branching, depth, *((32, 0.15, "binary") if orb else ())), int(bounds[c]), int(sizes[c]),
+                     words_per_image) for c in range(n_clusters)
     ]
     if geometry:  # format >= 1.1: a geometric record per image (random positions, words of the cluster's tree)
         from .geometry import make_cluster_geometry
@@ -275,7 +288,8 @@ def make_synthetic_content(
         created_unix=1_700_000_000 + seed,
         model=model,
         global_config=gc,
-        local_config=LocalFeatureConfig(),
+        local_config=LocalFeatureConfig(kind="orb", rootsift=False, descriptor_dim=32, descriptor_layout="bits-u8",
+                                         orb_edge_threshold=8, orb_patch_size=8) if orb else LocalFeatureConfig(),
         decomposition=Decomposition(
             algorithm="kmeans++",
             k=n_clusters,
@@ -296,7 +310,7 @@ def make_synthetic_content(
             fusion_features=("merged", "inliers"), fusion_coefficients=(-1.0, 0.5, 0.25),
             confidence_features=("probability",), confidence_coefficients=(-2.0, 4.0), report_json='{"synthetic": true}',
         ) if geometry else None,
-        routing=make_routing(n_images, n_clusters, seed) if routing else None,
+        routing=make_routing(n_images, n_clusters, seed, input_dim=256 if orb else 128) if routing else None,
         hierarchy=make_hierarchy(n_images) if hierarchy else None,
     )
     return add_guests(content, guests, seed) if guests else content

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import pytest
 
-from vforest.format.fuzz import MUTATORS, run_fuzz
+from vforest.format.fuzz import MUTATORS, SEED_SPECS, run_fuzz
 
 CASES = 300
+SEEDS_BEFORE_ORB = ("k1", "k2g", "k3", "k4b2")  # the seeds the long-run cases below are replayed with
 
 
 @pytest.fixture(scope="module")
@@ -42,10 +43,16 @@ def test_the_fuzzer_reaches_both_outcomes_with_every_mutator(report):
     assert set(MUTATORS) <= set(report.mutations), sorted(report.mutations)
 
 
+def test_every_seed_is_fuzzed_the_orb_one_included(report):
+    assert set(report.seeds) == set(SEED_SPECS), report.seeds
+    assert SEED_SPECS["k2o"]["local_kind"] == "orb"
+    assert report.seeds["k2o"].get("accepted", 0) > 0 and report.seeds["k2o"].get("refused", 0) > 0, report.seeds["k2o"]
+
+
 def test_long_run_case_30683_geometry_counts_bomb_stays_under_512_mb(tmp_path):
     # Found by the long run: a geometry counts section declaring 2^28 images was decoded (1.1 GB) before its shape was checked.
     one = run_fuzz(1, workdir=tmp_path, master_seed=13, first_case=30683, batch=1, workers=1, timeout_s=30.0,
-                   limit_bytes=4 << 30, rss_limit_mb=512.0)
+                   limit_bytes=4 << 30, rss_limit_mb=512.0, seed_names=SEEDS_BEFORE_ORB)
     assert one.cases == 1 and one.counts.get("refused", 0) == 1, one.counts
     assert not one.over_rss, one.over_rss
 
@@ -55,6 +62,6 @@ def test_hierarchy_section_bombs_stay_under_512_mb(tmp_path, master_seed, case):
     # Found once the k3 seed carried a hierarchy: a level's value offsets declaring 255M strings (2 GB), and the
     # image_values / image_walk sections declaring 2 GB / 1 GB, were decoded before their shapes were checked.
     one = run_fuzz(1, workdir=tmp_path, master_seed=master_seed, first_case=case, batch=1, workers=1, timeout_s=30.0,
-                   limit_bytes=4 << 30, rss_limit_mb=512.0)
+                   limit_bytes=4 << 30, rss_limit_mb=512.0, seed_names=SEEDS_BEFORE_ORB)
     assert one.cases == 1 and one.counts.get("refused", 0) == 1, one.counts
     assert not one.over_rss, one.over_rss
