@@ -1,5 +1,6 @@
 """Hostile images: decode bombs refused from the header before OpenCV allocates, every decoder
-failure an ImageError, float input outside [0, 1] refused, and `vforest build` skipping bombs."""
+failure an ImageError, float input outside [0, 1] refused, `vforest build` skipping bombs, and thin,
+tiny or odd-typed images answered by bundles of both local-feature kinds."""
 
 from __future__ import annotations
 
@@ -188,3 +189,47 @@ def test_build_skips_and_lists_bombs(tmp_path, bombs, vgg16_gem64):
     assert all(i.kind == "too_large" for i in skipped.values()), report.skipped
     assert "30000x30000" in skipped["bomb_png.png"].message
     assert "skipped     [too_large] bomb_jpg.jpg" in report.summary()
+
+
+DEGENERATE = {  # name -> image array handed to Index.query
+    "1x1": np.full((1, 1, 3), 200, np.uint8),
+    "1x640": np.random.default_rng(1).integers(0, 256, (1, 640, 3), dtype=np.uint8),
+    "640x1": np.random.default_rng(2).integers(0, 256, (640, 1, 3), dtype=np.uint8),
+    "3x4000 (640x1 once resized)": np.random.default_rng(3).integers(0, 256, (3, 4000, 3), dtype=np.uint8),
+    "2x2 grey": np.full((2, 2), 7, np.uint8),
+    "black 64x64": np.zeros((64, 64, 3), np.uint8),
+    "rgba 40x30": np.random.default_rng(4).integers(0, 256, (40, 30, 4), dtype=np.uint8),
+    "uint16 48x48": np.random.default_rng(5).integers(0, 65536, (48, 48, 3), dtype=np.uint16),
+    "float 33x17": np.random.default_rng(6).random((33, 17, 3)).astype(np.float32),
+}
+
+
+@pytest.fixture(scope="module", params=["sift", "orb"])
+def queryable_bundle(request, tmp_path_factory):
+    from vforest.format import write_bundle
+    from vforest.format.testing import make_queryable_content
+
+    p = tmp_path_factory.mktemp(f"degenerate_{request.param}") / "site.vfb"
+    write_bundle(p, make_queryable_content(n_images=20, n_clusters=2, dim=8, seed=21, branching=4, depth=3,
+                                           words_per_image=20, routing=True, local_kind=request.param), zstd_level=3)
+    return p
+
+
+@pytest.mark.parametrize("name", sorted(DEGENERATE))
+def test_degenerate_images_get_an_answer_from_either_kind_of_bundle(queryable_bundle, name):
+    """Thin, tiny, flat, 4-channel, 16-bit and float images: the SDK answers (from the global descriptor where no
+    local feature fits); nothing raises from inside OpenCV (ORB raised on a 1-pixel-high image)."""
+    from vforest.sdk import Index
+
+    with Index.open(queryable_bundle, threads=1) as index:
+        result = index.query(DEGENERATE[name], top_k=3)
+    assert result.hits and result.place is not None
+    assert result.n_keypoints >= 0 and (result.n_keypoints > 0 or result.used_global_only)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((0, 5, 3), np.uint8), np.zeros((4, 4, 2), np.uint8), np.zeros((3, 3, 3), np.int64)])
+def test_images_no_extractor_can_take_are_one_image_error(queryable_bundle, bad):
+    from vforest.sdk import Index
+
+    with Index.open(queryable_bundle, threads=1) as index, pytest.raises(ImageError):
+        index.query(bad)
