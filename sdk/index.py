@@ -846,10 +846,9 @@ class Index:
                 decision = self._decide(features, candidates, verification, options, answer)
             hits, place, confidence, votes = decision.hits, decision.place, decision.confidence, decision.votes
             calibrated, verified = decision.calibrated, decision.verified
-            if answer.min_confidence is not None and place is not None and confidence < answer.min_confidence:
-                not_sure = (f"not sure: confidence {confidence:.2f} is below min_confidence {answer.min_confidence:.2f}"
-                            + ("" if calibrated else " (an uncalibrated vote share: this bundle has no fitted confidence)"))
-                place = None
+            if answer.min_confidence is not None and place is not None:
+                not_sure = self._not_sure(confidence, calibrated, candidates, answer.min_confidence)
+                place = None if not_sure else place
             ph = self.hierarchy
             levels = ph.estimate(votes, filt.level_priors if filt is not None else None) if ph is not None else ()
         timings = {**features.timings, **watch.ms, "total": sum(features.timings.values()) + watch.elapsed_ms()}
@@ -876,6 +875,20 @@ class Index:
             verification=verification,
             levels=levels,
         )
+
+    def _not_sure(self, confidence: float, calibrated: bool, candidates: Candidates, min_confidence: float) -> Optional[str]:
+        """Why an answer is withheld under ``min_confidence`` (None: it is given).  On a bundle with a fitted confidence,
+        an answer ranked by the global descriptor alone (no keypoints, or none sharing a word) has no calibrated
+        confidence to compare: above 0 it is withheld, since its vote share is not a probability."""
+        fitted = self._fusion is not None and self._fusion.confidence_coefficients is not None
+        if not calibrated and fitted and candidates.global_only_reason is not None and min_confidence > 0.0:
+            return (f"not sure: {candidates.global_only_reason}, so this bundle's fitted confidence does not apply "
+                    f"(the {confidence:.2f} is an uncalibrated vote share)")
+        if confidence >= min_confidence:
+            return None
+        why = "" if calibrated else (" (an uncalibrated vote share: " + ("the answer was not verified)" if fitted
+                                                                          else "this bundle has no fitted confidence)"))
+        return f"not sure: confidence {confidence:.2f} is below min_confidence {min_confidence:.2f}" + why
 
     def _hits_and_vote(self, idx: np.ndarray, scores: np.ndarray, top_k: int, inliers=None, probability=None):
         n = min(top_k, len(idx))

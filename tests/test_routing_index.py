@@ -1,4 +1,5 @@
-"""The fitted router in a real built bundle (format 1.2): "auto" visiting, exclusion, budget, inspect, CLI."""
+"""The fitted router in a real built bundle (format 1.2): "auto" visiting, exclusion, budget, inspect, CLI; and
+"not sure" for answers the bundle's fitted confidence cannot cover."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from vforest.sdk import Index, QueryError
@@ -239,3 +241,25 @@ def test_auto_without_fitting_evidence_visits_the_default_nearest_clusters(tmp_p
         res = idx.query(DATA / "gallery" / rows[0]["image"], stop_confidence=1.0)
         assert len(res.clusters_visited) == min(DEFAULT_VISIT, idx.n_clusters) > 1
         assert "no fitted margin" in res.visit_reason
+
+
+@pytest.mark.parametrize("blank", [np.full((300, 400, 3), 100, np.uint8), np.full((1, 640, 3), 30, np.uint8)])
+def test_min_confidence_withholds_an_answer_the_global_descriptor_alone_gave(index, blank):
+    """A photo without keypoints (lens cap, pocket, a 1-pixel strip): the vote share of its global-only ranking
+    is not the bundle's calibrated probability, so "not sure" whatever its value; without min_confidence the
+    SDK still answers and says how."""
+    path, _ = _queries()[0]
+    assert index.query(path).calibrated  # the bundle has a fitted confidence
+    plain = index.query(blank, top_k=5)
+    assert plain.n_keypoints == 0 and plain.used_global_only and plain.place is not None and not plain.calibrated
+    res = index.query(blank, top_k=5, min_confidence=0.05)
+    assert res.place is None and res.not_sure_reason.startswith("not sure: no keypoints")
+    assert "uncalibrated vote share" in res.not_sure_reason and res.hits == plain.hits
+    assert index.query(blank, top_k=5, min_confidence=0.0).place == plain.place  # 0: answer everything
+
+
+def test_an_unverified_answer_under_min_confidence_says_why_it_is_uncalibrated(index):
+    path, _ = _queries()[0]
+    res = index.query(path, verify=0, min_confidence=1.0)
+    assert res.place is None and not res.calibrated
+    assert res.not_sure_reason.endswith("(an uncalibrated vote share: the answer was not verified)")
