@@ -266,7 +266,7 @@ def evaluate_searches(
                 st = states[ri]
                 st["rankings"].append([int(o["to_gallery"][h.image_index]) for h in res.hits])
                 st["votes"].append(o["place_of_label"].get(res.place) if res.place is not None else None)
-                st["confidence"].append(res.confidence if res.place is not None else None)
+                st["confidence"].append(o["index"].answer_confidence(res) if res.place is not None else None)
                 st["verified"].append(getattr(res, "verified", None))
                 for name, v in res.timings_ms.items():
                     st["stage_ms"].setdefault(name, []).append(v)

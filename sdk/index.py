@@ -876,18 +876,29 @@ class Index:
             levels=levels,
         )
 
+    def answer_confidence(self, result: QueryResult) -> float:
+        """The confidence ``min_confidence`` is compared with: ``result.confidence``, except 0 for an answer ranked by
+        the global descriptor alone (no keypoints, or none sharing a word) on a bundle with a fitted confidence, whose
+        vote share is not that calibrated probability.  ``vforest eval``'s precision against coverage uses it too."""
+        return self._compared_confidence(result.confidence, result.calibrated, result.used_global_only)
+
+    @property
+    def _confidence_fitted(self) -> bool:
+        return self._fusion is not None and self._fusion.confidence_coefficients is not None
+
+    def _compared_confidence(self, confidence: float, calibrated: bool, global_only: bool) -> float:
+        return 0.0 if global_only and self._confidence_fitted and not calibrated else float(confidence)
+
     def _not_sure(self, confidence: float, calibrated: bool, candidates: Candidates, min_confidence: float) -> Optional[str]:
-        """Why an answer is withheld under ``min_confidence`` (None: it is given).  On a bundle with a fitted confidence,
-        an answer ranked by the global descriptor alone (no keypoints, or none sharing a word) has no calibrated
-        confidence to compare: above 0 it is withheld, since its vote share is not a probability."""
-        fitted = self._fusion is not None and self._fusion.confidence_coefficients is not None
-        if not calibrated and fitted and candidates.global_only_reason is not None and min_confidence > 0.0:
+        """Why an answer is withheld under ``min_confidence`` (None: it is given); see :meth:`answer_confidence`."""
+        compared = self._compared_confidence(confidence, calibrated, candidates.global_only_reason is not None)
+        if compared >= min_confidence:
+            return None
+        if compared != confidence:
             return (f"not sure: {candidates.global_only_reason}, so this bundle's fitted confidence does not apply "
                     f"(the {confidence:.2f} is an uncalibrated vote share)")
-        if confidence >= min_confidence:
-            return None
-        why = "" if calibrated else (" (an uncalibrated vote share: " + ("the answer was not verified)" if fitted
-                                                                          else "this bundle has no fitted confidence)"))
+        why = "" if calibrated else (" (an uncalibrated vote share: " + (
+            "the answer was not verified)" if self._confidence_fitted else "this bundle has no fitted confidence)"))
         return f"not sure: confidence {confidence:.2f} is below min_confidence {min_confidence:.2f}" + why
 
     def _hits_and_vote(self, idx: np.ndarray, scores: np.ndarray, top_k: int, inliers=None, probability=None):

@@ -256,6 +256,10 @@ def test_min_confidence_withholds_an_answer_the_global_descriptor_alone_gave(ind
     assert res.place is None and res.not_sure_reason.startswith("not sure: no keypoints")
     assert "uncalibrated vote share" in res.not_sure_reason and res.hits == plain.hits
     assert index.query(blank, top_k=5, min_confidence=0.0).place == plain.place  # 0: answer everything
+    # what min_confidence (and vforest eval's precision against coverage) compares: 0, not the vote share
+    assert index.answer_confidence(plain) == 0.0 < plain.confidence
+    sure = index.query(path)
+    assert index.answer_confidence(sure) == sure.confidence
 
 
 def test_an_unverified_answer_under_min_confidence_says_why_it_is_uncalibrated(index):
