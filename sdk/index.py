@@ -128,6 +128,18 @@ def _cluster_nbytes(cl) -> int:
     return int(sum(np.asarray(a).nbytes for a in arrays) + t.nbytes)
 
 
+def _narrow_postings(inv, n_images: int):
+    """The inverted file with int32 offsets and, for at most 65,536 images, uint16 image slots (the reader checked
+    every slot is below ``n_images``): a third fewer cached bytes; scoring widens them to int64 again, so scores do
+    not change (benchmarks/results/postings_narrow.md)."""
+    off, img = inv.offsets, inv.images
+    if off.size and int(off[-1]) < 2**31 and off.dtype != np.int32:
+        off = off.astype(np.int32)
+    if int(n_images) <= 1 << 16 and img.dtype != np.uint16:
+        img = img.astype(np.uint16)
+    return dataclasses.replace(inv, offsets=off, images=img)
+
+
 def _guest_view(cl):
     """A cluster's guests as a :class:`ClusterIndex` of their own: the host's tree and idf, the guests' postings
     and norms (guest-local indices), so :func:`score_cluster` scores them exactly as it scores members."""
@@ -211,8 +223,11 @@ class _ClusterCache:
         return cl
 
     def _prepare(self, cl):
-        """A decoded cluster as it is cached: its tree replaced by the descent tables."""
-        return dataclasses.replace(cl, tree=prepare_tree(cl.tree, compact=self.compact))
+        """A decoded cluster as it is cached: its tree replaced by the descent tables, its postings narrowed."""
+        g = cl.guests
+        return dataclasses.replace(cl, tree=prepare_tree(cl.tree, compact=self.compact),
+                                   inverted=_narrow_postings(cl.inverted, cl.image_count),
+                                   guests=None if g is None else dataclasses.replace(g, inverted=_narrow_postings(g.inverted, g.count)))
 
     def stats(self) -> dict:
         with self._lock:

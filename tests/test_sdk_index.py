@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 import test_sdk_helpers as H
+import vforest.sdk.index as I
 from conftest import data_root
 from vforest.format import write_bundle
 from vforest.sdk import (
@@ -333,6 +334,40 @@ def test_cluster_cache_keeps_prepared_trees_and_gives_the_same_answers(bundle_pa
         assert cold.cache_stats()["entries"] == 0 and cold.cache_stats()["hits"] == 0
         # the whole bundle fits the big cap in the fast float32 layout; the 1-byte cap gets the compact one
         assert st["compact_trees"] is False and cold.cache_stats()["compact_trees"] is True
+
+
+@pytest.mark.parametrize("kind", ["sift", "orb"])
+def test_cached_postings_are_narrowed_and_score_exactly_like_the_readers(tmp_path, kind):
+    """The cache keeps int32 offsets and uint16 image slots (members and guests); scoring a cached cluster gives the
+    same images and scores as scoring the reader's own int64 / uint32 arrays."""
+    from vforest.format.testing import make_synthetic_content
+    from vforest.sdk.index import _ClusterCache
+    from vforest.sdk.vocabulary import bow_vector, score_cluster
+
+    p = tmp_path / f"{kind}.vfb"
+    write_bundle(p, make_synthetic_content(n_images=40, n_clusters=3, dim=8, seed=5, branching=4, depth=3, words_per_image=30,
+                                           guests=4, local_kind=kind), zstd_level=3)
+    from vforest.format import open_bundle
+
+    rng = np.random.default_rng(0)
+    with open_bundle(p) as b:
+        cache = _ClusterCache(b, 256 << 20)
+        for c in range(b.n_clusters):
+            raw, cached = b.cluster(c), cache.get(c)
+            assert raw.inverted.offsets.dtype == np.int64 and raw.inverted.images.dtype == np.uint32
+            assert cached.inverted.offsets.dtype == np.int32 and cached.inverted.images.dtype == np.uint16
+            assert cached.guests is not None and cached.guests.inverted.images.dtype == np.uint16
+            for _ in range(5):
+                words = rng.integers(0, raw.tree.n_words, size=60)
+                ids, w = bow_vector(words, raw.idf)
+                for metric in ("l1", "l2"):
+                    a, b_ = score_cluster(raw, ids, w, metric), score_cluster(cached, ids, w, metric)
+                    assert np.array_equal(a[0], b_[0]) and np.array_equal(a[1], b_[1])
+                    ga = score_cluster(I._guest_view(raw), ids, w, metric)
+                    gb = score_cluster(I._guest_view(cached), ids, w, metric)
+                    assert np.array_equal(ga[0], gb[0]) and np.array_equal(ga[1], gb[1]) and ga[0].size
+            postings = lambda cl: sum(a.nbytes for inv in (cl.inverted, cl.guests.inverted) for a in (inv.offsets, inv.images))  # noqa: E731
+            assert postings(cached) < 0.6 * postings(raw)
 
 
 class CollectingTracer:
