@@ -178,8 +178,9 @@ class _ClusterCache:
     centres and a float32 copy of them at once.  The layout is chosen once, at open: the fast
     float32 child blocks when every cluster fits under the cap that way (a flat bundle, a small
     forest), else the compact float16 layout, which holds about twice the clusters in the same
-    bytes for a slightly slower descent (same words either way).  The other arrays are the
-    reader's (shared, read-only); nothing is mutated after insertion.  Thread-safe: a lock
+    bytes for a slightly slower descent (same words either way).  Its postings are narrowed
+    copies (:func:`_narrow_postings`); the other arrays are the reader's (shared, read-only);
+    nothing is mutated after insertion.  Thread-safe: a lock
     guards the dict; two threads missing the same cluster at once both prepare it and the first
     insert wins.
     """
