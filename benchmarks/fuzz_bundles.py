@@ -138,12 +138,10 @@ def main() -> None:
                         seed_names=seed_names)
         for k, v in part.counts.items():
             total.counts[k] = total.counts.get(k, 0) + v
-        for k, v in part.mutations.items():
-            for o, m in v.items():
-                total.mutations.setdefault(k, {})[o] = total.mutations.setdefault(k, {}).get(o, 0) + m
-        for k, v in part.seeds.items():
-            for o, m in v.items():
-                total.seeds.setdefault(k, {})[o] = total.seeds.setdefault(k, {}).get(o, 0) + m
+        for into, part_counts in ((total.mutations, part.mutations), (total.seeds, part.seeds)):
+            for k, v in part_counts.items():
+                for o, m in v.items():
+                    into.setdefault(k, {})[o] = into.setdefault(k, {}).get(o, 0) + m
         for k, v in part.refused_project_types.items():
             total.refused_project_types[k] = total.refused_project_types.get(k, 0) + v
         total.cases += part.cases

@@ -194,6 +194,12 @@ def make_hierarchy(n_images: int, walk_frames: int = 4) -> Hierarchy:
                      (0.3, 0.7), walk_evidence_exponent=0.5)
 
 
+def _aggregate_width(local: LocalFeatureConfig) -> int:
+    from vforest.sdk.aggregate import input_dim_of  # the runtime's rule: bit rows are unpacked to 0/1 floats
+
+    return input_dim_of(local.descriptor_layout, local.descriptor_dim)
+
+
 def make_synthetic_content(
     n_images: int = 40,
     n_clusters: int = 3,
@@ -238,9 +244,12 @@ def make_synthetic_content(
     desc = centroids[labels] + 0.3 * rng.standard_normal((n_images, dim)).astype(np.float32)
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
     distortion = float(((desc - centroids[labels]) ** 2).sum())
+    local = LocalFeatureConfig(kind="orb", rootsift=False, descriptor_dim=32, descriptor_layout="bits-u8",
+                               orb_edge_threshold=8, orb_patch_size=8) if orb else LocalFeatureConfig()
+    tree_kw = {"descriptor_dim": local.descriptor_dim, "kind": "binary"} if orb else {}
     clusters = [
-        make_cluster(rng, make_tree(rng, branching, depth, *((32, 0.15, "binary") if orb else ())), int(bounds[c]), int(sizes[c]),
-                     words_per_image) for c in range(n_clusters)
+        make_cluster(rng, make_tree(rng, branching, depth, **tree_kw), int(bounds[c]), int(sizes[c]), words_per_image)
+        for c in range(n_clusters)
     ]
     if geometry:  # format >= 1.1: a geometric record per image (random positions, words of the cluster's tree)
         from .geometry import make_cluster_geometry
@@ -288,8 +297,7 @@ def make_synthetic_content(
         created_unix=1_700_000_000 + seed,
         model=model,
         global_config=gc,
-        local_config=LocalFeatureConfig(kind="orb", rootsift=False, descriptor_dim=32, descriptor_layout="bits-u8",
-                                         orb_edge_threshold=8, orb_patch_size=8) if orb else LocalFeatureConfig(),
+        local_config=local,
         decomposition=Decomposition(
             algorithm="kmeans++",
             k=n_clusters,
@@ -310,7 +318,7 @@ def make_synthetic_content(
             fusion_features=("merged", "inliers"), fusion_coefficients=(-1.0, 0.5, 0.25),
             confidence_features=("probability",), confidence_coefficients=(-2.0, 4.0), report_json='{"synthetic": true}',
         ) if geometry else None,
-        routing=make_routing(n_images, n_clusters, seed, input_dim=256 if orb else 128) if routing else None,
+        routing=make_routing(n_images, n_clusters, seed, input_dim=_aggregate_width(local)) if routing else None,
         hierarchy=make_hierarchy(n_images) if hierarchy else None,
     )
     return add_guests(content, guests, seed) if guests else content
