@@ -56,7 +56,7 @@ from vforest.format.model import (
 
 from .decompose import ALGORITHMS, run_decomposition
 from .errors import BuildError
-from .extract import (DEFAULT_FEATURES, FEATURE_KINDS, SKIP_KINDS, Issue, collect_inputs, extract_all,
+from .extract import (CNN_INPUT, CNN_INPUTS, DEFAULT_FEATURES, FEATURE_KINDS, SKIP_KINDS, Issue, collect_inputs, extract_all,
                       load_model, local_feature_config)
 from .globaldesc import apply_global_config, learn_global_config
 from .routing_fit import AUTO_REACH
@@ -95,6 +95,7 @@ class BuildConfig:
     orb_n_levels: Optional[int] = None
     orb_fast_threshold: Optional[int] = None
     view_scales: tuple = ()  # rootsift only: scale-space views, e.g. (1.0, 0.7071, 0.5); () = one view
+    cnn_input: str = CNN_INPUT  # what the CNN input is resized from: "feature_image" | "frame" (SPEC.md §3.8)
     whiten: bool = True  # compact only: PCA-whitening learned from the database
     whiten_dim: Optional[int] = None  # compact only: kept dimensions (None: max(32, n_images // 8), see globaldesc)
     whiten_shrink: float = 0.1
@@ -172,6 +173,7 @@ class BuildConfig:
         need(0 < float(self.verify_threshold_px) <= 100, f"verify_threshold_px must be in (0, 100], got {self.verify_threshold_px!r}")
         need(isinstance(self.self_test_queries, int) and self.self_test_queries >= 0, f"self_test_queries must be >= 0, got {self.self_test_queries!r}")
         need(self.router in ROUTERS, f"unknown router {self.router!r}; use one of {', '.join(ROUTERS)}")
+        need(self.cnn_input in CNN_INPUTS, f"unknown cnn_input {self.cnn_input!r}; use one of {', '.join(CNN_INPUTS)}")
         need(isinstance(self.auto_reach, (int, float)) and 0.5 <= float(self.auto_reach) <= 1.0,
              f"auto_reach must be in [0.5, 1], got {self.auto_reach!r}")
         need(self.redundancy == "auto" or (isinstance(self.redundancy, (int, np.integer)) and not isinstance(self.redundancy, bool)
@@ -552,6 +554,7 @@ def build_bundle(
                 progress_bar=bar,
                 stop_on=(lambda r: r.issue is not None and r.issue.kind in SKIP_KINDS) if config.strict else None,
                 cache_dir=feature_cache,
+                cnn_input=config.cnn_input,
             )
         finally:
             bar.close()
@@ -576,6 +579,7 @@ def build_bundle(
         gcfg = learn_global_config(
             raw, model, config.global_preset, whiten=config.whiten, whiten_dim=config.whiten_dim, shrink=config.whiten_shrink, notes=notes
         )
+        gcfg.cnn_input = config.cnn_input
         final16 = apply_global_config(raw, gcfg).astype(np.float16)
         if not np.isfinite(final16).all():
             raise BuildError("global descriptors overflow float16 (the model output is out of range)")
@@ -883,6 +887,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--views", default=None, metavar="S0,S1,...",
                    help="rootsift only: scale-space views SIFT runs on, e.g. 1,0.7071,0.5 (first 1, strictly decreasing, "
                         "at most 4; each view keeps up to --max-features; default: one view)")
+    p.add_argument("--cnn-input", choices=CNN_INPUTS, default=None,
+                   help=f"what the CNN input is resized from: feature_image (JPEGs decoded reduced; format 1.6) or frame "
+                        f"(the full decode, as before 1.6); default {CNN_INPUT}")
     p.add_argument("--no-whiten", action="store_true", help="compact preset without PCA-whitening")
     p.add_argument("--whiten-dim", type=int, default=None, metavar="D")
     p.add_argument("--workers", type=int, default=None, metavar="N", help="processes for feature extraction (default 1)")
@@ -931,6 +938,7 @@ def config_from_args(args) -> BuildConfig:
         ("seed", "seed"),
         ("zstd_level", "zstd_level"),
         ("features", "features"),
+        ("cnn_input", "cnn_input"),
         ("orb_scale_factor", "orb_scale_factor"),
         ("orb_levels", "orb_n_levels"),
         ("orb_fast_threshold", "orb_fast_threshold"),

@@ -37,7 +37,8 @@ import numpy as np
 
 from vforest.format.atomic import atomic_output, remove_stale_temporaries_in
 from vforest.format.model import LocalFeatureConfig, ModelDescriptor
-from vforest.sdk.features import ImageError, ImageTooLargeError, cnn_input, load_image, make_extractor
+from vforest.format.validate import CNN_INPUTS
+from vforest.sdk.features import ImageError, ImageTooLargeError, cnn_input, make_extractor, prepare_image
 
 from .errors import BuildError, MetadataError, ModelFileError
 from .hierarchy import compile_transit_pattern, levels_of_row, transit_of_row, walk_of
@@ -300,6 +301,9 @@ def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None, *, lev
 #: ``vforest build --features`` -> what it extracts.  The kind is recorded in the bundle.
 FEATURE_KINDS = ("rootsift", "orb")
 DEFAULT_FEATURES = "orb"  # more accurate in time at every latency budget measured (benchmarks/results/query_budget.md)
+# what the CNN input is resized from (format 1.6, SPEC.md §3.8): "feature_image" decodes a JPEG reduced and resizes
+# the image the local features run on, far cheaper than resizing the frame (benchmarks/results/cnn_input.md)
+CNN_INPUT = "feature_image"
 #: per-kind defaults of the settings a build leaves unset (chosen by benchmarks/sweep_features.py)
 FEATURE_DEFAULTS = {
     "rootsift": {"max_features": 1000, "max_side": 640},
@@ -459,15 +463,18 @@ class Extracted:
 
 
 class Extractor:
-    def __init__(self, images_dir: Path, local_config: LocalFeatureConfig, onnx_bytes: bytes, model: ModelDescriptor, *, threads: int = 1, sift: bool = True):
+    def __init__(self, images_dir: Path, local_config: LocalFeatureConfig, onnx_bytes: bytes, model: ModelDescriptor, *,
+                 threads: int = 1, sift: bool = True, cnn_input: str = CNN_INPUT):
         self.images_dir = Path(images_dir)
         self.sift = make_extractor(local_config) if sift else None
         self.cnn = RawCNN(onnx_bytes, model, threads=threads)
+        self.max_side = int(local_config.max_side)
+        self.cnn_input = cnn_input
 
     def __call__(self, index: int, source: str) -> Extracted:
         path = self.images_dir / source
         try:
-            bgr = load_image(path)
+            img = prepare_image(path, self.max_side, self.cnn_input)  # as the runtime's Index.describe
         except ImageTooLargeError as exc:  # refused from its header, before decoding
             return Extracted(index, issue=Issue("too_large", source, str(exc).replace(str(path), "file")))
         except ImageError as exc:
@@ -476,14 +483,14 @@ class Extractor:
         except (OSError, MemoryError) as exc:
             return Extracted(index, issue=Issue("unreadable", source, f"cannot read: {exc}"))
         try:
-            raw = self.cnn(bgr)
+            raw = self.cnn(img.cnn_image)
         except Exception as exc:  # a decodable image the CNN cannot take
             return Extracted(index, issue=Issue("cnn_failed", source, f"CNN descriptor failed: {exc}"))
         if not np.isfinite(raw).all():
             return Extracted(index, issue=Issue("cnn_failed", source, "CNN descriptor contains NaN or inf"))
         if self.sift is None:
             return Extracted(index, descriptors=None, global_raw=raw)
-        feats = self.sift.extract(bgr)
+        feats = self.sift.extract(img.feature_image)
         issue = None
         if feats.descriptors.shape[0] == 0:
             issue = Issue("no_keypoints", source, f"no {local_config_kind(self.sift)} keypoints: kept with an empty bag of words (findable by its global descriptor only)")
@@ -499,12 +506,13 @@ def local_config_kind(extractor) -> str:
 _WORKER: Optional[Extractor] = None
 
 
-def _init_worker(images_dir, local_config, model_path, model, sift):
+def _init_worker(images_dir, local_config, model_path, model, sift, cnn_input):
     global _WORKER
     import cv2
 
     cv2.setNumThreads(1)
-    _WORKER = Extractor(Path(images_dir), local_config, Path(model_path).read_bytes(), model, threads=1, sift=sift)
+    _WORKER = Extractor(Path(images_dir), local_config, Path(model_path).read_bytes(), model, threads=1, sift=sift,
+                        cnn_input=cnn_input)
 
 
 def _work(item):
@@ -514,12 +522,13 @@ def _work(item):
 class FeatureCache:
     """Extraction results kept on disk between builds (``vforest build --feature-cache DIR``).
 
-    An entry is keyed by the image's path, size and modification time, the model's sha256 and the
-    local-feature config, so a rebuild with another k or vocabulary re-extracts nothing and a
+    An entry is keyed by the image's path, size and modification time, the model's sha256, the
+    local-feature config and the CNN input (SPEC.md §3.8), so a rebuild with another k or vocabulary re-extracts nothing and a
     changed image, model or feature setting is extracted anew.  Results with a problem are not kept.
     """
 
-    def __init__(self, folder: str | os.PathLike, model: ModelDescriptor, local_config: LocalFeatureConfig, sift: bool):
+    def __init__(self, folder: str | os.PathLike, model: ModelDescriptor, local_config: LocalFeatureConfig, sift: bool,
+                 cnn_input: str = CNN_INPUT):
         self.folder = Path(folder)
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
@@ -529,7 +538,8 @@ class FeatureCache:
         lc = asdict(local_config)
         if not lc.get("view_scales"):
             lc.pop("view_scales", None)  # one view: the key entries had before format 1.4, so they stay valid
-        salt = json.dumps([model.onnx_sha256, lc, bool(sift)], sort_keys=True, default=str)
+        key = [model.onnx_sha256, lc, bool(sift)] + ([] if cnn_input == "frame" else [cnn_input])  # "frame": the key before 1.6
+        salt = json.dumps(key, sort_keys=True, default=str)
         self._salt = hashlib.sha256(salt.encode()).hexdigest()
 
     def _file(self, image: Path) -> Optional[Path]:
@@ -576,22 +586,24 @@ def extract_all(
     progress_bar=None,
     stop_on=None,
     cache_dir: str | os.PathLike | None = None,
+    cnn_input: str = CNN_INPUT,
 ) -> list[Extracted]:
     """Extract every image (results in input order, whatever the worker count).
 
     ``stop_on(result) -> bool``: stop early (pending work is cancelled) and return what was done,
     ending with that result -- used by ``--strict``.  ``cache_dir``: a :class:`FeatureCache` folder.
+    ``cnn_input``: what the CNN input is resized from (SPEC.md §3.8).
     """
     if cache_dir is None:
         return _extract(images_dir, sources, local_config, onnx_bytes, model_path, model, workers=workers, sift=sift,
-                        progress_bar=progress_bar, stop_on=stop_on)
-    cache = FeatureCache(cache_dir, model, local_config, sift)
+                        progress_bar=progress_bar, stop_on=stop_on, cnn_input=cnn_input)
+    cache = FeatureCache(cache_dir, model, local_config, sift, cnn_input)
     found = [cache.get(i, Path(images_dir) / s) for i, s in enumerate(sources)]
     todo = [i for i, r in enumerate(found) if r is None]
     if progress_bar is not None:
         progress_bar.update(len(sources) - len(todo))
     fresh = _extract(images_dir, [sources[i] for i in todo], local_config, onnx_bytes, model_path, model,
-                     workers=workers, sift=sift, progress_bar=progress_bar, stop_on=stop_on)
+                     workers=workers, sift=sift, progress_bar=progress_bar, stop_on=stop_on, cnn_input=cnn_input)
     for r in fresh:
         r.index = todo[r.index]
         cache.put(Path(images_dir) / sources[r.index], r)
@@ -614,11 +626,12 @@ def _extract(
     sift: bool = True,
     progress_bar=None,
     stop_on=None,
+    cnn_input: str = CNN_INPUT,
 ) -> list[Extracted]:
     items = list(enumerate(sources))
     results: list[Extracted] = []
     if workers <= 1 or len(items) < 2:
-        ex = Extractor(images_dir, local_config, onnx_bytes, model, threads=1, sift=sift)
+        ex = Extractor(images_dir, local_config, onnx_bytes, model, threads=1, sift=sift, cnn_input=cnn_input)
         for it in items:
             r = ex(*it)
             results.append(r)
@@ -634,7 +647,7 @@ def _extract(
     # (spawn rather than forkserver so the workers are our own children: their peak RSS is measurable)
     ctx = mp.get_context("spawn")
     pool = ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(str(images_dir), local_config, str(model_path), model, sift)
+        max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(str(images_dir), local_config, str(model_path), model, sift, cnn_input)
     )
     from concurrent.futures.process import BrokenProcessPool
 

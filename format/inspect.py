@@ -62,6 +62,7 @@ def describe(b: Bundle) -> dict[str, Any]:
             "l2_normalize": g.l2_normalize,
             "dim": g.dim,
             "whitening": g.whitening_matrix is not None,
+            "cnn_input": g.cnn_input,
         },
         "local_config": {**vars(b.local_config), "view_scales": list(b.local_config.view_scales)},
         "decomposition": {
@@ -155,7 +156,7 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
       f"out_dim={m['output_dim']} {m['quantization']} sha256={m['onnx_sha256'][:16]}... "
       f"embedded_onnx={'no' if m['embedded_onnx_bytes'] is None else _human(m['embedded_onnx_bytes'])}")
     g = info["global_config"]
-    p(f"global desc   preset={g['preset']} dim={g['dim']} distance={g['distance']} l2_normalize={g['l2_normalize']} whitening={g['whitening']}")
+    p(f"global desc   preset={g['preset']} dim={g['dim']} distance={g['distance']} l2_normalize={g['l2_normalize']} whitening={g['whitening']} cnn_input={g.get('cnn_input', 'frame')}")
     lc = info["local_config"]
     if lc["kind"] == "orb":
         p(f"local feats   orb max_features={lc['max_features']} max_side={lc['max_side']} layout={lc['descriptor_layout']} "

@@ -10,7 +10,7 @@ import struct
 import numpy as np
 
 #: (major, minor).  A reader refuses a newer major; reads any minor of its major.
-FORMAT_VERSION: tuple[int, int] = (1, 5)
+FORMAT_VERSION: tuple[int, int] = (1, 6)
 #: Eight-byte magic at offset 0 (PNG-style: catches text-mode and 7-bit transfers).
 MAGIC: bytes = b"\x89VFB\r\n\x1a\n"
 #: FlatBuffers file identifier; also stored at header offset 8.

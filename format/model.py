@@ -63,6 +63,9 @@ class GlobalDescriptorConfig:
     dim: int  # final descriptor dimension (after whitening)
     whitening_mean: Optional[np.ndarray] = None  # (output_dim,) float32
     whitening_matrix: Optional[np.ndarray] = None  # (dim, output_dim) float32
+    # the image the network input is resized from (format 1.6, SPEC.md §3.8): "frame" (the decoded image, the
+    # only choice before 1.6) | "feature_image" (the image the local features run on; JPEGs decoded reduced)
+    cnn_input: str = "frame"
 
 
 @dataclass

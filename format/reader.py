@@ -475,6 +475,7 @@ class Bundle:
         g = self._table(fb.GlobalConfig(), "global_config")
         dim = int(g.Dim())
         self._fail("global_config", V.check_distance("distance", self._text(g.Distance(), "global_config.distance")))
+        self._fail("global_config", V.check_cnn_input(self._text(g.CnnInput(), "global_config.cnn_input") or "frame"))
         if not 1 <= dim <= V.MAX_GLOBAL_DIM:
             raise CorruptBundleError(f"{p}: global_config.dim {dim} outside 1..{V.MAX_GLOBAL_DIM}")
         onnx = self._table(fb.Model(), "model").OnnxSection()
@@ -816,7 +817,10 @@ class Bundle:
         for name, arr in (("whitening_mean", wm), ("whitening_matrix", wx)):
             if arr is not None:
                 self._fail("global_config", V.check_finite(name, arr))
+        cnn_input = self._text(g.CnnInput(), "global_config.cnn_input") or "frame"  # 1.6; absent before
+        self._fail("global_config", V.check_cnn_input(cnn_input))
         return GlobalDescriptorConfig(
+            cnn_input=cnn_input,
             preset=self._text(g.Preset(), "global_config.preset"),
             distance=self._text(g.Distance(), "global_config.distance"),
             l2_normalize=bool(g.L2Normalize()),

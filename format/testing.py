@@ -351,7 +351,7 @@ SCHEMA: dict[str, list[tuple[str, int, str]]] = {
                         ("onnx_sha256", 8, "str"), ("input_name", 9, "str"), ("output_name", 10, "str"), ("gem_p", 11, "<d"),
                         ("onnx_section", 12, "<i")],
     "GlobalDescriptorConfig": [("preset", 0, "str"), ("distance", 1, "str"), ("l2_normalize", 2, "<B"), ("dim", 3, "<I"),
-                               ("whitening_mean_section", 4, "<i"), ("whitening_matrix_section", 5, "<i")],
+                               ("whitening_mean_section", 4, "<i"), ("whitening_matrix_section", 5, "<i"), ("cnn_input", 6, "str")],
     "LocalFeatureConfig": [("kind", 0, "str"), ("max_features", 1, "<I"), ("max_side", 2, "<I"), ("rootsift", 3, "<B"),
                            ("descriptor_dim", 4, "<I"), ("view_scales", 11, "vec<d")],
     "Decomposition": [("algorithm", 0, "str"), ("k", 1, "<I"), ("distance", 2, "str"), ("centroids_section", 3, "<i"),

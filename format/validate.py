@@ -29,6 +29,7 @@ MAX_GLOBAL_DIM = 1 << 16
 #: Largest embedded ONNX model (the exported networks are tens of megabytes); bounds the time to hash it.
 MAX_EMBEDDED_MODEL_BYTES = 512 << 20
 DISTANCES = ("l1", "l2")
+CNN_INPUTS = ("frame", "feature_image")  # GlobalDescriptorConfig.cnn_input (format 1.6)
 #: Longest image_id, place or source string.
 MAX_IMAGE_STRING_BYTES = 4096
 
@@ -54,6 +55,10 @@ def check_model_descriptor(input_size: int, output_dim: int, mean: Sequence[floa
 
 def check_distance(name: str, value: str) -> Optional[str]:
     return None if value in DISTANCES else f"{name} {value!r} is not one of {', '.join(DISTANCES)}"
+
+
+def check_cnn_input(value: str) -> Optional[str]:
+    return None if value in CNN_INPUTS else f"cnn_input {value[:40]!r} is not one of {', '.join(CNN_INPUTS)} (a newer builder's?)"
 
 
 def full_tree_nodes(branching: int, depth: int, cap: int = 1 << 62) -> int:

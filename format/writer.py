@@ -122,6 +122,7 @@ def _check_content(c: BundleContent) -> None:
     for where, problem in (
         ("model", V.check_model_descriptor(int(m.input_size), int(m.output_dim), m.mean, m.std, float(m.gem_p))),
         ("global_config", V.check_distance("distance", c.global_config.distance)),
+        ("global_config", V.check_cnn_input(getattr(c.global_config, "cnn_input", "frame"))),
         ("decomposition", V.check_distance("distance", d.distance)),
         ("clusters", V.check_partition([int(cl.image_start) for cl in c.clusters], [int(cl.image_count) for cl in c.clusters], n)),
     ):
@@ -557,6 +558,7 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
     wm = s.add("global.whitening_mean", _f32(g.whitening_mean, "whitening_mean"), "<f4") if g.whitening_mean is not None else -1
     wx = s.add("global.whitening_matrix", _f32(g.whitening_matrix, "whitening_matrix"), "<f4") if g.whitening_matrix is not None else -1
     gs = [_str(b, g.preset), _str(b, g.distance)]
+    cnn_input = _str(b, g.cnn_input) if g.cnn_input != "frame" else None  # "frame": omitted, as before 1.6
     fbGlobal.Start(b)
     fbGlobal.AddPreset(b, gs[0])
     fbGlobal.AddDistance(b, gs[1])
@@ -564,6 +566,8 @@ def build_metadata(content: BundleContent, zstd_level: int = 19) -> tuple[bytes,
     fbGlobal.AddDim(b, int(g.dim))
     fbGlobal.AddWhiteningMeanSection(b, wm)
     fbGlobal.AddWhiteningMatrixSection(b, wx)
+    if cnn_input is not None:
+        fbGlobal.AddCnnInput(b, cnn_input)
     global_off = fbGlobal.End(b)
 
     # --- local feature config

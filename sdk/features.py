@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Union
+from typing import Optional, Union
 
 import cv2
 import numpy as np
 
 from vforest.format.model import LocalFeatureConfig, ModelDescriptor
+from vforest.format.validate import CNN_INPUTS
 
 ImageInput = Union[str, os.PathLike, np.ndarray]
 
@@ -41,7 +42,7 @@ class LocalFeatures:
     scale: float  # factor applied to the original image before extraction
 
 
-def load_image(image: ImageInput) -> np.ndarray:
+def load_image(image: ImageInput, *, keep_side: Optional[int] = None) -> np.ndarray:
     """Return an 8-bit BGR image (H, W, 3) from a path or an array.
 
     Files: JPEG, PNG, BMP, TIFF (8/16-bit), WebP or PNM, at most MAX_IMAGE_PIXELS pixels as
@@ -49,6 +50,9 @@ def load_image(image: ImageInput) -> np.ndarray:
     Arrays may be grey (H, W) or (H, W, 1), BGR (H, W, 3) or BGRA (H, W, 4),
     uint8 or uint16 (16-bit is scaled to 8-bit), or float with values in [0, 1]
     (other float ranges are refused, not clipped).
+
+    ``keep_side``: a JPEG file may be decoded at 1/2, 1/4 or 1/8 of its size (:func:`jpeg_reduction`), its
+    longer side still at least ``keep_side``; arrays and other formats are unaffected.
     """
     if isinstance(image, (str, os.PathLike)):
         path = os.fspath(image)
@@ -63,14 +67,31 @@ def load_image(image: ImageInput) -> np.ndarray:
             data = np.fromfile(path, dtype=np.uint8)
         except OSError as exc:
             raise ImageError(f"cannot read image file {path}: {exc.strerror or exc}") from None
-        return _to_bgr8(decode_image(data, source=path), source=path)
+        return _to_bgr8(decode_image(data, source=path, keep_side=keep_side), source=path)
     if isinstance(image, np.ndarray):
         return _to_bgr8(image, source="array")
     raise ImageError(f"unsupported image input of type {type(image).__name__}; pass a path or a numpy array")
 
 
-def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "bytes") -> np.ndarray:
+# libjpeg's DCT scaling, largest first: decoding at 1/f costs a fraction of a full decode and resize
+_JPEG_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+
+
+def jpeg_reduction(width: int, height: int, keep_side: int) -> int:
+    """The largest f in (8, 4, 2) whose reduced decode, ceil(side / f) pixels per side, keeps the longer side at
+    least ``keep_side``; 1 when none does."""
+    side = max(int(width), int(height))
+    for f, _ in _JPEG_REDUCED:
+        if -(-side // f) >= int(keep_side):
+            return f
+    return 1
+
+
+def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "bytes", keep_side: Optional[int] = None) -> np.ndarray:
     """Decode encoded image bytes with OpenCV after checking the header's dimensions.
+
+    ``keep_side``: a JPEG is decoded reduced by :func:`jpeg_reduction` (3-channel, EXIF orientation ignored as
+    ``IMREAD_UNCHANGED`` ignores it), replacing ``flags``.
 
     Raises :class:`ImageTooLargeError` when the header declares more than MAX_IMAGE_PIXELS
     pixels and :class:`ImageError` for an unsupported, truncated or undecodable file; never
@@ -88,6 +109,10 @@ def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "byte
             f"image too large: its {header.format} header declares {header.width}x{header.height} pixels "
             f"(limit {MAX_IMAGE_PIXELS}) [{source}]"
         )
+    if keep_side is not None and header.format == "JPEG":
+        f = jpeg_reduction(header.width, header.height, keep_side)
+        if f > 1:
+            flags = dict(_JPEG_REDUCED)[f] | cv2.IMREAD_IGNORE_ORIENTATION
     try:
         arr = cv2.imdecode(buf, flags)
     except cv2.error as exc:
@@ -145,6 +170,29 @@ def resize_max_side(img: np.ndarray, max_side: int) -> tuple[np.ndarray, float]:
     scale = max_side / float(side)
     out = cv2.resize(img, (max(1, round(w * scale)), max(1, round(h * scale))), interpolation=cv2.INTER_AREA)
     return out, scale
+
+
+@dataclass(frozen=True)
+class PreparedImage:
+    """One image as both describers take it (:func:`prepare_image`)."""
+
+    frame: np.ndarray  # 8-bit BGR, as decoded (a JPEG maybe reduced)
+    feature_image: np.ndarray  # the frame downscaled to the local features' max_side (the frame itself if smaller)
+    scale: float  # feature_image side / frame side
+    cnn_image: np.ndarray  # what the CNN input is resized from: the frame or the feature image
+
+
+def prepare_image(image: ImageInput, max_side: int, cnn_input: str = "frame") -> PreparedImage:
+    """Decode once and derive both describers' images: the builder and the runtime call this, nothing else
+    (SPEC.md §3.8).  ``cnn_input`` "frame" (before format 1.6): full decode, the CNN resizes the frame;
+    "feature_image": a JPEG may be decoded reduced (its longer side still >= ``max_side``) and the CNN resizes
+    the feature image."""
+    if cnn_input not in CNN_INPUTS:
+        raise ValueError(f"cnn_input {cnn_input!r} is not one of {', '.join(CNN_INPUTS)}")
+    from_features = cnn_input == "feature_image"
+    frame = load_image(image, keep_side=int(max_side) if from_features else None)
+    small, scale = resize_max_side(frame, int(max_side))
+    return PreparedImage(frame, small, float(scale), small if from_features else frame)
 
 
 class FeatureConfigError(ValueError):

@@ -38,7 +38,7 @@ import numpy as np
 
 from vforest.sdk.budget import Budget, CostModel
 from vforest.sdk.cnn import GlobalDescriber, ModelMismatchError
-from vforest.sdk.features import ImageError, ImageInput, load_image, make_extractor, resize_max_side
+from vforest.sdk.features import ImageError, ImageInput, make_extractor, prepare_image
 from vforest.sdk.query import (
     DEFAULT_STOP_CONFIDENCE,
     Candidates,
@@ -96,10 +96,10 @@ class QueryTracer(Protocol):
     ``log_query`` is called once per query, after the result is complete, from the
     querying thread, with:
 
-    * ``image_bgr`` — the decoded 8-bit BGR query image at its original size;
+    * ``image_bgr`` — the decoded 8-bit BGR query image (a JPEG maybe decoded at 1/2 to 1/8 size, SPEC.md §3.8);
     * ``result`` — the :class:`QueryResult` returned to the caller;
     * ``keypoints`` — ``(n, 4)`` float32 local-feature keypoints (x, y, size, angle) in the
-      original image's pixels (``n`` may be 0);
+      pixels of ``image_bgr`` (``n`` may be 0);
     * ``centroid_similarity`` — ``(k,)`` float32, each cluster's routing score in cluster order (higher =
       closer): the negated distance to its centroid, or with the "images" router its best image's fused
       score (``Route.scores``);
@@ -256,6 +256,7 @@ class Index:
         self._n_clusters = int(bundle.n_clusters)
         self._n_images = int(bundle.n_images)
         self._descriptor_distance = str(bundle.global_config.distance).lower()
+        self._cnn_input = bundle.global_config.cnn_input
         self._image_descriptors = bundle.image_descriptors
         # Per-cluster facts known without decoding anything.
         infos = [bundle.cluster_info(c) for c in range(self._n_clusters)]
@@ -471,15 +472,14 @@ class Index:
         """Stage 1: decode the image, its CNN global descriptor and its local features."""
         self._check_open()
         watch = Stopwatch()
-        with watch.stage("decode_resize"):
-            bgr = load_image(image)
-            small, scale = resize_max_side(bgr, int(self._local_config.max_side))
+        with watch.stage("decode_resize"):  # exactly as the builder did (SPEC.md §3.8)
+            img = prepare_image(image, int(self._local_config.max_side), self._cnn_input)
         with watch.stage("cnn"):  # the describer resizes to its input size itself
-            g = np.asarray(self._describer.describe(bgr), dtype=np.float32).reshape(-1)
-        with watch.stage("local_features"):  # on the downscaled image, exactly as the builder did
-            local = self._extractor().extract(small)
-        return QueryFeatures(image_bgr=bgr, global_descriptor=g, keypoints=local.keypoints,
-                             descriptors=local.descriptors, scale=float(scale), timings=dict(watch.ms),
+            g = np.asarray(self._describer.describe(img.cnn_image), dtype=np.float32).reshape(-1)
+        with watch.stage("local_features"):
+            local = self._extractor().extract(img.feature_image)
+        return QueryFeatures(image_bgr=img.frame, global_descriptor=g, keypoints=local.keypoints,
+                             descriptors=local.descriptors, scale=img.scale, timings=dict(watch.ms),
                              started=watch.started)
 
     def search(self, features: QueryFeatures, *, top_k: int = 5, visit: Optional[int] = None,

@@ -69,7 +69,7 @@ class QueryFeatures:
     extracted from, which is the original scaled by ``scale`` (<= 1).
     """
 
-    image_bgr: Optional[np.ndarray]  # the decoded 8-bit BGR image, original size (None once dropped from a cache)
+    image_bgr: Optional[np.ndarray]  # the decoded 8-bit BGR frame (SPEC.md §3.8; None once dropped from a cache)
     global_descriptor: np.ndarray  # (dim,) float32, final (whitened, normalised)
     keypoints: np.ndarray  # (n, 4) float32
     descriptors: np.ndarray  # (n, descriptor_dim) local descriptors
@@ -82,7 +82,7 @@ class QueryFeatures:
         return int(self.descriptors.shape[0])
 
     def keypoints_in_original(self) -> np.ndarray:
-        """``keypoints`` with position and size in the original image's pixels."""
+        """``keypoints`` with position and size in the pixels of ``image_bgr``, the decoded frame."""
         if self.scale == 1.0 or not len(self.keypoints):
             return self.keypoints
         kp = self.keypoints.copy()

@@ -61,7 +61,7 @@ def _section(bp: BundleParts, c: int, field: str) -> int:
 # ------------------------------------------------------------------ round trip
 def test_guests_round_trip(guest_path, content, tmp_path):
     with open_bundle(guest_path) as b:
-        assert b.header.version == L.FORMAT_VERSION == (1, 5)
+        assert b.header.version == L.FORMAT_VERSION >= (1, 5)
         assert b.n_guests == sum(cl.guests.count for cl in content.clusters) > 0
         for i, want in enumerate(content.clusters):
             info = b.cluster_info(i)

@@ -70,8 +70,15 @@ class GlobalDescriptorConfig(object):
             return self._tab.Get(flatbuffers.number_types.Int32Flags, o + self._tab.Pos)
         return -1
 
+    # GlobalDescriptorConfig
+    def CnnInput(self):
+        o = flatbuffers.number_types.UOffsetTFlags.py_type(self._tab.Offset(16))
+        if o != 0:
+            return self._tab.String(o + self._tab.Pos)
+        return None
+
 def GlobalDescriptorConfigStart(builder):
-    builder.StartObject(6)
+    builder.StartObject(7)
 
 def Start(builder):
     GlobalDescriptorConfigStart(builder)
@@ -111,6 +118,12 @@ def GlobalDescriptorConfigAddWhiteningMatrixSection(builder, whiteningMatrixSect
 
 def AddWhiteningMatrixSection(builder, whiteningMatrixSection):
     GlobalDescriptorConfigAddWhiteningMatrixSection(builder, whiteningMatrixSection)
+
+def GlobalDescriptorConfigAddCnnInput(builder, cnnInput):
+    builder.PrependUOffsetTRelativeSlot(6, flatbuffers.number_types.UOffsetTFlags.py_type(cnnInput), 0)
+
+def AddCnnInput(builder, cnnInput):
+    GlobalDescriptorConfigAddCnnInput(builder, cnnInput)
 
 def GlobalDescriptorConfigEnd(builder):
     return builder.EndObject()
