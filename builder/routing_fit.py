@@ -31,6 +31,9 @@ from vforest.sdk.routing import ImageRouter, auto_visit_count, kth_best
 AUTO_REACH = 0.97
 TOP_IMAGES = 2048  # best image scores kept per held-out frame (auto_images is fitted below this)
 WEAK_REACH = 0.80  # below this self-check reach@1 the build warns
+# --clusters auto considers only the k whose "auto" rule visits at most this many clusters per query on average
+# (when any does): each visit costs a whole tree descent, which images searched does not count
+MAX_MEAN_VISIT = 2.0
 
 
 @dataclass
@@ -157,18 +160,20 @@ def attach_reach(points, x: np.ndarray, places: Sequence[str], held_out: Sequenc
         p.labels = None
 
 
-def choose_k_by_reach(points, target: float = AUTO_REACH) -> Optional[tuple[int, str]]:
-    """The sweep point whose router searches the fewest images per query at its fitted "auto" rule (which reaches
-    ``target`` of the held-out frames at every k); within 5 % of that, the one visiting fewest clusters (each visit
-    costs a tree descent), then the smaller k.  None when no point has a reach check."""
+def choose_k_by_reach(points, target: float = AUTO_REACH, max_mean_visit: float = MAX_MEAN_VISIT) -> Optional[tuple[int, str]]:
+    """Among the sweep points whose fitted "auto" rule (which reaches ``target`` of the held-out frames at every k)
+    visits at most ``max_mean_visit`` clusters per query on average (all points when none does), the one searching
+    the fewest images per query; within 5 % of that, the one visiting fewest clusters (each visit costs a tree
+    descent), then the smaller k.  None when no point has a reach check."""
     ok = [p for p in points if p.reach and p.reach.get("queries") and "mean_images_auto" in p.reach]
     if not ok:
         return None
+    ok = [p for p in ok if p.reach["mean_visit_auto"] <= max_mean_visit] or ok
     least = min(p.reach["mean_images_auto"] for p in ok)
     near = [p for p in ok if p.reach["mean_images_auto"] <= 1.05 * least]
     best = min(near, key=lambda p: (p.reach["mean_visit_auto"], p.k))
     r = best.reach
-    return best.k, (f"fewest images searched at {100 * target:.0f} % reach: k={best.k} (self-check reach@1 "
+    return best.k, (f"fewest images searched at {100 * target:.0f} % reach and <= {max_mean_visit:g} clusters visited: k={best.k} (self-check reach@1 "
                     f"{r['reach_at_1']:.3f}, auto {r['mean_visit_auto']:.2f} clusters and {r['mean_images_auto']:.0f} "
                     f"images per query, CNN router over {r['queries']} held-out frames)")
 

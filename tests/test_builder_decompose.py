@@ -186,5 +186,21 @@ def test_choose_k_by_reach_prefers_fewer_visits_among_near_ties():
 
     k, rule = choose_k_by_reach([point(8, 300.0, 1.2), point(20, 290.0, 2.5), point(30, 400.0, 1.0)])
     assert k == 8 and "k=8" in rule  # within 5 % of the fewest images, and one cluster fewer per query
-    assert choose_k_by_reach([point(8, 400.0, 1.2), point(20, 290.0, 2.5)])[0] == 20
+    assert choose_k_by_reach([point(8, 400.0, 1.9), point(20, 290.0, 1.5)])[0] == 20
     assert choose_k_by_reach([]) is None
+
+
+def test_choose_k_by_reach_leaves_out_k_that_visit_more_than_two_clusters():
+    """A k whose "auto" rule visits more than 2 clusters per query on average pays a tree descent per visit that
+    images searched does not count: it is chosen only when every k visits more."""
+    from vforest.builder.routing_fit import MAX_MEAN_VISIT, choose_k_by_reach
+
+    def point(k, images, visits):
+        p = SweepPoint(k=k, algorithm="kmeans++", distortion=1.0, balance=0.5, seconds=0.0, n_nonempty=k)
+        p.reach = {"queries": 10, "reach_at_1": 0.9, "mean_visit_auto": visits, "mean_images_auto": images}
+        return p
+
+    assert MAX_MEAN_VISIT == 2.0
+    k, rule = choose_k_by_reach([point(15, 342.0, 1.4), point(21, 341.0, 2.3), point(50, 302.0, 4.4)])
+    assert k == 15 and "<= 2 clusters visited" in rule
+    assert choose_k_by_reach([point(21, 341.0, 2.3), point(50, 302.0, 4.4)])[0] == 50  # none visits <= 2: all compete
