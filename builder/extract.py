@@ -302,7 +302,7 @@ def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None, *, lev
 FEATURE_KINDS = ("rootsift", "orb")
 DEFAULT_FEATURES = "orb"  # more accurate in time at every latency budget measured (benchmarks/results/query_budget.md)
 # what the CNN input is resized from (format 1.6, SPEC.md §3.8): "feature_image" decodes a JPEG reduced and resizes
-# the image the local features run on, far cheaper than resizing the frame (benchmarks/results/cnn_input.md)
+# the image the local features run on, cheaper than resizing the frame (benchmarks/results/query_cnn_input.md)
 CNN_INPUT = "feature_image"
 #: per-kind defaults of the settings a build leaves unset (chosen by benchmarks/sweep_features.py)
 FEATURE_DEFAULTS = {

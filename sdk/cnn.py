@@ -297,7 +297,8 @@ class GlobalDescriber:
                                     l2_normalize=self.config is not None and bool(self.config.l2_normalize))
 
     def describe(self, image: ImageInput) -> np.ndarray:
-        """Final (dim,) float32 descriptor of one image (BGR array or path)."""
+        """Final (dim,) float32 descriptor of one image (BGR array or path), resized as it is: for a bundle whose
+        ``cnn_input`` is ``feature_image`` pass ``prepare_image(...).cnn_image``, as ``Index.describe`` does."""
         return self.finalize(self.raw(self.preprocess(image)))[0]
 
     def describe_batch(self, images: Sequence[ImageInput]) -> np.ndarray:
