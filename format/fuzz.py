@@ -49,9 +49,10 @@ SEED_SPECS = {  # name -> make_queryable_content kwargs; k3 carries a format 1.2
     "k1": dict(n_images=10, n_clusters=1, dim=8, seed=12, branching=3, depth=2, words_per_image=12,
                view_scales=(1.0, 0.7071, 0.5)),
     "k4b2": dict(n_images=20, n_clusters=4, dim=8, seed=13, branching=2, depth=4, words_per_image=10),
-    # k2o: ORB local features (binary trees of packed bits, a bit-width aggregate), routing and guests: the default kind
+    # k2o: ORB local features (binary trees of packed bits, a bit-width aggregate), routing, guests and the CNN input of
+    # format 1.6 (GlobalDescriptorConfig.cnn_input): the default build
     "k2o": dict(n_images=20, n_clusters=2, dim=8, seed=15, branching=4, depth=3, words_per_image=20, routing=True, guests=3,
-                local_kind="orb"),
+                local_kind="orb", cnn_input="feature_image"),
 }
 
 
@@ -74,8 +75,10 @@ def make_seeds(workdir: Path, names: Optional[Sequence[str]] = None) -> dict[str
         if not p.exists():
             kw = dict(kw)
             views = kw.pop("view_scales", ())
+            cnn_input = kw.pop("cnn_input", "frame")
             content = make_queryable_content(**kw)
             content.local_config.view_scales = tuple(views)
+            content.global_config.cnn_input = cnn_input
             write_bundle(p, content, zstd_level=3)
         out[name] = str(p)
     return out

@@ -43,6 +43,18 @@ def test_the_fuzzer_reaches_both_outcomes_with_every_mutator(report):
     assert set(MUTATORS) <= set(report.mutations), sorted(report.mutations)
 
 
+def test_the_orb_seed_is_a_default_build_s_bundle(tmp_path):
+    """The default kind's seed carries what a default build writes, so its fields are among those mutated."""
+    from vforest.format import open_bundle
+    from vforest.format.fuzz import make_seeds
+    from vforest.format.testing import BundleParts
+
+    path = make_seeds(tmp_path, ["k2o"])["k2o"]
+    with open_bundle(path) as b:
+        assert b.local_config.kind == "orb" and b.global_config.cnn_input == "feature_image" and b.n_guests > 0
+    assert BundleParts.read(path).get_field("global_config/cnn_input") == b"feature_image"
+
+
 def test_every_seed_is_fuzzed_the_orb_one_included(report):
     assert set(report.seeds) == set(SEED_SPECS), report.seeds
     assert SEED_SPECS["k2o"]["local_kind"] == "orb"

@@ -143,12 +143,13 @@ def test_cli_views_errors_are_one_line(tmp_path, capsys, views, msg):
 def test_feature_cache_key_includes_the_views(tmp_path, vgg16_gem64):
     _, model = vgg16_gem64
     one, multi = LocalFeatureConfig(), LocalFeatureConfig(view_scales=SSMV)
-    key = lambda lc: FeatureCache(tmp_path, model, lc, True)._salt  # noqa: E731
+    key = lambda lc, cnn_input="feature_image": FeatureCache(tmp_path, model, lc, True, cnn_input)._salt  # noqa: E731
     assert key(one) != key(multi) != key(LocalFeatureConfig(view_scales=(1.0, 0.5)))
-    # a single-view config keeps the key it had before format 1.4 (its cached features stay valid)
+    # a single-view config with the CNN input of format <= 1.5 keeps the key it had before format 1.4 (its cached
+    # features stay valid); the feature-image CNN input (format 1.6) describes the images differently: a new key
     before = {k: v for k, v in dataclasses.asdict(one).items() if k != "view_scales"}
     want = hashlib.sha256(json.dumps([model.onnx_sha256, before, True], sort_keys=True, default=str).encode()).hexdigest()
-    assert key(one) == want
+    assert key(one, "frame") == want != key(one)
 
 
 def test_build_with_views_end_to_end(tmp_path, vgg16_gem64):
