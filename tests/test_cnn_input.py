@@ -8,6 +8,7 @@ OpenCV decodes and real bundles built with a real (random-init) ONNX model.
 from __future__ import annotations
 
 import dataclasses
+import json
 import struct
 
 import cv2
@@ -187,3 +188,15 @@ def test_the_runtime_describes_a_gallery_image_as_the_builder_did(tmp_path, vgg1
 def test_the_builder_refuses_an_unknown_cnn_input():
     with pytest.raises(BuildError, match="unknown cnn_input 'gpu'"):
         BuildConfig.preset("compact", cnn_input="gpu").validate()
+
+
+def test_inspect_shows_the_cnn_input(tmp_path, capsys):
+    from vforest.format.inspect import main
+
+    for value in ("feature_image", "frame"):
+        p = tmp_path / f"{value}.vfb"
+        write_bundle(p, _content(value), zstd_level=3)
+        assert main([str(p)]) == 0
+        assert f"cnn_input={value}\n" in capsys.readouterr().out
+        assert main([str(p), "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["global_config"]["cnn_input"] == value
