@@ -523,8 +523,9 @@ class FeatureCache:
     """Extraction results kept on disk between builds (``vforest build --feature-cache DIR``).
 
     An entry is keyed by the image's path, size and modification time, the model's sha256, the
-    local-feature config and the CNN input (SPEC.md §3.8), so a rebuild with another k or vocabulary re-extracts nothing and a
-    changed image, model or feature setting is extracted anew.  Results with a problem are not kept.
+    local-feature config and the CNN input (SPEC.md §3.8), so a rebuild with another k or vocabulary
+    re-extracts nothing and a changed image, model or feature setting is extracted anew.  Results with a
+    problem are not kept.
     """
 
     def __init__(self, folder: str | os.PathLike, model: ModelDescriptor, local_config: LocalFeatureConfig, sift: bool,

@@ -122,7 +122,7 @@ def _check_content(c: BundleContent) -> None:
     for where, problem in (
         ("model", V.check_model_descriptor(int(m.input_size), int(m.output_dim), m.mean, m.std, float(m.gem_p))),
         ("global_config", V.check_distance("distance", c.global_config.distance)),
-        ("global_config", V.check_cnn_input(getattr(c.global_config, "cnn_input", "frame"))),
+        ("global_config", V.check_cnn_input(c.global_config.cnn_input)),
         ("decomposition", V.check_distance("distance", d.distance)),
         ("clusters", V.check_partition([int(cl.image_start) for cl in c.clusters], [int(cl.image_count) for cl in c.clusters], n)),
     ):
