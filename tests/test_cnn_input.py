@@ -200,3 +200,19 @@ def test_inspect_shows_the_cnn_input(tmp_path, capsys):
         assert f"cnn_input={value}\n" in capsys.readouterr().out
         assert main([str(p), "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["global_config"]["cnn_input"] == value
+
+
+@pytest.mark.parametrize("cut", [0.5, 0.1, 0.02])
+def test_a_truncated_jpeg_decoded_reduced_is_a_clear_error_or_an_image(tmp_path, cut):
+    """libjpeg's scaled decode of a cut file: OpenCV either returns what it decoded or nothing; never a cv2.error."""
+    from vforest.sdk.features import ImageError
+
+    full = _jpeg(tmp_path / "full.jpg", _texture(np.random.default_rng(6), 300, 400)).read_bytes()
+    p = tmp_path / "cut.jpg"
+    p.write_bytes(full[: max(200, int(len(full) * cut))])
+    try:
+        out = load_image(p, keep_side=150)
+    except ImageError as exc:
+        assert "\n" not in str(exc) and "cut.jpg" in str(exc)
+    else:
+        assert out.shape == (150, 200, 3) and out.dtype == np.uint8
