@@ -494,8 +494,7 @@ class Extractor:
         issue = None
         if feats.descriptors.shape[0] == 0:
             issue = Issue("no_keypoints", source, f"no {local_config_kind(self.sift)} keypoints: kept with an empty bag of words (findable by its global descriptor only)")
-        kp = np.asarray(feats.keypoints, np.float32).copy()
-        kp[:, :3] *= np.float32(feats.scale)  # back to the downscaled image the features ran on (what the geometric record stores)
+        kp = np.asarray(feats.keypoints, np.float32)  # in the feature image's pixels (what the geometric record stores)
         return Extracted(index, descriptors=feats.descriptors, keypoints=kp, global_raw=raw, issue=issue)
 
 

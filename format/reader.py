@@ -817,10 +817,8 @@ class Bundle:
         for name, arr in (("whitening_mean", wm), ("whitening_matrix", wx)):
             if arr is not None:
                 self._fail("global_config", V.check_finite(name, arr))
-        cnn_input = self._text(g.CnnInput(), "global_config.cnn_input") or "frame"  # 1.6; absent before
-        self._fail("global_config", V.check_cnn_input(cnn_input))
         return GlobalDescriptorConfig(
-            cnn_input=cnn_input,
+            cnn_input=self._text(g.CnnInput(), "global_config.cnn_input") or "frame",  # 1.6 (checked at open); absent before
             preset=self._text(g.Preset(), "global_config.preset"),
             distance=self._text(g.Distance(), "global_config.distance"),
             l2_normalize=bool(g.L2Normalize()),

@@ -74,14 +74,14 @@ def load_image(image: ImageInput, *, keep_side: Optional[int] = None) -> np.ndar
 
 
 # libjpeg's DCT scaling, largest first: decoding at 1/f costs a fraction of a full decode and resize
-_JPEG_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+_JPEG_REDUCED = {8: cv2.IMREAD_REDUCED_COLOR_8, 4: cv2.IMREAD_REDUCED_COLOR_4, 2: cv2.IMREAD_REDUCED_COLOR_2}
 
 
 def jpeg_reduction(width: int, height: int, keep_side: int) -> int:
     """The largest f in (8, 4, 2) whose reduced decode, ceil(side / f) pixels per side, keeps the longer side at
     least ``keep_side``; 1 when none does."""
     side = max(int(width), int(height))
-    for f, _ in _JPEG_REDUCED:
+    for f in _JPEG_REDUCED:
         if -(-side // f) >= int(keep_side):
             return f
     return 1
@@ -112,7 +112,7 @@ def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "byte
     if keep_side is not None and header.format == "JPEG":
         f = jpeg_reduction(header.width, header.height, keep_side)
         if f > 1:
-            flags = dict(_JPEG_REDUCED)[f] | cv2.IMREAD_IGNORE_ORIENTATION
+            flags = _JPEG_REDUCED[f] | cv2.IMREAD_IGNORE_ORIENTATION
     try:
         arr = cv2.imdecode(buf, flags)
     except cv2.error as exc:
