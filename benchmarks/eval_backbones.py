@@ -37,14 +37,15 @@ def eval_global(ds, gal, qry, distance: str, top_k: int = 10) -> dict:
     """Exhaustive kNN with the routing distance of sdk/routing.py."""
     import numpy as np
 
-    rankings, ms = [], []
+    rankings, full, ms = [], [], []
     for qi, q in enumerate(ds.queries):
         t0 = time.perf_counter()
         order = nearest_first(distances_to(qry[qi][None], gal, distance)[0])
         ms.append((time.perf_counter() - t0) * 1e3)
         ex = set(ds.excluded(q))
         rankings.append([int(i) for i in order[: top_k + len(ex)] if int(i) not in ex][:top_k])
-    out = score_rankings(ds, rankings, top_k=top_k)
+        full.append([int(i) for i in order[:top_k]])  # the query's own image allowed: the standard UKBench score
+    out = score_rankings(ds, rankings, top_k=top_k, group_rankings=full)
     out.update(search_ms_p50=float(np.percentile(ms, 50)), search_ms_p95=float(np.percentile(ms, 95)))
     return out
 

@@ -106,7 +106,7 @@ def eval_global(ds: Dataset, bundle: str, describe_cache: dict, top_k: int = 10)
         sig = describe_signature(index)
         db = np.asarray(index.bundle.image_descriptors, np.float32)
         dist = str(index.bundle.global_config.distance).lower()
-        rankings, ms = [], []
+        rankings, full, ms = [], [], []
         for q in ds_b.queries:
             g = _describe(index, q.path, describe_cache, sig).global_descriptor
             t0 = time.perf_counter()
@@ -115,7 +115,8 @@ def eval_global(ds: Dataset, bundle: str, describe_cache: dict, top_k: int = 10)
             excluded = set(ds_b.excluded(q))
             ranked = [int(to_gallery[i]) for i in order[: top_k + len(excluded)]]
             rankings.append([j for j in ranked if j not in excluded][:top_k])
-    out = score_rankings(ds_b, rankings, top_k=top_k)
+            full.append(ranked[:top_k])  # the query's own image allowed: the standard UKBench score
+    out = score_rankings(ds_b, rankings, top_k=top_k, group_rankings=full)
     out.update(search_ms_p50=float(np.percentile(ms, 50)), search_ms_p95=float(np.percentile(ms, 95)),
                search_ms_mean=float(np.mean(ms)))
     return out

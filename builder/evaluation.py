@@ -52,21 +52,32 @@ def score_rankings(
     predicted_positions: Optional[Sequence] = None,
     d_max: Optional[float] = None,
     place_predictions: Optional[Sequence[Optional[str]]] = None,
+    group_rankings: Optional[Sequence[Sequence[int]]] = None,
 ) -> dict:
     """Metrics of per-query rankings of *gallery indices* (best first; -1 = an image not in the gallery).
 
     Excluded gallery images are dropped from each ranking, then the first ``top_k``
     entries are scored.  Returns a JSON-friendly dict.
+
+    UKBench (``ukbench_subset``): ``ukbench_held_out_score`` counts the same-group images among the first 4 of
+    ``rankings`` (the query's own image left out, so at most 3).  ``ukbench_score`` is the standard score, the
+    same count over ``group_rankings``: searches of a database that holds the query image (at most 4); it is
+    reported only when they are given.
     """
     if len(rankings) != len(dataset.queries):
         raise EvalError(f"{len(rankings)} rankings for {len(dataset.queries)} queries")
-    hits_all, n_rel, group_hits = [], [], []
     is_ukb = dataset.name == "ukbench_subset"
+    if group_rankings is not None and len(group_rankings) != len(dataset.queries):
+        raise EvalError(f"{len(group_rankings)} UKBench rankings for {len(dataset.queries)} queries")
+    hits_all, n_rel, held_out_hits, group_hits = [], [], [], []
     top1: list[Optional[int]] = []
-    for q, ranking in zip(dataset.queries, rankings):
+    for qi, (q, ranking) in enumerate(zip(dataset.queries, rankings)):
         rank = [int(j) for j in ranking]
         if is_ukb:
-            group_hits.append([j >= 0 and dataset.same_group(q, dataset.gallery[j]) for j in rank[:4]])
+            held_out_hits.append([j >= 0 and dataset.same_group(q, dataset.gallery[j]) for j in rank[:4]])
+            if group_rankings is not None:
+                group_hits.append([int(j) >= 0 and dataset.same_group(q, dataset.gallery[int(j)])
+                                   for j in list(group_rankings[qi])[:4]])
         excl = set(dataset.excluded(q))
         kept = [j for j in rank if j < 0 or j not in excl][:top_k]
         hits_all.append(np.array([j >= 0 and dataset.is_correct(q, dataset.gallery[j]) for j in kept], bool))
@@ -83,7 +94,9 @@ def score_rankings(
         "right_at_1": [bool(h.size and h[0]) for h in hits_all],  # per query, for paired comparisons
     }
     if is_ukb:
-        out["ukbench_score"] = M.ukbench_score(group_hits)
+        out["ukbench_held_out_score"] = M.ukbench_score(held_out_hits)
+        if group_rankings is not None:
+            out["ukbench_score"] = M.ukbench_score(group_hits)
     # place_predictions must come from rankings that already left the excluded images out (the SDK's
     # vote with Index.query(exclude=...)), else an excluded near-duplicate would decide the vote
     if place_predictions is not None:
@@ -265,6 +278,9 @@ def evaluate_searches(
                                         tracer=tracer if ri == 0 else None, **kw)
                 st = states[ri]
                 st["rankings"].append([int(o["to_gallery"][h.image_index]) for h in res.hits])
+                if ds_b.name == "ukbench_subset":  # the standard UKBench protocol: the database holds the query (untimed)
+                    full = o["index"].search(features[b], top_k=max(4, top_k), **kw)
+                    st.setdefault("group_rankings", []).append([int(o["to_gallery"][h.image_index]) for h in full.hits])
                 st["votes"].append(o["place_of_label"].get(res.place) if res.place is not None else None)
                 st["confidence"].append(o["index"].answer_confidence(res) if res.place is not None else None)
                 st["verified"].append(getattr(res, "verified", None))
@@ -283,7 +299,8 @@ def evaluate_searches(
             o = opened[os.fspath(b)]
             index = o["index"]
             report_src, report_text = o["report"]
-            out = score_rankings(o["dataset"], st["rankings"], top_k=top_k, d_max=d_max, place_predictions=st["votes"])
+            out = score_rankings(o["dataset"], st["rankings"], top_k=top_k, d_max=d_max, place_predictions=st["votes"],
+                                 group_rankings=st.get("group_rankings"))
             answered = o["dataset"].queries
             out["precision_coverage"] = precision_coverage(st["confidence"], [v == qq.place for v, qq in zip(st["votes"], answered)])
             out["verified_fraction"] = float(np.mean([bool(v) for v in st["verified"]])) if st["verified"] else 0.0
@@ -445,7 +462,9 @@ def format_table(res: dict) -> str:
     for k in m:
         rows.append((k, f"{100 * res[k]:.1f} %", ""))
     if "ukbench_score" in res:
-        rows.append(("UKBench score", f"{res['ukbench_score']:.2f} / 4", ""))
+        rows.append(("UKBench score", f"{res['ukbench_score']:.2f} / 4", "(the database holds the query image)"))
+    if "ukbench_held_out_score" in res:
+        rows.append(("UKBench, query left out", f"{res['ukbench_held_out_score']:.2f} / 3", "(other views among the first 4)"))
     if "place_vote_accuracy" in res:
         rows.append(("place vote accuracy", f"{100 * res['place_vote_accuracy']:.1f} %", "(SDK's score-weighted place vote)"))
     if "position" in res:

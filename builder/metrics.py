@@ -96,7 +96,8 @@ def mean_average_precision(hits: Sequence, n_relevant: Sequence[int]) -> float:
 
 
 def ukbench_score(group_hits: Sequence, n: int = 4) -> float:
-    """Mean number of same-group images (the query included) in the first ``n`` of the unfiltered ranking."""
+    """Mean number of same-group hits among the first ``n`` of each ranking (the standard UKBench score when the
+    rankings search a database that holds the query image, which then counts too)."""
     if not len(group_hits):
         raise MetricError("ukbench_score needs at least one query")
     return float(np.mean([int(_as_hits(h)[:n].sum()) for h in group_hits]))

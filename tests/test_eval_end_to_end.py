@@ -41,7 +41,9 @@ def test_eval_cli_ukbench_sane_numbers(ukb_bundle, capsys):
     # chance: Recall@1 = 3/55 = 5.5 %, UKBench score ~ 1 + 3 * 3/55 = 1.16
     assert res["recall@1"] > 3 * res["chance"]["recall@1"], res
     assert res["recall@1"] >= res["chance"]["recall@1"] and res["recall@10"] >= res["recall@5"] >= res["recall@1"]
-    assert res["ukbench_score"] > 1.8, res
+    assert res["ukbench_score"] > 1.8, res  # the database holds the query image (the standard protocol)
+    # the query left out: other views only (at most 3), fewer than the standard score, which also finds the query
+    assert 0.0 <= res["ukbench_held_out_score"] < res["ukbench_score"], res
     assert len(res["right_at_1"]) == 56 and sum(res["right_at_1"]) == round(56 * res["recall@1"])  # per query, paired tests
     assert 0.0 < res["mAP@10"] <= 1.0
     lat = res["latency_ms"]

@@ -54,6 +54,37 @@ def test_ukbench_score_hand_example():
     assert s == pytest.approx((3 + 1 + 4) / 3)
 
 
+def _ukbench_like(n_groups: int = 3):
+    from vforest.builder.datasets import Dataset, Item
+
+    gallery = [Item(i, f"/x/ukbench{i:05d}.jpg", f"ukbench{i:05d}.jpg", f"group{i // 4:05d}", "gallery", group=i // 4,
+                    key=f"ukbench{i:05d}.jpg") for i in range(4 * n_groups)]
+    queries = [Item(g.index, g.path, g.source, g.place, "query", group=g.group, key=g.key) for g in gallery]
+    return Dataset("ukbench_subset", "given", "/x", gallery, queries, "same group")
+
+
+def test_ukbench_scores_tell_the_query_left_out_from_the_standard_protocol():
+    from vforest.builder.evaluation import EvalError, score_rankings
+
+    ds = _ukbench_like()
+    n = len(ds.queries)
+    # held out: each query's other three views first, then the rest; standard: itself first, then the same order
+    held = [[j for j in range(4 * (i // 4), 4 * (i // 4) + 4) if j != i] + [j for j in range(n) if j // 4 != i // 4]
+            for i in range(n)]
+    full = [[i] + r for i, r in zip(range(n), held)]
+    out = score_rankings(ds, held, top_k=5, group_rankings=full)
+    assert out["ukbench_held_out_score"] == pytest.approx(3.0)  # at most 3: the query is not in the ranking
+    assert out["ukbench_score"] == pytest.approx(4.0)
+    assert out["recall@1"] == pytest.approx(1.0)
+    # a query that misses its own image in the standard protocol loses that point
+    full[0] = held[0][:3] + [5, 0]
+    assert score_rankings(ds, held, top_k=5, group_rankings=full)["ukbench_score"] == pytest.approx((3 + 4 * (n - 1)) / n)
+    # without the standard-protocol rankings there is no standard score to report
+    assert "ukbench_score" not in score_rankings(ds, held, top_k=5)
+    with pytest.raises(EvalError):
+        score_rankings(ds, held, top_k=5, group_rankings=full[:-1])
+
+
 def test_position_acceptance_hand_example():
     truth = [(0, 0, 0), (10, 0, 0), (0, 0, 0)]
     pred = [(3, 4, 0), (10, 0, 1), None]  # errors 5, 1, none
