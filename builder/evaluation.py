@@ -110,12 +110,31 @@ def score_rankings(
 
 
 # ------------------------------------------------------------------------------------ confidence
+BOOTSTRAP_RESAMPLES = 1000
+
+
+def _coverage_curve(conf: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(coverage, precision, threshold) per distinct confidence, high to low; ties are answered together."""
+    order = np.argsort(-conf, kind="stable")
+    c_sorted, ok_sorted = conf[order], ok[order]
+    answered = np.arange(1, conf.size + 1)
+    last = np.r_[c_sorted[1:] != c_sorted[:-1], True]
+    return answered[last] / conf.size, np.cumsum(ok_sorted)[last] / answered[last], c_sorted[last]
+
+
+def _best_coverage(cov: np.ndarray, prec: np.ndarray, target: float) -> float:
+    ok = prec >= target
+    return float(cov[ok].max()) if ok.any() else 0.0
+
+
 def precision_coverage(confidence: Sequence[float], correct: Sequence[bool], *, targets: Sequence[float] = (0.9, 0.95, 0.99),
                        bins: int = 10) -> dict:
     """Selective answering: answer only when confidence >= c.
 
     ``curve``: per distinct threshold (high to low), coverage (answered / all) and precision (right /
-    answered).  ``coverage_at_precision[t]``: the largest coverage whose precision is >= t (0 when none).
+    answered).  ``coverage_at_precision[t]``: the largest coverage whose precision is >= t (0 when none);
+    ``coverage_at_precision_ci[t]``: its 95 % interval over the queries, [2.5, 97.5] percentiles of
+    :data:`BOOTSTRAP_RESAMPLES` seeded bootstrap resamples (the figure moves a lot with a few answers).
     ``reliability``: per confidence bin, mean confidence, accuracy and count; ``ece`` their weighted gap.
     An unanswered query (confidence None) counts as confidence 0.
     """
@@ -125,16 +144,17 @@ def precision_coverage(confidence: Sequence[float], correct: Sequence[bool], *, 
     out: dict = {"n": int(n)}
     if n == 0:
         return out
-    order = np.argsort(-conf, kind="stable")
-    c_sorted, ok_sorted = conf[order], ok[order]
-    right = np.cumsum(ok_sorted)
-    answered = np.arange(1, n + 1)
-    last = np.r_[c_sorted[1:] != c_sorted[:-1], True]  # ties answered together
-    cov = answered[last] / n
-    prec = right[last] / answered[last]
-    thr = c_sorted[last]
+    cov, prec, thr = _coverage_curve(conf, ok)
     out["curve"] = [{"threshold": float(t), "coverage": float(c), "precision": float(p)} for t, c, p in zip(thr, cov, prec)]
-    out["coverage_at_precision"] = {f"{t:g}": float(cov[prec >= t].max()) if (prec >= t).any() else 0.0 for t in targets}
+    out["coverage_at_precision"] = {f"{t:g}": _best_coverage(cov, prec, t) for t in targets}
+    rng = np.random.default_rng(0)
+    boot = np.zeros((BOOTSTRAP_RESAMPLES, len(targets)))
+    for r in range(BOOTSTRAP_RESAMPLES):
+        i = rng.integers(0, n, size=n)
+        c_r, p_r, _ = _coverage_curve(conf[i], ok[i])
+        boot[r] = [_best_coverage(c_r, p_r, t) for t in targets]
+    out["coverage_at_precision_ci"] = {f"{t:g}": [float(np.percentile(boot[:, j], 2.5)), float(np.percentile(boot[:, j], 97.5))]
+                                       for j, t in enumerate(targets)}
     out["threshold_at_precision"] = {f"{t:g}": float(thr[prec >= t][np.argmax(cov[prec >= t])]) if (prec >= t).any() else None
                                      for t in targets}
     edges = np.linspace(0.0, 1.0, bins + 1)
@@ -484,7 +504,10 @@ def format_table(res: dict) -> str:
     pc = res.get("precision_coverage") or {}
     if pc.get("coverage_at_precision"):
         cap = pc["coverage_at_precision"]
-        rows.append(("coverage at precision", ", ".join(f">= {100 * float(t):g} %: {100 * v:.1f} %" for t, v in cap.items()),
+        ci = pc.get("coverage_at_precision_ci") or {}
+        rows.append(("coverage at precision", ", ".join(
+            f">= {100 * float(t):g} %: {100 * v:.1f} %" + (f" [{100 * ci[t][0]:.1f}, {100 * ci[t][1]:.1f}]" if t in ci else "")
+            for t, v in cap.items()),
                      f"(answers with confidence >= c; ECE {pc['ece']:.3f})"))
     for stage, s in res.get("latency_ms", {}).items():
         rows.append((f"latency {stage}", f"p50 {s['p50']:.2f} ms", f"p95 {s['p95']:.2f} ms"))

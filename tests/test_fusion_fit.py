@@ -167,3 +167,22 @@ def test_the_build_fits_the_confidence_on_new_walk_searches_too(tmp_path, vgg16_
     rep = build_bundle(plain, tmp_path / "plain.vfb", metadata_csv=plain / "places.csv", model_path=vgg16_gem64[0],
                        config=cfg, progress=False).verification
     assert rep["self_test_walk_excluded"] == 0 and "r1_walk_excluded" not in rep
+
+
+def test_precision_coverage_interval_holds_the_figure_and_narrows_with_more_queries():
+    rng = np.random.default_rng(3)
+
+    def sample(n):
+        conf = rng.uniform(0, 1, n)
+        return conf, rng.uniform(0, 1, n) < conf  # calibrated: right with probability = confidence
+
+    small, large = precision_coverage(*sample(100)), precision_coverage(*sample(2000))
+    for r in (small, large):
+        lo, hi = r["coverage_at_precision_ci"]["0.9"]
+        assert 0.0 <= lo <= r["coverage_at_precision"]["0.9"] <= hi <= 1.0
+    width = {name: r["coverage_at_precision_ci"]["0.9"][1] - r["coverage_at_precision_ci"]["0.9"][0]
+             for name, r in (("small", small), ("large", large))}
+    assert width["large"] < width["small"] / 2
+    # seeded: the same answers give the same interval
+    conf, ok = sample(200)
+    assert precision_coverage(conf, ok)["coverage_at_precision_ci"] == precision_coverage(conf, ok)["coverage_at_precision_ci"]
