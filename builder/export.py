@@ -26,9 +26,11 @@ import numpy as np
 
 from vforest.format.atomic import write_atomic
 from vforest.format.model import ModelDescriptor
-from vforest.sdk.features import ImageError, cnn_input, load_image
+from vforest.format.model import LocalFeatureConfig
+from vforest.sdk.features import ImageError, cnn_input, prepare_image
 
 from .backbones import ARCHITECTURES, POOLINGS, BackboneError, build_descriptor_net
+from .extract import CNN_INPUT, CNN_INPUTS
 from .quantize import QUANTIZATION_LABEL, quantize_int8
 
 METADATA_KEY = "vforest.model"
@@ -219,6 +221,12 @@ def descriptor_agreement(ref: np.ndarray, test: np.ndarray) -> dict:
     return out
 
 
+def calibration_input(image, descriptor: ModelDescriptor, max_side: int, cnn_input_from: str) -> np.ndarray:
+    """(1, 3, S, S) network input of one calibration image: what ``Index.describe`` feeds the CNN for a query of a
+    bundle built with ``max_side`` and ``cnn_input`` ``cnn_input_from``."""
+    return cnn_input(prepare_image(image, int(max_side), cnn_input_from).cnn_image, descriptor)
+
+
 def export_model(
     arch: str,
     out_path: str | os.PathLike,
@@ -238,6 +246,8 @@ def export_model(
     threads: int = 2,
     keep_fp32: str | os.PathLike | None = None,
     evaluate: bool = True,
+    max_side: int = LocalFeatureConfig.max_side,
+    cnn_input_from: str = CNN_INPUT,
 ) -> ExportResult:
     """Export `arch` with `pooling` in the graph to ONNX at `out_path` (int8 QDQ unless quantize=False).
 
@@ -245,6 +255,8 @@ def export_model(
     folder; at most ``max_calibration_images`` of them, spread evenly, are used;
     they calibrate the int8 ranges and are used to report fp32 vs int8 agreement
     (cosine of the raw descriptors) and latencies (batch 1, ``threads`` intra-op threads).
+    Each is prepared as a bundle built with ``max_side`` and ``cnn_input_from`` (the build's
+    ``cnn_input``; defaults: the build's) prepares a query (:func:`calibration_input`).
     """
     t_start = time.perf_counter()
     if arch not in ARCHITECTURES:
@@ -262,6 +274,10 @@ def export_model(
         raise ExportError(f"the calibration sample needs at least 1 image, got {max_calibration_images}")
     if quantize and not calibration_images:
         raise ExportError("int8 quantisation needs calibration images (--calibration-images DIR), or pass --no-quantize")
+    if cnn_input_from not in CNN_INPUTS:
+        raise ExportError(f"unknown cnn input {cnn_input_from!r}; use one of {', '.join(CNN_INPUTS)}")
+    if isinstance(max_side, bool) or not isinstance(max_side, int) or not 16 <= max_side <= 16384:
+        raise ExportError(f"max_side must be in 16..16384 pixels, got {max_side!r}")
 
     try:
         built = build_descriptor_net(
@@ -294,7 +310,7 @@ def export_model(
     inputs, used, skipped = [], [], []
     for item in sample:
         try:
-            inputs.append(cnn_input(load_image(item), provisional))
+            inputs.append(calibration_input(item, provisional, max_side, cnn_input_from))
             used.append(os.fspath(item) if not isinstance(item, np.ndarray) else "<array>")
         except ImageError as exc:
             skipped.append(str(exc))
@@ -312,7 +328,7 @@ def export_model(
         "output_dim": built.output_dim,
         "onnx_opset": ONNX_OPSET,
         "calibration": {"requested": len(calibration_images), "used": len(inputs), "skipped": skipped,
-                        "files": used},
+                        "files": used, "max_side": int(max_side), "cnn_input": cnn_input_from},
     }
 
     with tempfile.TemporaryDirectory(prefix="vforest-export-") as tmp:
@@ -390,6 +406,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-quantize", action="store_true", help="write the fp32 model")
     p.add_argument("--activations", choices=("quint8", "qint8"), default="quint8")
     p.add_argument("--calibrate-method", choices=("minmax", "entropy", "percentile"), default="minmax")
+    p.add_argument("--max-side", type=int, default=LocalFeatureConfig.max_side,
+                   help="calibration images are prepared as for a bundle built with this --max-side (default %(default)s)")
+    p.add_argument("--cnn-input", choices=CNN_INPUTS, default=CNN_INPUT,
+                   help="... and this --cnn-input (default %(default)s)")
     p.add_argument("--keep-fp32", metavar="PATH", help="also write the fp32 model here")
     p.add_argument("--threads", type=int, default=2, help="threads for the latency measurement (default 2)")
     p.add_argument("--report", metavar="PATH", help="write the export report (JSON) here")
@@ -426,6 +446,8 @@ def main(argv: list[str] | None = None) -> int:
         calibrate_method=args.calibrate_method,
         threads=args.threads,
         keep_fp32=args.keep_fp32,
+        max_side=args.max_side,
+        cnn_input_from=args.cnn_input,
     )
     if args.report:
         write_atomic(args.report, result.to_json() + "\n")

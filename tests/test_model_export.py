@@ -304,3 +304,30 @@ def test_efficientnet_pretrained_recognises_ukbench_objects(ukbench_dir, effnet_
     acc_pre, acc_rand = nn_accuracy(pre), nn_accuracy(rand)
     assert acc_pre >= 0.75, acc_pre
     assert acc_pre > acc_rand, (acc_pre, acc_rand)
+
+
+def test_calibration_images_are_prepared_as_a_query_of_the_build(tmp_path):
+    """int8 ranges are calibrated on what the runtime feeds the CNN: by default the build's feature image
+    (format 1.6, ``cnn_input=feature_image``), not a resize of the whole frame."""
+    from vforest.builder.export import calibration_input
+    from vforest.sdk.features import prepare_image
+
+    rng = np.random.default_rng(0)
+    frame = cv2.GaussianBlur(rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8), (0, 0), 3)
+    frame[:, ::7] = 255  # fine detail that the two resize chains keep differently
+    path = tmp_path / "frame.jpg"
+    cv2.imwrite(str(path), frame)
+    d = ModelDescriptor(architecture="vgg16", weights="x", input_size=64, mean=(0.0, 0.0, 0.0), std=(1.0, 1.0, 1.0),
+                        pooling="gem", output_dim=8, quantization="fp32", onnx_sha256="")
+    runtime = cnn_input(prepare_image(str(path), 640, "feature_image").cnn_image, d)
+    np.testing.assert_array_equal(calibration_input(str(path), d, 640, "feature_image"), runtime)
+    whole = cnn_input(load_image(str(path)), d)
+    np.testing.assert_array_equal(calibration_input(str(path), d, 640, "frame"), whole)
+    assert not np.array_equal(runtime, whole)
+
+
+def test_export_refuses_unknown_calibration_settings(tmp_path, calib_images):
+    with pytest.raises(ExportError, match="cnn input"):
+        export_model("vgg16", tmp_path / "m.onnx", random_init_seed=0, calibration_images=calib_images, cnn_input_from="crop")
+    with pytest.raises(ExportError, match="max_side"):
+        export_model("vgg16", tmp_path / "m.onnx", random_init_seed=0, calibration_images=calib_images, max_side=4)
