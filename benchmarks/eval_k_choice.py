@@ -5,7 +5,7 @@
 
 Every bundle goes through ``evaluate_searches`` (``Index.describe`` once per query, then ``Index.search`` with the
 SDK's defaults), the bundles interleaved query by query so the machine's drift hits all alike; ie_tower on its
-given and cross-clip protocols, any other dataset on its given one.  Per bundle: R@1, coverage at 95 % precision, ECE, the
+given and cross-clip protocols, any other dataset on its given one.  Per bundle: R@1, coverage at 95 % precision (and its 95 % bootstrap interval over the queries), ECE, the
 share answered at ``min_confidence=0.9`` and its precision, R@1 paired against the first bundle named (queries right
 only with it / only with the first, and whether that differs beyond chance),
 clusters visited, reach, and p50 of the search stage and of each of its parts (routing, descent, scoring, merge)
@@ -79,6 +79,7 @@ def main(argv=None) -> int:
                    "mb": round(out["bundle"]["size_bytes"] / 1e6, 1), "queries": out["n_queries"],
                    "recall_at_1": round(100 * out["recall@1"], 1),
                    "coverage_at_95": round(100 * out["precision_coverage"]["coverage_at_precision"]["0.95"], 1),
+                   "coverage_at_95_ci": "-".join(f"{100 * v:.1f}" for v in out["precision_coverage"]["coverage_at_precision_ci"]["0.95"]),
                    "ece": round(out["precision_coverage"]["ece"], 3),
                    **_at_confidence(out["precision_coverage"], 0.9),
                    "clusters_visited": round(out["query"]["mean_clusters_visited"], 2),
