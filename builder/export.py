@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from vforest.format.atomic import write_atomic
-from vforest.format.model import ModelDescriptor
-from vforest.format.model import LocalFeatureConfig
-from vforest.sdk.features import ImageError, cnn_input, prepare_image
+from vforest.format.model import LocalFeatureConfig, ModelDescriptor
+from vforest.sdk import features as _features
+from vforest.sdk.features import ImageError, prepare_image
 
 from .backbones import ARCHITECTURES, POOLINGS, BackboneError, build_descriptor_net
 from .extract import CNN_INPUT, CNN_INPUTS
@@ -221,10 +221,10 @@ def descriptor_agreement(ref: np.ndarray, test: np.ndarray) -> dict:
     return out
 
 
-def calibration_input(image, descriptor: ModelDescriptor, max_side: int, cnn_input_from: str) -> np.ndarray:
+def calibration_input(image, descriptor: ModelDescriptor, max_side: int, cnn_input: str) -> np.ndarray:
     """(1, 3, S, S) network input of one calibration image: what ``Index.describe`` feeds the CNN for a query of a
-    bundle built with ``max_side`` and ``cnn_input`` ``cnn_input_from``."""
-    return cnn_input(prepare_image(image, int(max_side), cnn_input_from).cnn_image, descriptor)
+    bundle built with ``max_side`` and ``cnn_input``."""
+    return _features.cnn_input(prepare_image(image, int(max_side), cnn_input).cnn_image, descriptor)
 
 
 def export_model(
@@ -247,7 +247,7 @@ def export_model(
     keep_fp32: str | os.PathLike | None = None,
     evaluate: bool = True,
     max_side: int = LocalFeatureConfig.max_side,
-    cnn_input_from: str = CNN_INPUT,
+    cnn_input: str = CNN_INPUT,
 ) -> ExportResult:
     """Export `arch` with `pooling` in the graph to ONNX at `out_path` (int8 QDQ unless quantize=False).
 
@@ -255,8 +255,8 @@ def export_model(
     folder; at most ``max_calibration_images`` of them, spread evenly, are used;
     they calibrate the int8 ranges and are used to report fp32 vs int8 agreement
     (cosine of the raw descriptors) and latencies (batch 1, ``threads`` intra-op threads).
-    Each is prepared as a bundle built with ``max_side`` and ``cnn_input_from`` (the build's
-    ``cnn_input``; defaults: the build's) prepares a query (:func:`calibration_input`).
+    Each is prepared as the runtime prepares a query of a bundle built with ``max_side`` and
+    ``cnn_input`` (defaults: the build's; :func:`calibration_input`).
     """
     t_start = time.perf_counter()
     if arch not in ARCHITECTURES:
@@ -274,8 +274,8 @@ def export_model(
         raise ExportError(f"the calibration sample needs at least 1 image, got {max_calibration_images}")
     if quantize and not calibration_images:
         raise ExportError("int8 quantisation needs calibration images (--calibration-images DIR), or pass --no-quantize")
-    if cnn_input_from not in CNN_INPUTS:
-        raise ExportError(f"unknown cnn input {cnn_input_from!r}; use one of {', '.join(CNN_INPUTS)}")
+    if cnn_input not in CNN_INPUTS:
+        raise ExportError(f"unknown cnn_input {cnn_input!r}; use one of {', '.join(CNN_INPUTS)}")
     if isinstance(max_side, bool) or not isinstance(max_side, int) or not 16 <= max_side <= 16384:
         raise ExportError(f"max_side must be in 16..16384 pixels, got {max_side!r}")
 
@@ -310,7 +310,7 @@ def export_model(
     inputs, used, skipped = [], [], []
     for item in sample:
         try:
-            inputs.append(calibration_input(item, provisional, max_side, cnn_input_from))
+            inputs.append(calibration_input(item, provisional, max_side, cnn_input))
             used.append(os.fspath(item) if not isinstance(item, np.ndarray) else "<array>")
         except ImageError as exc:
             skipped.append(str(exc))
@@ -328,7 +328,7 @@ def export_model(
         "output_dim": built.output_dim,
         "onnx_opset": ONNX_OPSET,
         "calibration": {"requested": len(calibration_images), "used": len(inputs), "skipped": skipped,
-                        "files": used, "max_side": int(max_side), "cnn_input": cnn_input_from},
+                        "files": used, "max_side": int(max_side), "cnn_input": cnn_input},
     }
 
     with tempfile.TemporaryDirectory(prefix="vforest-export-") as tmp:
@@ -447,7 +447,7 @@ def main(argv: list[str] | None = None) -> int:
         threads=args.threads,
         keep_fp32=args.keep_fp32,
         max_side=args.max_side,
-        cnn_input_from=args.cnn_input,
+        cnn_input=args.cnn_input,
     )
     if args.report:
         write_atomic(args.report, result.to_json() + "\n")

@@ -327,7 +327,7 @@ def test_calibration_images_are_prepared_as_a_query_of_the_build(tmp_path):
 
 
 def test_export_refuses_unknown_calibration_settings(tmp_path, calib_images):
-    with pytest.raises(ExportError, match="cnn input"):
-        export_model("vgg16", tmp_path / "m.onnx", random_init_seed=0, calibration_images=calib_images, cnn_input_from="crop")
+    with pytest.raises(ExportError, match="cnn_input"):
+        export_model("vgg16", tmp_path / "m.onnx", random_init_seed=0, calibration_images=calib_images, cnn_input="crop")
     with pytest.raises(ExportError, match="max_side"):
         export_model("vgg16", tmp_path / "m.onnx", random_init_seed=0, calibration_images=calib_images, max_side=4)
