@@ -50,16 +50,12 @@ def inputs(cnn: np.ndarray, agg: np.ndarray) -> list[tuple[str, np.ndarray]]:
 def check_partition(labels: np.ndarray, cnn: np.ndarray, agg: np.ndarray, places: list[str], walks: list,
                     held: np.ndarray) -> dict:
     """The build's routing self-check (``routing_fit``) on one partition, routed by both signals."""
-    from vforest.builder.routing_fit import fit_auto, route_samples, self_check
+    from vforest.builder.routing_fit import fit_auto, partition_layout, route_samples, self_check
     from vforest.sdk.routing import ImageRouter
 
     labels = np.unique(labels, return_inverse=True)[1]  # empty clusters dropped, as the build does
-    k = int(labels.max()) + 1
-    order = np.lexsort((np.arange(labels.size), labels))
-    pos = np.empty_like(order)
-    pos[order] = np.arange(order.size)
-    sizes = np.bincount(labels, minlength=k)
-    starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    order, pos, sizes, starts = partition_layout(labels)
+    k = sizes.size
     router = ImageRouter(starts, [(cnn[order], "l2"), (agg[order], "cos")])
     pl = [places[i] for i in order]
     wl = [walks[i] for i in order]
@@ -68,10 +64,13 @@ def check_partition(labels: np.ndarray, cnn: np.ndarray, agg: np.ndarray, places
     auto_images, max_visit = fit_auto(samples, k)
     check = self_check(samples, auto_images, max_visit)
     image_cluster = np.repeat(np.arange(k), sizes)
+    clusters_of_place: dict = {}
+    for p, c in zip(places, labels):
+        clusters_of_place.setdefault(p, set()).add(int(c))
     ok = [s for s in samples if s.right_rank is not None]
     row = {"k": k, "smallest": int(sizes.min()), "largest": int(sizes.max()),
-           "places_split": int(sum(len({int(labels[i]) for i in range(len(places)) if places[i] == p}) > 1 for p in set(places))),
-           "places": len(set(places)), "queries": check.get("queries", 0)}
+           "places_split": sum(len(c) > 1 for c in clusters_of_place.values()),
+           "places": len(clusters_of_place), "queries": check.get("queries", 0)}
     if not ok:
         row["reason"] = check.get("reason", "no held-out frame has another image of its place")
         return row

@@ -8,6 +8,7 @@ Writes ``benchmarks/results/{out-name}.{json,md}`` with the date and the load av
 
 from __future__ import annotations
 
+import argparse
 import datetime as dt
 import json
 import os
@@ -22,16 +23,11 @@ def main(argv=None) -> int:
     import eval_routing as E
     from vforest.builder.datasets import load_dataset
 
-    argv = list(sys.argv[1:] if argv is None else argv)
-    out_name = "reach_compare"
-    if "--out-name" in argv:
-        i = argv.index("--out-name")
-        if i + 1 >= len(argv):
-            sys.exit("--out-name needs a name")
-        out_name = argv[i + 1]
-        del argv[i:i + 2]
-    if not argv:
-        sys.exit(__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bundles", nargs="+", help="NAME=PATH")
+    ap.add_argument("--out-name", default="reach_compare")
+    args = ap.parse_args(argv)
+    argv, out_name = args.bundles, args.out_name
     started, load0 = dt.datetime.now().isoformat(timespec="seconds"), os.getloadavg()[0]
     data = os.environ.get("VFOREST_DATA", str(HERE.parent.parent / "shared" / "datasets"))
     cache: dict = {}

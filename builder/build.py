@@ -56,7 +56,7 @@ from vforest.format.model import (
 
 from .decompose import ALGORITHMS, run_decomposition
 from .errors import BuildError
-from .extract import (CNN_INPUT, CNN_INPUTS, DEFAULT_FEATURES, FEATURE_KINDS, SKIP_KINDS, Issue, collect_inputs, extract_all,
+from .extract import (CNN_INPUT, CNN_INPUTS, DEFAULT_FEATURES, MAX_SIDE_RANGE, FEATURE_KINDS, SKIP_KINDS, Issue, collect_inputs, extract_all,
                       load_model, local_feature_config)
 from .globaldesc import apply_global_config, learn_global_config
 from .routing_fit import AUTO_REACH
@@ -160,7 +160,8 @@ class BuildConfig:
         deepest = self.depth if isinstance(self.depth, int) else max(max(c) for c in DEPTH_CANDIDATES.values())
         need(self.branching ** deepest <= 4_000_000, f"branching**depth = {self.branching ** deepest} words per tree is too many (max 4,000,000)")
         need(self.max_features is None or (isinstance(self.max_features, int) and 1 <= self.max_features <= 100_000), f"max_features must be in 1..100000, got {self.max_features!r}")
-        need(self.max_side is None or (isinstance(self.max_side, int) and 16 <= self.max_side <= 16384), f"max_side must be in 16..16384 pixels, got {self.max_side!r}")
+        need(self.max_side is None or (isinstance(self.max_side, int) and MAX_SIDE_RANGE[0] <= self.max_side <= MAX_SIDE_RANGE[1]),
+             f"max_side must be in {MAX_SIDE_RANGE[0]}..{MAX_SIDE_RANGE[1]} pixels, got {self.max_side!r}")
         need(isinstance(self.workers, int) and 1 <= self.workers <= 256, f"workers must be in 1..256, got {self.workers!r}")
         need(self.max_train_descriptors >= 1, "max_train_descriptors must be >= 1")
         need(1 <= self.k_min <= self.k_max and self.k_step >= 1, f"bad auto-k range k_min={self.k_min} k_max={self.k_max} k_step={self.k_step}")

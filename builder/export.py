@@ -26,11 +26,11 @@ import numpy as np
 
 from vforest.format.atomic import write_atomic
 from vforest.format.model import LocalFeatureConfig, ModelDescriptor
-from vforest.sdk import features as _features
 from vforest.sdk.features import ImageError, prepare_image
+from vforest.sdk.features import cnn_input as network_input
 
 from .backbones import ARCHITECTURES, POOLINGS, BackboneError, build_descriptor_net
-from .extract import CNN_INPUT, CNN_INPUTS
+from .extract import CNN_INPUT, CNN_INPUTS, MAX_SIDE_RANGE
 from .quantize import QUANTIZATION_LABEL, quantize_int8
 
 METADATA_KEY = "vforest.model"
@@ -224,7 +224,7 @@ def descriptor_agreement(ref: np.ndarray, test: np.ndarray) -> dict:
 def calibration_input(image, descriptor: ModelDescriptor, max_side: int, cnn_input: str) -> np.ndarray:
     """(1, 3, S, S) network input of one calibration image: what ``Index.describe`` feeds the CNN for a query of a
     bundle built with ``max_side`` and ``cnn_input``."""
-    return _features.cnn_input(prepare_image(image, int(max_side), cnn_input).cnn_image, descriptor)
+    return network_input(prepare_image(image, int(max_side), cnn_input).cnn_image, descriptor)
 
 
 def export_model(
@@ -276,8 +276,9 @@ def export_model(
         raise ExportError("int8 quantisation needs calibration images (--calibration-images DIR), or pass --no-quantize")
     if cnn_input not in CNN_INPUTS:
         raise ExportError(f"unknown cnn_input {cnn_input!r}; use one of {', '.join(CNN_INPUTS)}")
-    if isinstance(max_side, bool) or not isinstance(max_side, int) or not 16 <= max_side <= 16384:
-        raise ExportError(f"max_side must be in 16..16384 pixels, got {max_side!r}")
+    lo, hi = MAX_SIDE_RANGE
+    if isinstance(max_side, bool) or not isinstance(max_side, int) or not lo <= max_side <= hi:
+        raise ExportError(f"max_side must be in {lo}..{hi} pixels, got {max_side!r}")
 
     try:
         built = build_descriptor_net(

@@ -304,6 +304,7 @@ DEFAULT_FEATURES = "orb"  # more accurate in time at every latency budget measur
 # what the CNN input is resized from (format 1.6, SPEC.md §3.8): "feature_image" decodes a JPEG reduced and resizes
 # the image the local features run on, cheaper than resizing the frame (benchmarks/results/query_cnn_input.md)
 CNN_INPUT = "feature_image"
+MAX_SIDE_RANGE = (16, 16384)  # the --max-side values a build (and export-model's calibration) accepts, in pixels
 #: per-kind defaults of the settings a build leaves unset (chosen by benchmarks/sweep_features.py)
 FEATURE_DEFAULTS = {
     "rootsift": {"max_features": 1000, "max_side": 640},

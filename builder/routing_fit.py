@@ -127,18 +127,25 @@ def self_check(samples: Sequence[RouteSample], auto_images: int, max_visit: int)
     }
 
 
-def partition_reach(x: np.ndarray, labels: np.ndarray, places: Sequence[str], held_out: Sequence[int], *,
-                    distance: str = "l2", target: float = AUTO_REACH) -> dict:
-    """The routing self-check of one partition of the gallery, with the CNN descriptor alone (the local aggregate is
-    trained later, on the chosen partition): reach@1, the fitted "auto" rule, and the clusters and images a query
-    searches under it.  ``x``, ``labels``, ``places`` in input order; ``held_out`` input indices."""
+def partition_layout(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A partition laid out as a bundle lays out its images (by cluster, then input order): ``order`` (bundle
+    position -> input index), ``pos`` (input index -> bundle position), cluster ``sizes`` and ``starts`` (k + 1,)."""
     labels = np.asarray(labels, np.int64)
     k = int(labels.max()) + 1 if labels.size else 1
     order = np.lexsort((np.arange(labels.size), labels))
     pos = np.empty_like(order)
     pos[order] = np.arange(order.size)
     sizes = np.bincount(labels, minlength=k)
-    starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    return order, pos, sizes, np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+
+
+def partition_reach(x: np.ndarray, labels: np.ndarray, places: Sequence[str], held_out: Sequence[int], *,
+                    distance: str = "l2", target: float = AUTO_REACH) -> dict:
+    """The routing self-check of one partition of the gallery, with the CNN descriptor alone (the local aggregate is
+    trained later, on the chosen partition): reach@1, the fitted "auto" rule, and the clusters and images a query
+    searches under it.  ``x``, ``labels``, ``places`` in input order; ``held_out`` input indices."""
+    order, pos, sizes, starts = partition_layout(labels)
+    k = sizes.size
     router = ImageRouter(starts, [(np.asarray(x, np.float32)[order], "l1" if distance == "l1" else "l2")])
     samples = route_samples(router, [places[int(i)] for i in order], [int(pos[int(i)]) for i in held_out])
     auto_images, max_visit = fit_auto(samples, k, target=target)
