@@ -172,6 +172,10 @@ def resize_max_side(img: np.ndarray, max_side: int) -> tuple[np.ndarray, float]:
     return out, scale
 
 
+class FeatureConfigError(ValueError):
+    """A local-feature config the extractors cannot honour (unknown kind, settings of another kind)."""
+
+
 @dataclass(frozen=True)
 class PreparedImage:
     """One image as both describers take it (:func:`prepare_image`)."""
@@ -188,15 +192,12 @@ def prepare_image(image: ImageInput, max_side: int, cnn_input: str = "frame") ->
     "feature_image": a JPEG may be decoded reduced (its longer side still >= ``max_side``) and the CNN resizes
     the feature image."""
     if cnn_input not in CNN_INPUTS:
-        raise ValueError(f"cnn_input {cnn_input!r} is not one of {', '.join(CNN_INPUTS)}")
+        raise FeatureConfigError(f"cnn_input {cnn_input!r} is not one of {', '.join(CNN_INPUTS)}")
     from_features = cnn_input == "feature_image"
     frame = load_image(image, keep_side=int(max_side) if from_features else None)
     small, scale = resize_max_side(frame, int(max_side))
     return PreparedImage(frame, small, float(scale), small if from_features else frame)
 
-
-class FeatureConfigError(ValueError):
-    """A local-feature config the extractors cannot honour (unknown kind, settings of another kind)."""
 
 
 def _checked(config: LocalFeatureConfig, kind: str) -> LocalFeatureConfig:

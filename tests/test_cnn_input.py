@@ -20,7 +20,7 @@ from vforest.builder.errors import BuildError
 from vforest.format import CorruptBundleError, InvalidContentError, open_bundle, write_bundle
 from vforest.format.testing import BundleParts, make_synthetic_content
 from vforest.sdk import Index
-from vforest.sdk.features import jpeg_reduction, load_image, prepare_image, resize_max_side
+from vforest.sdk.features import FeatureConfigError, jpeg_reduction, load_image, prepare_image, resize_max_side
 
 from test_builder_build import _texture, write_csv
 
@@ -96,7 +96,7 @@ def test_prepare_image_frame_is_the_behaviour_before_format_1_6(tmp_path):
     fi = prepare_image(p, 150, "feature_image")
     assert fi.frame.shape == (150, 200, 3) and fi.feature_image.shape == small.shape == (112, 150, 3)
     assert fi.cnn_image is fi.feature_image and fi.scale == pytest.approx(150 / 200)
-    with pytest.raises(ValueError, match="cnn_input 'gpu'"):
+    with pytest.raises(FeatureConfigError, match="cnn_input 'gpu'"):
         prepare_image(p, 150, "gpu")
 
 
