@@ -31,6 +31,7 @@ import numpy as np
 __all__ = [
     "GEOMETRIC_MODELS",
     "VerifyConfig",
+    "VerifyConfigError",
     "VerifyQuery",
     "HitVerification",
     "Verification",
@@ -43,6 +44,10 @@ __all__ = [
 
 GEOMETRIC_MODELS = ("homography", "fundamental")
 _METHODS = {"magsac": cv2.USAC_MAGSAC, "accurate": cv2.USAC_ACCURATE, "default": cv2.USAC_DEFAULT, "fast": cv2.USAC_FAST}
+
+
+class VerifyConfigError(ValueError):
+    """Verification settings the verifier cannot honour (unknown model or method, a bad count or threshold)."""
 
 
 @dataclass(frozen=True)
@@ -62,15 +67,27 @@ class VerifyConfig:
 
     def validate(self) -> None:
         if self.model not in GEOMETRIC_MODELS:
-            raise ValueError(f"unknown geometric model {self.model!r}; use one of {', '.join(GEOMETRIC_MODELS)}")
+            raise VerifyConfigError(f"unknown geometric model {self.model!r}; use one of {', '.join(GEOMETRIC_MODELS)}")
         if self.method not in _METHODS:
-            raise ValueError(f"unknown USAC method {self.method!r}; use one of {', '.join(_METHODS)}")
-        if not (isinstance(self.top_n, int) and self.top_n >= 0):
-            raise ValueError(f"top_n must be an integer >= 0, got {self.top_n!r}")
-        if not (self.threshold_px > 0 and math.isfinite(self.threshold_px)):
-            raise ValueError(f"threshold_px must be a positive number, got {self.threshold_px!r}")
-        if self.min_tentative < 4 or self.max_pairs_per_word < 1 or self.max_iters < 1:
-            raise ValueError("min_tentative must be >= 4, max_pairs_per_word and max_iters >= 1")
+            raise VerifyConfigError(f"unknown USAC method {self.method!r}; use one of {', '.join(_METHODS)}")
+        if not (_is_int(self.top_n) and self.top_n >= 0):
+            raise VerifyConfigError(f"top_n must be an integer >= 0, got {self.top_n!r}")
+        if not (_is_number(self.threshold_px) and self.threshold_px > 0 and math.isfinite(self.threshold_px)):
+            raise VerifyConfigError(f"threshold_px must be a positive number, got {self.threshold_px!r}")
+        counts = (self.min_tentative, self.max_pairs_per_word, self.max_iters, self.min_inliers)
+        if not all(_is_int(c) for c in counts) or self.min_tentative < 4 or min(counts[1:]) < 1:
+            raise VerifyConfigError("min_tentative must be an integer >= 4; max_pairs_per_word, max_iters and "
+                                    "min_inliers integers >= 1")
+        if not (_is_number(self.confidence) and 0.0 < self.confidence < 1.0):
+            raise VerifyConfigError(f"confidence must be a number in (0, 1), got {self.confidence!r}")
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)

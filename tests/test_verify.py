@@ -13,7 +13,8 @@ from vforest.builder.vocabulary import build_cluster_index, train_vocabulary_tre
 from vforest.format import open_bundle, write_bundle
 from vforest.format.testing import make_synthetic_content
 from vforest.sdk.features import SiftExtractor, load_image
-from vforest.sdk.verify import BundleGeometry, VerifyConfig, VerifyQuery, fit_model, tentative_matches, verify
+from vforest.sdk.verify import (BundleGeometry, VerifyConfig, VerifyConfigError, VerifyQuery, fit_model, tentative_matches,
+                                verify)
 from vforest.sdk.vocabulary import quantize
 from vforest.format.model import LocalFeatureConfig
 
@@ -130,15 +131,26 @@ def test_degenerate_point_sets_give_no_model():
     same = np.zeros((40, 2), np.float32)
     for cfg in (VerifyConfig(model="fundamental"), VerifyConfig(model="homography")):
         for a, b in ((line, line), (same, same), (line, same)):
-            m = fit_model(a, b, cfg)
-            assert m is None or m.dtype == bool
+            assert fit_model(a, b, cfg) is None
     assert fit_model(line[:3], line[:3], VerifyConfig()) is None
 
 
-def test_bad_config_is_refused():
-    for bad in (dict(model="affine"), dict(method="lmeds"), dict(threshold_px=0.0), dict(top_n=-1)):
-        with pytest.raises(ValueError):
-            VerifyConfig(**bad).validate()
+@pytest.mark.parametrize("bad, message", [
+    (dict(model="affine"), "unknown geometric model 'affine'"),
+    (dict(method="lmeds"), "unknown USAC method 'lmeds'"),
+    (dict(threshold_px=0.0), "threshold_px must be a positive number"),
+    (dict(threshold_px="4"), "threshold_px must be a positive number"),
+    (dict(top_n=-1), "top_n must be an integer >= 0"),
+    (dict(top_n=True), "top_n must be an integer >= 0"),
+    (dict(min_tentative=3), "min_tentative must be an integer >= 4"),
+    (dict(max_iters=2.5), "min_tentative must be an integer >= 4"),
+    (dict(min_inliers=0), "min_inliers integers >= 1"),
+    (dict(confidence=1.0), "confidence must be a number in \\(0, 1\\)"),
+])
+def test_bad_config_is_refused(bad, message):
+    with pytest.raises(VerifyConfigError, match=message):
+        VerifyConfig(**bad).validate()
+    VerifyConfig().validate()  # the defaults pass
 
 
 @pytest.mark.skipif(not UKBENCH.is_dir(), reason="ukbench_subset not found (../shared/datasets/ukbench_subset)")
