@@ -6,7 +6,7 @@ runtime runs on a query, so a gallery image described here and the same image de
 * codebook: k-means (scikit-learn ``MiniBatchKMeans``, k-means++, one init, seeded) on a seeded sample of
   at most ``max_train_descriptors`` rows drawn from every image; ``bits-u8`` rows are unpacked to 0/1 first,
   so the codebook lives in bit space.  Mini-batch rather than full ``KMeans``: at the default sample size it
-  is several times faster for a distortion within a few percent (measured in the report of issue 12).
+  is faster for a similar distortion (measured in the report of issue 12).
 * projection: the raw VLAD vectors of the gallery are PCA-whitened with :func:`globaldesc.pca_whitening`,
   the recipe the CNN descriptor uses: ``projection @ (v - mean)`` is the whitened vector, of dimension
   ``min(dim, rank)`` (so at most the gallery's size minus one).  Each eigenvalue is shrunk by ``shrink``

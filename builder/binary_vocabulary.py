@@ -38,7 +38,7 @@ def _majority(x: np.ndarray, key: np.ndarray, n_keys: int) -> tuple[np.ndarray, 
     A bit is set when more than half of the members have it (a tie clears it, as DBoW2 does).  The
     per-key bit sums are a sparse one-hot (keys x rows) times the unpacked bits, in chunks: scipy's
     sparse product is one pass over the bits (np.add.at / reduceat over many short groups are
-    10-50x slower here).
+    much slower).
     """
     import scipy.sparse as sp
 

@@ -111,7 +111,7 @@ class BuildConfig:
     embed_model: bool = True  # embed the ONNX bytes in the bundle
     zstd_level: int = 19
     verify_top_n: int = 10  # candidates verified per query (stored in the bundle; the SDK's default)
-    verify_threshold_px: float = 4.0  # USAC inlier threshold, pixels of the SIFT image
+    verify_threshold_px: float = 4.0  # USAC inlier threshold, pixels of the feature image
     self_test_queries: int = 300  # held-out gallery frames that fit fusion + confidence (0: do not fit)
     levels: tuple = ()  # place hierarchy level names, coarse to fine (e.g. ("site", "deck", "area")); () = flat places
     transit_pattern: str = DEFAULT_TRANSIT_PATTERN  # finest-level values where coarser levels may change (no transit column)
@@ -233,7 +233,7 @@ class BuildReport:
     geometry_bytes: int = 0  # stored bytes of the geometric records
     hierarchy: dict = field(default_factory=dict)  # place levels: names, values per level, transit images, walks
     level_calibration: dict = field(default_factory=dict)  # per-level reliability fitted on held-out gallery frames
-    routing: dict = field(default_factory=dict)  # the router's fit: aggregate, auto margin, self-check (routing_fit)
+    routing: dict = field(default_factory=dict)  # the router's fit: aggregate, fitted auto rule, self-check (routing_fit)
     depth: int = 0  # the trees' depth (config's, or chosen by --depth auto)
     depth_choice: dict = field(default_factory=dict)  # --depth auto: candidates, held-out R@1 per depth, rule (fit_depth)
 
@@ -878,7 +878,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="vocabulary tree depth (<= B^L words per tree); default auto: 4, or for orb 5 when held-out "
                         "gallery frames find their place measurably more often with it")
     p.add_argument("--features", choices=FEATURE_KINDS, default=None,
-                   help=f"local features: rootsift (float vocabulary tree) or orb (binary vocabulary tree); default {DEFAULT_FEATURES}")
+                   help=f"local features: rootsift (bundle kind sift with rootsift=True; float vocabulary tree) or orb "
+                        f"(kind orb; binary vocabulary tree); default {DEFAULT_FEATURES}")
     p.add_argument("--max-features", type=int, default=None, metavar="N", help="local features per image (default: the kind's)")
     p.add_argument("--max-side", type=int, default=None, metavar="PX", help="longer image side for local features (default: the kind's)")
     p.add_argument("--no-rootsift", action="store_true", help="rootsift only: plain SIFT descriptors")
@@ -886,8 +887,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--orb-levels", type=int, default=None, metavar="N", help="orb only: pyramid levels")
     p.add_argument("--orb-fast-threshold", type=int, default=None, metavar="T", help="orb only: FAST threshold")
     p.add_argument("--views", default=None, metavar="S0,S1,...",
-                   help="rootsift only: scale-space views SIFT runs on, e.g. 1,0.7071,0.5 (first 1, strictly decreasing, "
-                        "at most 4; each view keeps up to --max-features; default: one view)")
+                   help="rootsift only: scale-space views SIFT runs on (`view_scales`, SPEC §3.6), e.g. 1,0.7071,0.5 "
+                        "(first 1, strictly decreasing, at most 4; each view keeps up to --max-features; default: one view)")
     p.add_argument("--cnn-input", choices=CNN_INPUTS, default=None,
                    help=f"what the CNN input is resized from: feature_image (JPEGs decoded reduced; format 1.6) or frame "
                         f"(the full decode, as before 1.6); default {CNN_INPUT}")

@@ -1,4 +1,4 @@
-"""Fit the router from the gallery itself: the local aggregate, the "auto" visiting margin, and the self-check.
+"""Fit the router from the gallery itself: the local aggregate, the fitted auto rule ("auto" visiting), the self-check.
 
 Held-out gallery frames are routed with themselves excluded, through the runtime's own router
 (:class:`vforest.sdk.routing.ImageRouter`); a frame is *reached* at rank r when the r-th cluster of its route
@@ -7,7 +7,7 @@ holds another image of its place.  From their routes:
 * ``reach_at_1``: how often the first cluster holds the answer (the self-check, stored and printed);
 * ``auto_images``: the fewest best-ranked images whose clusters hold the answer for :data:`AUTO_REACH` of the
   frames that have one ("auto" visits those clusters), and ``auto_max_visit``, the most clusters that took;
-* the reach and mean clusters visited that this margin gives on the same frames.
+* the reach and mean clusters visited that this rule gives on the same frames.
 
 The frames keep their neighbours in the gallery (leave-one-out), so on a query set from new walks or a new
 camera the measured reach is lower: the self-check is an estimate, and the build says when it is weak.
@@ -192,12 +192,12 @@ def weak_routing_warning(check: dict, n_clusters: int) -> Optional[str]:
         return None
     r = check.get("reach_at_1")
     if r is not None and r < WEAK_REACH:
-        return (f"routing found the right cluster for {100 * r:.0f} % of self-test frames: use fewer clusters "
+        return (f"routing found the right cluster for {100 * r:.0f} % of self-check frames: use fewer clusters "
                 f"(--clusters) or visit more (--visit)")
     w = check.get("new_walk_reach_at_1")
     if w is not None and w < WEAK_REACH:
         return (f"for photos from walks not in the gallery, routing found the right cluster for {100 * w:.0f} % of "
-                f"self-test frames (their walk left out): use fewer clusters (--clusters) or visit more (--visit)")
+                f"self-check frames (their walk left out): use fewer clusters (--clusters) or visit more (--visit)")
     return None
 
 
@@ -226,10 +226,10 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
                 distance: str = "l2", auto_reach: float = AUTO_REACH, redundancy="auto",
                 walks: Optional[Sequence[Optional[str]]] = None) -> tuple[Routing, dict, list[np.ndarray]]:
     """The bundle's :class:`Routing` (images router; aggregate trained on ``local`` when ``with_aggregate``), the
-    report (aggregate size, redundancy curve, fitted margin, self-check) and each cluster's guests (bundle order;
+    report (aggregate size, redundancy curve, fitted auto rule, self-check) and each cluster's guests (bundle order;
     ``redundancy``: "auto" fits the neighbours per image (:mod:`.redundancy`), an int sets them, 0 adds none).
     With ``walks`` (bundle order) the self-check also routes the held-out frames with their walk left out
-    (:func:`new_walk_check`); the fitted margin stays the one from frames with only themselves left out."""
+    (:func:`new_walk_check`); the fitted auto rule stays the one from frames with only themselves left out."""
     agg: Optional[LocalAggregate] = None
     report: dict = {"router": "images", "held_out": len(held_out), "auto_reach_target": float(auto_reach)}
     signals = [np.asarray(image_descriptors, np.float32)]

@@ -146,7 +146,9 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="vforest sweep", description="Distortion / balance of k-means, k-means++ and mini-batch k-means over k (PNG + JSON).")
     p.add_argument("images", metavar="IMAGES")
     p.add_argument("--model", required=True, metavar="MODEL.onnx")
-    p.add_argument("--metadata", metavar="CSV", help="only the images this CSV lists (image,place,...)")
+    p.add_argument("--metadata", metavar="CSV",
+                   help="only the images this CSV lists (image,place,...); when a place has two or more images, each k "
+                        "also gets its routing reach, plotted, and the auto k is picked by it as --clusters auto does")
     p.add_argument("--preset", choices=PRESETS, default="compact")
     p.add_argument("--no-whiten", action="store_true")
     p.add_argument("--k-min", type=int, default=5)

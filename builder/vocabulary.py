@@ -243,7 +243,7 @@ def build_cluster_index(
     of zero-weight words are omitted: they cannot contribute to any score), sorted by
     image.  Norms are of the full tf-idf vectors.  ``score_mean``/``score_std`` keep their
     neutral values 0 and 1: no query reads them (SPEC.md).  ``keypoints[i]`` ((n_i, >=2) x, y in the
-    pixels SIFT ran on): also attach the cluster's geometric record
+    feature image's pixels): also attach the cluster's geometric record
     (:func:`vforest.format.geometry.make_cluster_geometry`), from the same quantisation.
     """
     n_img = len(image_descriptors)

@@ -4,7 +4,7 @@ One implementation of the record's invariants, used by the builder (:func:`make_
 the writer (:func:`encode_words`) and the reader (:func:`decode_words`, :func:`check_geometry`).
 Layout 1 (SPEC.md section 3.2):
 
-* positions: ``uint16`` x, y in units of ``1 / units_per_pixel`` pixels of the image SIFT ran on (longer
+* positions: ``uint16`` x, y in units of ``1 / units_per_pixel`` pixels of the feature image (longer
   side at most ``LocalFeatureConfig.max_side``), rounded to nearest: at most ``0.5 / units_per_pixel`` px
   off (1/16 px at the default 8 units per pixel);
 * words: the leaf word of each feature in its cluster's vocabulary tree.  Inside an image the features are
@@ -45,7 +45,7 @@ def make_cluster_geometry(
     units_per_pixel: int,
     block_images: int = DEFAULT_BLOCK_IMAGES,
 ) -> ClusterGeometry:
-    """Quantise one cluster's images: ``keypoints[i]`` (n_i, >=2) x, y in the SIFT image's pixels, ``words[i]``
+    """Quantise one cluster's images: ``keypoints[i]`` (n_i, >=2) x, y in the feature image's pixels, ``words[i]``
     (n_i,) their leaf words.  Features are sorted per image by (word, y, x)."""
     if len(keypoints) != len(words):
         raise ValueError(f"{len(keypoints)} keypoint arrays but {len(words)} word arrays")

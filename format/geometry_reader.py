@@ -92,7 +92,7 @@ class GeometryView:
         return pts.astype(np.float32) / np.float32(self.units_per_pixel), words
 
     def image(self, local: int) -> tuple[np.ndarray, np.ndarray]:
-        """(points (m, 2) float32 in pixels of the SIFT image, words (m,) int32) of cluster-local image ``local``."""
+        """(points (m, 2) float32 in pixels of the feature image, words (m,) int32) of cluster-local image ``local``."""
         blk, a, z = self.locate(local)
         pts, words = self._block(blk)
         return pts[a:z].astype(np.float32) / np.float32(self.units_per_pixel), words[a:z]

@@ -36,7 +36,9 @@ class ModelDescriptor:
     """How to run the CNN that makes global descriptors."""
 
     architecture: str  # "vgg16" | "efficientnet-lite0"
-    weights: str  # "imagenet:<sha256 of checkpoint>" or "random-init:seed=<N>" (label it!)
+    # "efficientnet-lite0:imagenet" | "imagenet:<first 16 hex of the sha256>" | "unverified:<first 16 hex>"
+    # | "random-init:seed=<N>" (label it!)
+    weights: str
     input_size: int  # square input side in pixels, e.g. 224
     mean: tuple[float, float, float]  # per-channel, RGB, on the 0..255 scale
     std: tuple[float, float, float]  # input = (rgb - mean) / std
@@ -136,7 +138,7 @@ class ClusterGeometry:
     ``counts``; inside an image they are sorted by (word, y, x).
     """
 
-    units_per_pixel: int  # positions are uint16 in 1/units_per_pixel px of the image SIFT ran on
+    units_per_pixel: int  # positions are uint16 in 1/units_per_pixel px of the feature image
     counts: np.ndarray  # (image_count,) uint32
     points: np.ndarray  # (n_features, 2) uint16 x, y
     words: np.ndarray  # (n_features,) int32 leaf words of the cluster's tree
@@ -155,7 +157,7 @@ class VerificationModel:
     """Verification, fusion and confidence parameters fitted at build time (format >= 1.1)."""
 
     geometric_model: str  # "homography" | "fundamental"
-    threshold_px: float  # USAC inlier threshold in pixels of the SIFT image
+    threshold_px: float  # USAC inlier threshold in pixels of the feature image
     top_n: int  # candidates verified per query
     fusion_features: tuple[str, ...] = ()  # candidate features (logistic; coefficients[0] is the intercept)
     fusion_coefficients: tuple[float, ...] = ()

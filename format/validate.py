@@ -20,7 +20,7 @@ import numpy as np
 MAX_BRANCHING = 64
 #: Deepest vocabulary tree (levels below the root).
 MAX_DEPTH = 32
-#: Local feature kinds the SDK extracts, with their descriptor dimension.
+#: Upper bounds of LocalFeatureConfig.max_features and max_side (the kinds: LOCAL_FEATURE_KINDS below).
 MAX_LOCAL_FEATURES = 1 << 20
 MAX_LOCAL_SIDE = 1 << 15
 MAX_CNN_INPUT = 4096
@@ -356,7 +356,7 @@ def check_guest_images(images: np.ndarray, image_start: int, image_count: int, n
     return None
 
 
-#: local-feature kind -> (descriptor layout, descriptor_dim) it must have.
+#: Local feature kinds the SDK extracts -> (descriptor layout, descriptor_dim) they must have.
 LOCAL_FEATURE_KINDS = {"sift": ("float32", 128), "orb": ("bits-u8", 32)}
 #: descriptor layout -> vocabulary tree kind and the dtype of its node centres in a bundle.
 TREE_OF_LAYOUT = {"float32": ("float", "<f2"), "bits-u8": ("binary", "|u1")}

@@ -3,10 +3,10 @@
 Both are logistic models fitted at build time from the gallery itself (``vforest.builder.fit_verification``)
 and stored in the bundle (``VerificationModel``):
 
-* per verified candidate, ``P(same place) = sigmoid(b + w . f)`` with ``f`` = :data:`FUSION_FEATURES`.  The
-  interaction terms with the query's *evidence* ``e`` (how many keypoints it has, on a log scale, 0..1) let
-  the weights depend on it: with few keypoints inliers are noise and the global descriptor should count
-  more; with many, geometry decides;
+* per candidate given (an unverified one counts 0 inliers), ``P(same place) = sigmoid(b + w . f)`` with
+  ``f`` = :data:`FUSION_FEATURES`.  The interaction terms with the query's *evidence* ``e`` (how many keypoints
+  it has, on a log scale, 0..1) let the weights depend on it: with few keypoints inliers are noise and the
+  global descriptor should count more; with many, geometry decides;
 * places are scored by a noisy-or of their candidates' probabilities; the answer's confidence is
   ``sigmoid(c + v . a)`` with ``a`` = :data:`CONFIDENCE_FEATURES`, fitted on the correctness of held-out
   gallery answers, so that among answers with confidence >= c about a fraction c are right (on data like

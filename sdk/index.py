@@ -296,7 +296,7 @@ class Index:
         (:mod:`vforest.format.signing`; hashes the whole file once).
 
         The ONNX model is the one embedded in the bundle, or ``model_path`` when given
-        (for bundles built without ``--embed-model``).  Its sha256 must equal the
+        (for bundles built with ``--no-embed-model``).  Its sha256 must equal the
         bundle's ``model.onnx_sha256`` (else :class:`ModelMismatchError`).  ``threads``
         is the onnxruntime intra-op thread count; ``cache_bytes`` caps the bytes of decoded
         clusters the index keeps between queries (least recently used first out; a cluster
@@ -420,10 +420,12 @@ class Index:
         return self._filters.compile(where)
 
     def cache_stats(self) -> dict:
-        """The cluster cache: ``bytes`` held, ``cap``, ``entries``, ``hits``, ``misses`` (since open).
+        """The cluster cache: ``bytes`` held, ``cap``, ``entries``, ``hits``, ``misses`` (since open), and
+        ``compact_trees`` (whether cached trees use the compact float16 descent layout, chosen at open).
 
-        A miss decodes the cluster (zstd) and builds its descent tables, roughly 15 ms for a
-        10^4-word tree; raise ``Index.open(cache_bytes=...)`` when misses dominate."""
+        A miss decodes the cluster (zstd) and builds its descent tables, far slower than a hit (misses
+        against search times: benchmarks/results/postings_narrow.md); raise ``Index.open(cache_bytes=...)``
+        when misses dominate."""
         return self._clusters.stats()
 
     def cost_model(self) -> dict:
@@ -441,7 +443,7 @@ class Index:
 
         ``image``: a path or a numpy array (grey, BGR, BGRA; uint8, uint16 or float in [0, 1]; any
         size).  ``visit``: clusters searched, best first: a number, or ``"auto"`` (the default on
-        bundles with fitted routing, format >= 1.2: the router's fitted margin decides, and
+        bundles with fitted routing, format >= 1.2: the bundle's fitted auto rule decides, and
         ``result.visit_reason`` says why; older bundles default to 3, or with ``budget_ms`` as many as
         fit).  ``budget_ms`` caps every choice.  ``budget_ms``: the answer is returned by this
         deadline, counted from the call, with the best ranking found so far.  ``metric``: BoW
@@ -449,7 +451,8 @@ class Index:
         indices never to return; the place vote is taken over the remaining hits.
         ``global_weight``: weight of the global descriptor in the merge (default 0.75; 0 = BoW
         alone).  ``verify``: candidates verified geometrically, in rank order, within the budget
-        (default: the bundle's fitted top-N; 0 turns verification off).  ``min_confidence``: answer
+        (it replaces ``VerificationModel.top_n``, the bundle's fitted top-N and the default, for this
+        query; 0 turns verification off).  ``min_confidence``: answer
         ``place=None`` ("not sure", with ``not_sure_reason``) when the confidence is below it.
         ``stop_confidence``: "auto" visiting stops before its last cluster once the answer is verified
         with a calibrated confidence at least this, and visits one cluster more when nothing is verified
@@ -490,7 +493,7 @@ class Index:
                where: Optional[Mapping] = None, stop_confidence: Optional[float] = None) -> QueryResult:
         """Stages 2-6 for features from :meth:`describe` (same keywords as :meth:`query`).
 
-        ``verify_config`` replaces the bundle's verification settings (``verify`` still sets top-N);
+        ``verify_config`` replaces the bundle's verification settings (``verify`` still sets its ``top_n``);
         ``fuse=False`` keeps the merged order and vote (the builder's self-test uses both).
 
         ``budget_ms`` counts from when :meth:`describe` began, so describing and searching are one
@@ -641,7 +644,7 @@ class Index:
         if router is None:
             return Route(order=order, scores=scores)
         n_auto = auto_visit_count(scores[order], kth_best(routed.image_scores, routing.auto_images), routing.auto_max_visit)
-        if routing.auto_images >= self._n_images:  # the build had nothing to fit a margin on (SPEC.md §3.5)
+        if routing.auto_images >= self._n_images:  # the build had nothing to fit the auto rule on (SPEC.md §3.5)
             why = (f"auto: the {n_auto} nearest cluster(s) (no fitted margin: the build had no held-out frame "
                    f"with another image of its place)")
         else:
@@ -783,7 +786,7 @@ class Index:
         """Stage 5: geometric verification of the top candidates, in rank order, while the budget lasts."""
         if self._geometry is None:
             return None, ("this bundle has no geometric records (format 1.0): answers are not verified; "
-                          "rebuild it with vforest >= 0.2 (bundle format 1.1) to verify them")
+                          "rebuild it with this version of vforest (bundle format 1.1 or later) to verify them")
         if config.top_n == 0:
             return None, "verification is off (verify=0)"
         if features.n_keypoints == 0:

@@ -1,12 +1,14 @@
 """The typed values that flow between the stages of one query.
 
-    describe(image)            -> QueryFeatures
-    route(features)            -> Route
-    search_clusters(...)       -> ClusterSearch
-    merge(search)              -> Candidates
-    answer(candidates)         -> QueryResult
+    describe  image -> QueryFeatures
+    route     QueryFeatures -> Route
+    visit     Route -> ClusterSearch
+    merge     ClusterSearch -> Candidates
+    verify    Candidates -> Verification (vforest.sdk.verify)
+    answer    Candidates -> QueryResult (vforest.sdk.result)
 
-Each stage of :class:`vforest.sdk.Index` takes one of these and returns the next.
+The stages are :class:`vforest.sdk.Index`'s (its module docstring describes each); each takes one of these and
+returns the next.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ __all__ = [
 ]
 
 DEFAULT_VISIT = 3  # clusters a query visits on a bundle without fitted routing, when neither `visit` nor `budget_ms` is given
-AUTO = "auto"  # visit=AUTO: the router's margins decide (bundles with fitted routing, format >= 1.2; their default)
+AUTO = "auto"  # visit=AUTO: the fitted auto rule decides (bundles with fitted routing, format >= 1.2; their default)
 # "auto" stops visiting once the answer is verified and its calibrated confidence is at least this, and visits one
 # cluster more when nothing is verified (a probability, so one value means the same on every bundle; 1.0: neither)
 DEFAULT_STOP_CONFIDENCE = 0.9
@@ -116,7 +118,7 @@ def visit_arg(text: str) -> Union[int, str]:
         raise argparse.ArgumentTypeError(f"must be a positive integer or {AUTO!r}, got {text!r}") from None
 
 
-VISIT_HELP = ("clusters each query visits, best first: a number, or 'auto' (the router's fitted margins decide; "
+VISIT_HELP = ("clusters each query visits, best first: a number, or 'auto' (the bundle's fitted auto rule decides; "
               "the default for bundles with fitted routing; older bundles default to 3)")
 
 
@@ -124,8 +126,8 @@ VISIT_HELP = ("clusters each query visits, best first: a number, or 'auto' (the 
 class SearchOptions:
     """The keyword arguments of :meth:`Index.search`, checked once.
 
-    ``visit``: clusters the query visits, nearest first: a number, or ``"auto"`` (the router's own
-    margins decide; the default on bundles with fitted routing).  Bundles without it default to 3, or
+    ``visit``: clusters the query visits, nearest first: a number, or ``"auto"`` (the bundle's fitted
+    auto rule decides; the default on bundles with fitted routing).  Bundles without it default to 3, or
     every cluster with a ``budget_ms``, which then decides how many fit.  ``global_weight``: weight of the
     global-descriptor term in the merge (0 ranks by BoW alone).
     """

@@ -1,5 +1,6 @@
-"""The routing distance between global descriptors and cluster centroids: one implementation,
-used by the runtime's router and by the builder's decomposition."""
+"""Routing: the distance between global descriptors and cluster centroids, and the "images" router, which ranks
+clusters by their best database images (SPEC.md §3.5).  One implementation, used by the runtime and by the builder
+(its decomposition and routing fit)."""
 
 from __future__ import annotations
 
@@ -45,7 +46,8 @@ def nearest_first(distances: np.ndarray) -> np.ndarray:
 # ---------------------------------------------------------------------------------------- image routing
 # The "images" router (format >= 1.2, SPEC.md §3.5): rank the database images by each routing signal (the CNN
 # descriptor, the local aggregate), fuse the signals by their own evidence, and visit the clusters of the
-# best-ranked images first.  Cheaper and more robust than the nearest centroid: one small matrix product.
+# best-ranked images first.  More robust than the nearest centroid, at the cost of one matrix product per signal
+# over the database images.
 
 def image_similarities(query: np.ndarray, images: np.ndarray, kind: str, image_sq_norms: np.ndarray | None = None) -> np.ndarray:
     """(n,) float32 similarity (higher = nearer) of one query descriptor to every database image.

@@ -5,12 +5,13 @@ For each candidate, in rank order, while the query's budget lasts:
 1. tentative correspondences through shared visual words (Philbin et al. 2007, DBoW2's direct index):
    the query's words in the candidate's cluster (known after descent) against the candidate's stored
    words; a word shared by more than ``max_pairs_per_word`` (query x database) feature pairs is skipped
-   (bursts: repeated texture says nothing about position).  Features left unmatched are matched again
-   through the leaves' parent nodes (coarser words), so a match survives quantisation noise at the leaf;
+   (bursts: repeated texture says nothing about position).  With ``VerifyConfig.coarse`` (off by default),
+   features left unmatched are matched again through the leaves' parent nodes (coarser words), so a match
+   survives quantisation noise at the leaf;
 2. the pairs are made one-to-one (least ambiguous first);
-3. a robust model through OpenCV's USAC (MAGSAC++ by default): a homography or a fundamental matrix
-   (:class:`VerifyConfig`).  ``cv2.error`` (OpenCV 5's ``!model.empty()`` from ``findFundamentalMat``
-   on some point sets) counts as no model.
+3. a robust model through OpenCV's USAC (``USAC_FAST`` by default; ``VerifyConfig.method``): a homography
+   or a fundamental matrix (:class:`VerifyConfig`).  ``cv2.error`` (OpenCV 5's ``!model.empty()`` from
+   ``findFundamentalMat`` on some point sets) counts as no model.
 
 The inlier count means the same in every cluster, which is what makes it comparable across the trees of a
 forest.  numpy + OpenCV only.
@@ -52,11 +53,11 @@ class VerifyConfigError(ValueError):
 
 @dataclass(frozen=True)
 class VerifyConfig:
-    """How candidates are verified.  Defaults: see benchmarks/results/verify_*.md for the measurements."""
+    """How candidates are verified.  Defaults: see benchmarks/results/verify.md for the measurements."""
 
     top_n: int = 10  # candidates verified per query, in rank order
     model: str = "homography"  # "homography" | "fundamental"
-    threshold_px: float = 4.0  # inlier threshold, pixels of the SIFT image (longer side <= max_side)
+    threshold_px: float = 4.0  # inlier threshold, pixels of the feature image (longer side <= max_side)
     method: str = "fast"  # OpenCV USAC flavour: fast | magsac (MAGSAC++) | accurate | default
     max_iters: int = 300
     confidence: float = 0.999
@@ -94,9 +95,9 @@ def _is_number(v) -> bool:
 class VerifyQuery:
     """What verification needs of a query: its keypoints and, per visited cluster, their words there."""
 
-    points: np.ndarray  # (n, 2) float32 x, y in pixels of the image SIFT ran on
+    points: np.ndarray  # (n, 2) float32 x, y in pixels of the feature image
     words: Mapping[int, np.ndarray]  # cluster -> (n,) leaf words of the query's descriptors in that cluster's tree
-    scale: float = 1.0  # the SIFT image's side / the original photo's side (for drawing)
+    scale: float = 1.0  # the feature image's side / the original photo's side (for drawing)
 
 
 @dataclass(frozen=True)
@@ -120,7 +121,7 @@ class Verification:
     budget_exhausted: bool  # stopped before checking all of them
     ms: float
     model: str
-    query_scale: float = 1.0  # the query's SIFT image side / its original side
+    query_scale: float = 1.0  # the query's feature image side / its original side
 
     @property
     def checked(self) -> int:

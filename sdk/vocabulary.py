@@ -46,9 +46,9 @@ def _widen_cv2(a: np.ndarray) -> np.ndarray:
 def _pick_widen():
     """float16 -> float32 for the gathered child blocks.
 
-    numpy's cast is scalar code (about 1.2 ms per 10^6 values here); OpenCV converts with SIMD
-    (about 0.3 ms), so gathering float16 and widening costs the same as gathering a float32
-    copy, and a cached tree needs no float32 copy of its centres.  Used only after checking,
+    numpy's cast is scalar code; OpenCV converts with SIMD, several times faster, so gathering
+    float16 and widening costs about what gathering a float32 copy does, and a cached tree needs
+    no float32 copy of its centres.  Used only after checking,
     on this machine's OpenCV, that it is exact (x + 0 in float32 is x) for every float16 bit
     pattern class that occurs (normal, subnormal, zero, large).
     """
@@ -91,7 +91,7 @@ def _build_tables(tree: VocabularyTree, compact: bool) -> _Tables:
       Fastest descent; costs a float32 copy of the centres (5.6 MB for 10^4 words x 128-D).
     * ``compact=True``: the tree's own array (float16 in a bundle, not copied), viewed as one
       opaque item per row so a gather copies whole rows; each level widens only the gathered
-      block to float32.  Half the memory, about 0.15 ms more per level for 600 descriptors.
+      block to float32.  Half the memory, for a slightly slower descent (the widening per level).
     """
     centres = np.asarray(tree.centres)
     children = np.asarray(tree.children)

@@ -454,7 +454,7 @@ class QueryTracer(RecordingFile):
             q_small = cv2.resize(bgr, (max(1, round(bgr.shape[1] * qf)), h), interpolation=cv2.INTER_AREA)
             d_small = cv2.resize(db, (max(1, round(db.shape[1] * df)), h), interpolation=cv2.INTER_AREA)
             canvas = np.concatenate([q_small, d_small], axis=1)
-            d_scale = min(1.0, max_side / float(max(db.shape[:2])))  # the SIFT image of the database photo
+            d_scale = min(1.0, max_side / float(max(db.shape[:2])))  # the feature image of the database photo
             qp = np.asarray(hv.query_inliers, np.float64) / q_scale * qf
             dp = np.asarray(hv.db_inliers, np.float64) / d_scale * df + [q_small.shape[1], 0.0]
             strips = np.stack([qp, dp], axis=1)[: self.max_keypoints]
