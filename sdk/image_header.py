@@ -156,6 +156,9 @@ def _bmp(b: memoryview) -> tuple[int, int]:
     return w, abs(h)  # a negative height is a top-down bitmap
 
 
+_TIFF_SIZE_TAGS = (256, 257, 258, 277, 322, 323)  # width, length, bits, samples, tile width, tile length
+
+
 def _tiff(b: memoryview) -> tuple[int, int]:
     e = "<" if bytes(b[:2]) == b"II" else ">"
     big = struct.unpack(e + "H", b[2:4])[0] == 43
@@ -178,6 +181,7 @@ def _tiff(b: memoryview) -> tuple[int, int]:
     sizes = {1: 1, 2: 1, 3: 2, 4: 4, 6: 1, 7: 1, 8: 2, 9: 4, 11: 4, 13: 4, 16: 8, 17: 8, 18: 8}
     codes = {3: "H", 4: "I", 8: "h", 9: "i", 16: "Q", 1: "B"}
     tags: dict[int, list[int]] = {}
+    seen: set[int] = set()
     for k in range(count):
         p = base + k * entry_len
         if big:
@@ -186,7 +190,15 @@ def _tiff(b: memoryview) -> tuple[int, int]:
         else:
             tag, typ, n = struct.unpack(e + "HHI", b[p : p + 8])
             field = p + 8
-        if tag not in (256, 257, 258, 277, 322, 323) or typ not in codes or n == 0 or n > 16:
+        if tag not in _TIFF_SIZE_TAGS:
+            continue
+        # decoders differ on which copy of a repeated tag wins, so a repeat could hide the real size
+        if tag in seen:
+            raise ImageHeaderError(f"TIFF directory repeats tag {tag}")
+        seen.add(tag)
+        if typ not in codes or n == 0 or n > 16:
+            if tag in (256, 257):
+                raise ImageHeaderError(f"TIFF ImageWidth / ImageLength of unsupported type {typ} or count {n}")
             continue
         size = sizes[typ] * n
         if size <= val_len:

@@ -122,6 +122,26 @@ def test_every_format_header_enforces_the_pixel_limit(ext, tmp_path):
     assert big * big > MAX_IMAGE_PIXELS
 
 
+@pytest.mark.parametrize("big_first", [True, False])
+def test_a_tiff_that_repeats_its_size_tag_is_refused(big_first):
+    """Decoders disagree on which copy of a repeated tag wins, so a repeated ImageWidth could hide a bomb."""
+    ok, buf = cv2.imencode(".tif", np.zeros((16, 16), np.uint8))
+    b = bytearray(buf.tobytes())
+    ifd = int.from_bytes(b[4:8], "little")
+    entries = [ifd + 2 + 12 * k for k in range(int.from_bytes(b[ifd:ifd + 2], "little"))]
+    width = next(p for p in entries if int.from_bytes(b[p:p + 2], "little") == 256)
+    other = next(p for p in entries if int.from_bytes(b[p:p + 2], "little") not in (256, 257, 258, 273, 277, 279))
+    b[other:other + 12] = b[width:width + 12]  # a second ImageWidth entry
+    big = width if big_first else other
+    b[big + 2:big + 4] = (4).to_bytes(2, "little")  # LONG
+    b[big + 4:big + 8] = (1).to_bytes(4, "little")
+    b[big + 8:big + 12] = (30000).to_bytes(4, "little")
+    with pytest.raises(ImageHeaderError, match="TIFF directory repeats tag 256"):
+        read_image_header(bytes(b))
+    with pytest.raises(ImageError, match="repeats tag 256"):
+        decode_image(bytes(b))
+
+
 def test_damaged_headers_never_escape_as_foreign_errors():
     """Truncations and byte mutations of every format: an ImageError or a decoded image, nothing else."""
     rng = np.random.default_rng(7)
