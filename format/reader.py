@@ -303,6 +303,8 @@ class Bundle:
             raise BundleIOError(f"{p}: no such file") from exc
         except OSError as exc:
             raise BundleIOError(f"{p}: cannot open: {exc.strerror or exc}") from exc
+        except ValueError:  # e.g. a NUL byte in the path
+            raise BundleIOError(f"{p!r}: not a usable file path") from None
         if stat.S_ISDIR(st0.st_mode):
             raise BundleIOError(f"{p}: is a directory, not a bundle file")
         if not stat.S_ISREG(st0.st_mode):  # never open FIFOs/devices: opening a FIFO can block forever

@@ -298,7 +298,11 @@ def verify_bundle(bundle, trusted_keys: Iterable[KeySource]) -> SignatureInfo:
     _, _, InvalidSignature = _crypto()
     if isinstance(trusted_keys, (str, bytes, bytearray, os.PathLike)):
         trusted_keys = [trusted_keys]
-    keys = [load_public_key(k) for k in trusted_keys]
+    try:
+        sources = list(trusted_keys)
+    except TypeError:
+        raise KeyError_(f"trusted_keys must be a key or an iterable of keys, got {type(trusted_keys).__name__}") from None
+    keys = [load_public_key(k) for k in sources]
     if not keys:
         raise SignatureError("trusted_keys is empty: give at least one public key (or None to skip verification)")
     view, path, owned = _bundle_view(bundle)

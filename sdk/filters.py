@@ -26,6 +26,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from vforest.sdk.hierarchy import PlaceHierarchy
+from vforest.sdk.query import real_number, shown as shown_value
 
 _CACHE_FILTERS = 64  # compiled filters kept per Index (a walk reuses a handful)
 
@@ -86,10 +87,10 @@ class FilterCompiler:
             elif isinstance(spec, Mapping):
                 weights = {}
                 for v, w in spec.items():
-                    if isinstance(w, bool) or not isinstance(w, (int, float, np.floating, np.integer)) \
-                            or not np.isfinite(w) or w < 0:
-                        raise _query_error(f"where[{name!r}][{v!r}]: a prior weight must be a finite number >= 0, got {w!r}")
-                    weights[str(v)] = float(w)
+                    f = real_number(w)
+                    if f is None or f < 0:
+                        raise _query_error(f"where[{name!r}][{v!r}]: a prior weight must be a finite number >= 0, got {shown_value(w)}")
+                    weights[str(v)] = f
             elif isinstance(spec, (list, tuple, set, frozenset)):
                 if not spec:
                     raise _query_error(f"where[{name!r}] is empty; give at least one value")
@@ -101,10 +102,12 @@ class FilterCompiler:
                 if v not in ph.values[lv]:
                     shown = ", ".join(ph.values[lv][:8]) + (", ..." if len(ph.values[lv]) > 8 else "")
                     raise _query_error(f"no database image has {name}={v!r} (values: {shown})")
-            total = sum(weights.values())
-            if total <= 0:
+            top = max(weights.values())
+            if top <= 0:
                 raise _query_error(f"where[{name!r}] gives every value weight 0")
-            out.append((lv, tuple(sorted((ph.value_index(lv, v), w / total) for v, w in weights.items()))))
+            scaled = {v: w / top for v, w in weights.items()}  # each <= 1, so the sum cannot overflow
+            total = sum(scaled.values())
+            out.append((lv, tuple(sorted((ph.value_index(lv, v), w / total) for v, w in scaled.items()))))
         return tuple(out)
 
     # ------------------------------------------------------------------- compiling

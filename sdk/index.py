@@ -49,6 +49,8 @@ from vforest.sdk.query import (
     Route,
     SearchOptions,
     Stopwatch,
+    real_number,
+    shown,
 )
 from vforest.sdk.fusion import FusionModel, evidence_of, fuse
 from vforest.sdk.result import Hit, QueryResult, StageTimings
@@ -117,6 +119,18 @@ class QueryTracer(Protocol):
         centroid_similarity: np.ndarray,
         index: "Index",
     ) -> None: ...
+
+
+def _file_path(name: str, value) -> str:
+    try:
+        return os.fsdecode(value)
+    except TypeError:
+        raise QueryError(f"{name} must be a file path (str, bytes or os.PathLike), got {type(value).__name__}") from None
+
+
+def _check_tracer(tracer) -> None:
+    if tracer is not None and not isinstance(tracer, QueryTracer):
+        raise QueryError(f"tracer must be a QueryTracer (e.g. vforest.viewer.QueryTracer), got {type(tracer).__name__}")
 
 
 def _cluster_nbytes(cl) -> int:
@@ -306,7 +320,9 @@ class Index:
             raise QueryError(f"threads must be a positive integer, got {threads!r}")
         from vforest.format import open_bundle
 
-        path = os.fspath(path)
+        path = _file_path("path", path)
+        if model_path is not None:
+            model_path = _file_path("model_path", model_path)
         if isinstance(cache_bytes, bool) or not isinstance(cache_bytes, int) or cache_bytes < 0:
             raise QueryError(f"cache_bytes must be a non-negative integer, got {cache_bytes!r}")
         # The index's cluster cache is the only one: the reader keeps no decoded arrays of its own.
@@ -469,6 +485,7 @@ class Index:
                                 global_weight=global_weight)
         answer = self._answer_options(verify, min_confidence, None, True, stop_confidence)
         filt = self._compile_where(where)
+        _check_tracer(tracer)
         return self._search(self.describe(image), options, tracer, answer, filt)
 
     def describe(self, image: ImageInput) -> QueryFeatures:
@@ -504,29 +521,37 @@ class Index:
         options = self._options(top_k=top_k, visit=visit, budget_ms=budget_ms, metric=metric, exclude=exclude,
                                 global_weight=global_weight)
         answer = self._answer_options(verify, min_confidence, verify_config, fuse, stop_confidence)
+        _check_tracer(tracer)
         return self._search(features, options, tracer, answer, self._compile_where(where))
 
     def _answer_options(self, verify_n, min_confidence, config: Optional[VerifyConfig], fuse_on: bool,
                         stop_confidence=None) -> "_AnswerOptions":
+        if config is not None and not isinstance(config, VerifyConfig):
+            raise QueryError(f"verify_config must be a VerifyConfig, got {type(config).__name__}")
+        if not isinstance(fuse_on, (bool, np.bool_)):
+            raise QueryError(f"fuse must be True or False, got {fuse_on!r}")
         cfg = config if config is not None else self._verify_config
         if verify_n is not None:
             if isinstance(verify_n, bool) or not isinstance(verify_n, (int, np.integer)) or verify_n < 0:
-                raise QueryError(f"verify must be an integer >= 0 (candidates to verify), got {verify_n!r}")
+                raise QueryError(f"verify must be an integer >= 0 (candidates to verify), got {shown(verify_n)}")
             cfg = dataclasses.replace(cfg, top_n=int(verify_n))
         try:
             cfg.validate()
         except ValueError as exc:
             raise QueryError(str(exc)) from None
-        if min_confidence is not None and (isinstance(min_confidence, bool) or not isinstance(min_confidence, (int, float))
-                                           or not 0.0 <= float(min_confidence) <= 1.0):
-            raise QueryError(f"min_confidence must be a number in [0, 1], got {min_confidence!r}")
+        if min_confidence is not None:
+            m = real_number(min_confidence)
+            if m is None or not 0.0 <= m <= 1.0:
+                raise QueryError(f"min_confidence must be a number in [0, 1], got {shown(min_confidence)}")
+            min_confidence = m
         if stop_confidence is None:
             stop_confidence = DEFAULT_STOP_CONFIDENCE
-        elif (isinstance(stop_confidence, bool) or not isinstance(stop_confidence, (int, float))
-              or not 0.0 < float(stop_confidence) <= 1.0):
-            raise QueryError(f"stop_confidence must be a number in (0, 1], got {stop_confidence!r}")
-        return _AnswerOptions(cfg, bool(fuse_on), None if min_confidence is None else float(min_confidence),
-                              float(stop_confidence))
+        else:
+            c = real_number(stop_confidence)
+            if c is None or not 0.0 < c <= 1.0:
+                raise QueryError(f"stop_confidence must be a number in (0, 1], got {shown(stop_confidence)}")
+            stop_confidence = c
+        return _AnswerOptions(cfg, bool(fuse_on), min_confidence, float(stop_confidence))
 
     def _options(self, **kw) -> SearchOptions:
         try:

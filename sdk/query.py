@@ -102,8 +102,47 @@ def _bad_visit(v: str):
 
 def _positive_int(name: str, v) -> int:
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-        raise OptionsError(f"{name} must be a positive integer, got {v!r}")
+        raise OptionsError(f"{name} must be a positive integer, got {shown(v)}")
     return int(v)
+
+
+MAX_GLOBAL_WEIGHT = 1000.0  # beyond it the merge is the global descriptor alone; the bound keeps sums finite
+
+
+def shown(v) -> str:
+    """``repr(v)`` cut to one short line, for error messages about values a caller passed."""
+    r = repr(v)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+def real_number(v) -> Optional[float]:
+    """``v`` as a finite float when it is a real number (int, float or numpy scalar; not bool), else None."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        return None
+    try:
+        f = float(v)
+    except OverflowError:  # an int beyond float's range
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _image_indices(exclude, n_images: int) -> np.ndarray:
+    """Sorted unique int64 image indices of ``exclude`` (an iterable of integers), each in [0, n_images)."""
+    bad = OptionsError("exclude must be an iterable of integer database image indices")
+    if isinstance(exclude, (str, bytes, bytearray, memoryview)):
+        raise bad
+    if isinstance(exclude, np.ndarray) and exclude.dtype.kind in "iu":
+        items = exclude.reshape(-1)
+    else:
+        try:
+            items = list(exclude)
+        except TypeError:
+            raise bad from None
+        if any(isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)) for i in items):
+            raise bad
+    if len(items) and (int(min(items)) < 0 or int(max(items)) >= n_images):  # before any int64 conversion
+        raise OptionsError(f"exclude holds image indices outside [0, {n_images})")
+    return np.unique(np.asarray(items, np.int64))
 
 
 def visit_arg(text: str) -> Union[int, str]:
@@ -145,24 +184,21 @@ class SearchOptions:
         top_k = _positive_int("top_k", top_k)
         if visit is not None and visit != AUTO:
             visit = _positive_int("visit", visit) if not isinstance(visit, str) else _bad_visit(visit)
-        if budget_ms is not None and (isinstance(budget_ms, bool) or not isinstance(budget_ms, (int, float))
-                                      or not math.isfinite(budget_ms) or budget_ms <= 0):
-            raise OptionsError(f"budget_ms must be a positive number of milliseconds, got {budget_ms!r}")
-        if metric not in ("l1", "l2"):
+        if budget_ms is not None:
+            b = real_number(budget_ms)
+            if b is None or b <= 0:
+                raise OptionsError(f"budget_ms must be a positive number of milliseconds, got {shown(budget_ms)}")
+            budget_ms = b
+        if not isinstance(metric, str) or metric not in ("l1", "l2"):
             raise OptionsError(f"unknown metric {metric!r}; use 'l1' or 'l2'")
-        if global_weight is not None and (isinstance(global_weight, bool) or not isinstance(global_weight, (int, float))
-                                          or not math.isfinite(global_weight) or global_weight < 0):
-            raise OptionsError(f"global_weight must be a finite number >= 0, got {global_weight!r}")
+        if global_weight is not None:
+            g = real_number(global_weight)
+            if g is None or not 0.0 <= g <= MAX_GLOBAL_WEIGHT:
+                raise OptionsError(f"global_weight must be a number in [0, {MAX_GLOBAL_WEIGHT:g}], got {shown(global_weight)}")
+            global_weight = g
         if exclude is not None:
-            try:
-                arr = np.fromiter((int(i) for i in exclude), dtype=np.int64)
-            except (TypeError, ValueError):
-                raise OptionsError("exclude must be an iterable of database image indices") from None
-            if arr.size and (arr.min() < 0 or arr.max() >= n_images):
-                raise OptionsError(f"exclude holds image indices outside [0, {n_images})")
-            exclude = np.unique(arr)
-        return cls(top_k, visit, None if budget_ms is None else float(budget_ms), metric,
-                   None if global_weight is None else float(global_weight), exclude)
+            exclude = _image_indices(exclude, n_images)
+        return cls(top_k, visit, budget_ms, metric, global_weight, exclude)
 
     def visit_limit(self, n_clusters: int, auto_visit: Optional[int] = None) -> int:
         """Clusters to visit at most: ``auto_visit`` is the route's own count (None: the bundle has no
