@@ -52,6 +52,9 @@ Generic CSV (your own installation)
     heading   no         degrees
     ========  =========  ===========================================================
 
+    The file is read as the builder reads its metadata CSV (UTF-8, no NUL bytes, each column
+    name at most once); heading, like x, y, z, must be a finite number.
+
     A query is correct at rank k when one of the top k gallery images has its
     place.  With positions, the position measure φ (acceptance within d_max) is
     also reported.
@@ -309,20 +312,20 @@ def load_dataset(name_or_csv: str | os.PathLike, data_root: str | os.PathLike | 
 
 
 # ---------------------------------------------------------------------------------------------------
-MAX_CSV_BYTES = 256 << 20  # a dataset CSV larger than this is refused before it is read
-
-
 def _read_csv(path: Path) -> list[dict[str, str]]:
-    if not path.is_file():
-        raise DatasetError(f"metadata CSV not found: {path}")
-    size = path.stat().st_size
-    if size > MAX_CSV_BYTES:
-        raise DatasetError(f"CSV {path} is {size} bytes, over the {MAX_CSV_BYTES}-byte limit")
+    """The CSV's rows keyed by header name, read and checked by the builder's own CSV intake
+    (size, UTF-8, NUL bytes, record separators, duplicate columns)."""
+    from .errors import MetadataError
+    from .extract import csv_columns, read_csv_text
+
     try:
-        with open(path, newline="", encoding="utf-8-sig") as fh:
-            rows = list(csv.DictReader(fh))
-    except UnicodeDecodeError as exc:
-        raise DatasetError(f"cannot read CSV {path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        # newline="": only CSV line ends split records (not U+2028 and friends), as the builder reads
+        reader = csv.DictReader(io.StringIO(read_csv_text(path), newline=""))
+        if reader.fieldnames is not None:
+            csv_columns(reader.fieldnames, f"CSV {path}")  # before any row: a dict keeps a repeated name's last cell
+        rows = list(reader)
+    except MetadataError as exc:
+        raise DatasetError(str(exc)) from None
     except csv.Error as exc:  # e.g. a field over the csv module's size limit
         raise DatasetError(f"cannot read CSV {path}: {exc}") from None
     if not rows:
@@ -468,6 +471,7 @@ def load_csv_dataset(path: str | os.PathLike, *, protocol: str = "given",
     ``levels`` (e.g. ``"site,deck,area"``): the place hierarchy, read exactly as the builder reads it
     (columns of those names, or the place as a path)."""
     from .errors import MetadataError
+    from .extract import parse_metadata_number
     from .hierarchy import levels_of_row, parse_level_names
 
     csv_path = Path(path)
@@ -501,12 +505,10 @@ def load_csv_dataset(path: str | os.PathLike, *, protocol: str = "given",
                 raise DatasetError(f"{csv_path}:{line}: x, y, z must be numbers") from None
             if not all(np.isfinite(pos)):
                 raise DatasetError(f"{csv_path}:{line}: non-finite position")
-        heading = None
-        if (r.get("heading") or "").strip():
-            try:
-                heading = float(r["heading"])
-            except ValueError:
-                raise DatasetError(f"{csv_path}:{line}: heading must be a number") from None
+        try:  # the build's check: empty is unknown, else a finite number
+            heading = parse_metadata_number(r.get("heading") or "", "heading", f"{csv_path}:{line}")
+        except MetadataError as exc:
+            raise DatasetError(str(exc)) from None
         clip = (r.get("clip") or "").strip() or None
         lst = gallery if split == "gallery" else queries
         full = src if os.path.isabs(src) else str(root / src)

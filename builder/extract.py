@@ -3,7 +3,7 @@
 Metadata CSV
 ------------
 UTF-8, comma separated, **header row required**.  Columns (order free, names
-case-insensitive, unknown columns ignored):
+case-insensitive, each name at most once, unknown columns ignored):
 
 * ``image``   (required) image file, relative to the IMAGES folder (``/`` separators),
 * ``place``   (required) place label; images with the same label are the same place,
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import json
 import math
 import os
@@ -31,7 +32,7 @@ from concurrent.futures import ProcessPoolExecutor
 import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path, PurePosixPath
-from typing import Iterable, Optional
+from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
@@ -125,29 +126,26 @@ def scan_images(images_dir: Path) -> tuple[list[str], int]:
     return files, other
 
 
-def _parse_float(text: str, name: str, line: int, csv_name: str) -> Optional[float]:
+def parse_metadata_number(text: str, name: str, where: str) -> Optional[float]:
+    """A CSV number cell: None when empty, else a finite float; MetadataError naming ``where`` otherwise.
+
+    Shared by the build's reader and the eval CSV reader (builder/datasets.py)."""
     t = text.strip()
     if t == "":
         return None
     try:
         v = float(t)
     except ValueError:
-        raise MetadataError(f"{csv_name} line {line}: column {name!r} is not a number: {text!r}") from None
+        raise MetadataError(f"{where}: column {name!r} is not a number: {text!r}") from None
     if not math.isfinite(v):
-        raise MetadataError(f"{csv_name} line {line}: column {name!r} must be finite, got {text!r}")
+        raise MetadataError(f"{where}: column {name!r} must be finite, got {text!r}")
     return v
 
 
-def read_metadata(csv_path: Path, levels: tuple[str, ...] = (), transit_pattern: Optional[str] = None
-                  ) -> tuple[list[tuple[int, ImageEntry]], list[Issue], list[str]]:
-    """Parse the metadata CSV.
-
-    Returns ``((line, entry) rows to build, row issues, sources of held-back rows)``; a row is held
-    back when its optional ``split`` column says ``query``/``test``.  Raises MetadataError for a bad
-    header.
-    """
+def read_csv_text(csv_path: Path) -> str:
+    """The CSV file's text (UTF-8, BOM dropped), refused with a MetadataError when missing, too large,
+    not UTF-8, unreadable or binary.  Shared by the build's reader and the eval CSV reader."""
     csv_path = Path(csv_path)
-    name = csv_path.name
     if not csv_path.is_file():
         raise MetadataError(f"metadata CSV not found: {csv_path}")
     size = csv_path.stat().st_size
@@ -161,14 +159,47 @@ def read_metadata(csv_path: Path, levels: tuple[str, ...] = (), transit_pattern:
         raise MetadataError(f"cannot read metadata CSV {csv_path}: {exc.strerror or exc}") from None
     if "\x00" in text:
         raise MetadataError(f"metadata CSV {csv_path} contains NUL bytes (a binary file?)")
-    reader = csv.reader(text.splitlines())
+    return text
+
+
+def csv_records(text: str):
+    """A csv.reader over ``text`` that splits records only at CSV line ends (\\n, \\r, \\r\\n outside quotes);
+    str.splitlines would also split at U+2028, U+0085, \\x0b, \\x0c, \\x1c-\\x1e inside a cell."""
+    return csv.reader(io.StringIO(text, newline=""))
+
+
+def csv_columns(header: Sequence[str], where: str) -> dict[str, int]:
+    """Header name (stripped, lower-cased) -> column index; a name given twice is a MetadataError.
+
+    Empty names (trailing commas) may repeat: no column is looked up by an empty name."""
+    cols: dict[str, int] = {}
+    for i, h in enumerate(header):
+        key = h.strip().lower()
+        if key and key in cols:
+            raise MetadataError(f"{where}: column {h.strip()!r} appears twice in the header "
+                                f"(columns {cols[key] + 1} and {i + 1})")
+        cols[key] = i
+    return cols
+
+
+def read_metadata(csv_path: Path, levels: tuple[str, ...] = (), transit_pattern: Optional[str] = None
+                  ) -> tuple[list[tuple[int, ImageEntry]], list[Issue], list[str]]:
+    """Parse the metadata CSV.
+
+    Returns ``((line, entry) rows to build, row issues, sources of held-back rows)``; a row is held
+    back when its optional ``split`` column says ``query``/``test``.  Raises MetadataError for a bad
+    header.
+    """
+    csv_path = Path(csv_path)
+    name = csv_path.name
+    reader = csv_records(read_csv_text(csv_path))
     try:
         header = next(reader)
     except StopIteration:
         raise MetadataError(f"metadata CSV {csv_path} is empty; expected a header row 'image,place[,x,y,z][,heading]'") from None
     except csv.Error as exc:
         raise MetadataError(f"metadata CSV {csv_path}: unreadable header row: {exc}") from None
-    cols = {h.strip().lower(): i for i, h in enumerate(header)}
+    cols = csv_columns(header, f"metadata CSV {csv_path}")
     level_cols = bool(levels) and all(n.lower() in cols for n in levels)  # levels as columns: place optional
     missing = [c for c in ("image", "place") if c not in cols and not (c == "place" and level_cols)]
     if missing:
@@ -209,12 +240,13 @@ def read_metadata(csv_path: Path, levels: tuple[str, ...] = (), transit_pattern:
                 raise MetadataError(f"{name} line {lineno}: empty 'place' cell for {image!r}")
             position = None
             if xyz:
-                vals = [_parse_float(rec[cols[c]], c, lineno, name) for c in ("x", "y", "z")]
+                vals = [parse_metadata_number(rec[cols[c]], c, f"{name} line {lineno}") for c in ("x", "y", "z")]
                 if all(v is not None for v in vals):
                     position = (vals[0], vals[1], vals[2])
                 elif any(v is not None for v in vals):
                     raise MetadataError(f"{name} line {lineno}: x, y, z must be all given or all empty")
-            heading = _parse_float(rec[cols["heading"]], "heading", lineno, name) if "heading" in cols else None
+            heading = (parse_metadata_number(rec[cols["heading"]], "heading", f"{name} line {lineno}")
+                       if "heading" in cols else None)
             image = PurePosixPath(image).as_posix()
             if "split" in cols:
                 split = rec[cols["split"]].strip().lower()
@@ -374,6 +406,8 @@ def sidecar_candidates(model_path: Path) -> list[Path]:
 
 
 def model_descriptor_from_dict(d: dict) -> ModelDescriptor:
+    if not isinstance(d, dict):  # a sidecar holding [] or "text"
+        raise ModelFileError(f"expected a JSON object, got {type(d).__name__}")
     for key in ("model_descriptor", "model", "descriptor"):
         if isinstance(d.get(key), dict):
             d = d[key]
@@ -420,7 +454,9 @@ def load_model(model_path: Path) -> tuple[bytes, ModelDescriptor]:
             raise ModelFileError(f"{model_path}: {exc}") from None
     try:
         desc = model_descriptor_from_dict(json.loads(sidecar.read_text(encoding="utf-8")))
-    except (ValueError, TypeError, KeyError) as exc:
+    except OSError as exc:
+        raise ModelFileError(f"cannot read ModelDescriptor sidecar {sidecar}: {exc.strerror or exc}") from None
+    except (ValueError, TypeError, KeyError, RecursionError) as exc:  # RecursionError: deeply nested JSON
         raise ModelFileError(f"ModelDescriptor sidecar {sidecar} is invalid: {exc}") from None
     if desc.onnx_sha256 and desc.onnx_sha256 != sha:
         raise ModelFileError(
