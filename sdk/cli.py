@@ -101,8 +101,14 @@ def _one_line(text: str) -> str:
 
 
 def _quiet_libraries() -> None:
-    """OpenCV logs decoder complaints on stderr; the CLI reports errors itself, one line each."""
-    os.environ.setdefault("OPENCV_LOG_LEVEL", "SILENT")
+    """OpenCV logs decoder complaints on stderr; the CLI reports errors itself, one line each.  cv2 is already
+    imported (by vforest.sdk), so its environment variable is read too late: set the level directly, unless the
+    user chose one."""
+    if "OPENCV_LOG_LEVEL" in os.environ:
+        return
+    import cv2
+
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
 
 
 def main(argv: list[str] | None = None) -> int:
