@@ -238,7 +238,7 @@ def test_an_old_bundle_without_the_layout_fields_reads_as_rootsift(tmp_path, mon
     write_bundle(tmp_path / "old.vfb", content)
     monkeypatch.undo()
     with open_bundle(tmp_path / "old.vfb") as b:
-        assert b.header.version_minor == 0 if hasattr(b.header, "version_minor") else True
+        assert b.header.version == (1, 0)
         lc = b.local_config
         assert (lc.kind, lc.descriptor_layout, lc.rootsift, lc.descriptor_dim) == ("sift", "float32", True, 128)
         assert b.cluster(0).tree.kind == "float"

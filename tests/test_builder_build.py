@@ -6,6 +6,7 @@ import csv
 import json
 import os
 import shutil
+import textwrap
 from pathlib import Path
 
 import cv2
@@ -265,11 +266,11 @@ def test_clear_errors(tmp_path, vgg_model, synth_dataset):
         build_bundle(root, tmp_path / "k.vfb", model_path=vgg_model, config=fast_config(clusters=len(rows) + 1), progress=False)
     bad_header = tmp_path / "h.csv"
     bad_header.write_text("file,label\na.png,x\n")
-    with pytest.raises(MetadataError, match="image, place|image|place"):
+    with pytest.raises(MetadataError, match=r"header \['file', 'label'\] lacks column\(s\) image, place; expected a header row"):
         build_bundle(root, tmp_path / "h.vfb", metadata_csv=bad_header, model_path=vgg_model, config=fast_config(), progress=False)
     junk_model = tmp_path / "junk.onnx"
     junk_model.write_bytes(b"not onnx at all")
-    with pytest.raises(ModelFileError):
+    with pytest.raises(ModelFileError, match=r"junk\.onnx: cannot load the ONNX model \(corrupt or not an ONNX file\)"):
         build_bundle(root, tmp_path / "m.vfb", model_path=junk_model, config=fast_config(), progress=False)
     with pytest.raises(BuildError, match="branching"):
         build_bundle(root, tmp_path / "b.vfb", model_path=vgg_model, config=fast_config(branching=1), progress=False)
@@ -354,7 +355,9 @@ def test_cli_trace_writes_a_rerun_recording(tmp_path, vgg_model, synth_dataset):
     pytest.importorskip("rerun", reason="rerun-sdk (vforest[viewer]) not installed")
     from vforest.sdk.cli import main as vforest
 
-    root, csv_path, _ = synth_dataset
+    from rrd_recording import Recording, bar
+
+    root, csv_path, rows = synth_dataset
     rrd = tmp_path / "build.rrd"
     rc = vforest([
         "build", str(root), "--model", str(vgg_model), "-o", str(tmp_path / "t.vfb"), "--clusters", "2",
@@ -362,7 +365,17 @@ def test_cli_trace_writes_a_rerun_recording(tmp_path, vgg_model, synth_dataset):
         "--zstd-level", "3", "--trace", str(rrd), "--quiet",
     ])
     assert rc == 0
-    assert rrd.is_file() and rrd.stat().st_size > 1000
+    rec = Recording(rrd)
+    assert [r.application_id for r in rec.recordings] == ["vforest-build"]
+    assert {"/build/cluster_sizes", "/build/words_per_tree", "/build/descriptors_pca", "/build/summary"} <= rec.entities
+    with open_bundle(tmp_path / "t.vfb") as b:
+        sizes = [b.cluster_info(c).image_count for c in range(b.n_clusters)]
+        n_images = b.n_images
+    assert len(sizes) == 2
+    (cell,) = rec.values("build/cluster_sizes", "BarChart:values", "build_step").values()
+    np.testing.assert_array_equal(bar(cell), sizes)  # the bundle's two clusters, as built
+    (pts,) = rec.values("build/descriptors_pca", "Points2D:positions", "build_step").values()
+    assert len(pts) == n_images == sum(sizes)
 
 
 def test_a_build_interrupted_after_its_first_write_publishes_nothing(tmp_path, vgg_model, synth_dataset, monkeypatch):
@@ -388,41 +401,61 @@ def test_a_build_interrupted_after_its_first_write_publishes_nothing(tmp_path, v
     assert out.read_bytes() == b"the previous bundle" and list(out.parent.iterdir()) == [out]
 
 
+_INTERRUPTING_WRITER = textwrap.dedent('''
+    import contextlib, os, signal, sys, time
+    import vforest.format.writer as writer
+    from vforest.sdk import cli
+
+    real_atomic_output = writer.atomic_output
+
+    @contextlib.contextmanager
+    def interrupted_output(target, **kwargs):
+        """The bundle writer's atomic output, interrupted by a real SIGINT once its temporary file holds bytes."""
+        with real_atomic_output(target, **kwargs) as f:
+            f.write(b"the first bytes of a bundle")
+            f.flush()
+            folder = os.path.dirname(os.path.abspath(target))
+            with open(os.environ["SEEN_AT_SIGINT"], "w") as fh:
+                fh.write("\\n".join(sorted(os.listdir(folder))))
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(30)  # the handler raises KeyboardInterrupt long before this ends
+            yield f
+
+    writer.atomic_output = interrupted_output
+    sys.argv = ["vforest", *sys.argv[1:]]
+    cli.run()
+''')
+
+
 def test_interrupted_build_leaves_no_partial_bundle(tmp_path, vgg_model, synth_dataset):
-    """Interrupted by SIGINT while a bundle is being written or fitted: the output path must not appear (or
-    only finished), and no temporary file may stay."""
+    """Interrupted by SIGINT while the bundle is being written (a real signal, raised by the process itself once the
+    writer's temporary file exists, so nothing hangs on timing): the console script says so in one line, ends by
+    SIGINT, and neither the output path nor any temporary file is left."""
     import signal
     import subprocess
     import sys
-    import time
 
     root, csv_path, _ = synth_dataset
-    out = tmp_path / "int.vfb"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "vforest.sdk.cli", "build", str(root), "--model", str(vgg_model), "-o", str(out),
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    out = out_dir / "int.vfb"
+    script = tmp_path / "interrupting_build.py"
+    script.write_text(_INTERRUPTING_WRITER)
+    seen = tmp_path / "seen_at_sigint.txt"
+    proc = subprocess.run(
+        [sys.executable, str(script), "build", str(root), "--model", str(vgg_model), "-o", str(out),
          "--clusters", "2", "--branching", "4", "--depth", "2", "--quiet"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        capture_output=True, env=dict(os.environ, SEEN_AT_SIGINT=str(seen)), timeout=300,
     )
-    deadline = time.monotonic() + 120
-    written = lambda: out.exists() or list(tmp_path.glob(".int.vfb.*"))  # noqa: E731 - a bundle is being written
-    while proc.poll() is None and not written() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    if proc.poll() is not None:
-        pytest.skip("the build finished before it could be interrupted")
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    if out.exists():  # only a finished bundle may be there: with its fitted verification model, nothing beside it
-        from vforest.format import open_bundle
-
-        with open_bundle(out) as b:
-            assert b.verification is not None, "a partial bundle was left at the output path"
-        assert list(tmp_path.iterdir()) == [out]
-        return
+    err = proc.stderr.decode()
+    # the signal came while a temporary file (and only that) existed beside the output
+    at_sigint = seen.read_text().splitlines()
+    assert len(at_sigint) == 1 and at_sigint[0].startswith(".") and at_sigint[0].endswith(".tmp"), at_sigint
     # the console entry point ends an interrupted command by SIGINT (shell status 130), see sdk/cli.run
-    assert proc.returncode == -signal.SIGINT, err.decode()[-500:]
-    assert err.decode().strip().splitlines()[-1] == "vforest build: interrupted"
-    assert b"Traceback" not in err
-    assert list(tmp_path.iterdir()) == []  # neither the bundle nor a temp file
+    assert proc.returncode == -signal.SIGINT, err[-500:]
+    assert err.strip().splitlines()[-1] == "vforest build: interrupted"
+    assert "Traceback" not in err
+    assert list(out_dir.iterdir()) == []  # neither the bundle nor a temp file
 
 
 def test_split_column_builds_the_gallery_only(tmp_path, vgg_model, synth_dataset):

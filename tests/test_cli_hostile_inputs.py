@@ -10,6 +10,7 @@ import dataclasses
 from vforest.format.testing import BundleParts
 import json
 import os
+import random
 import subprocess
 import sys
 from pathlib import Path
@@ -54,7 +55,8 @@ def w(tmp_path_factory, vgg16_gem64):
     (d / "external.onnx").write_bytes(ext_model)
     (d / "external.onnx.json").write_text(json.dumps(dataclasses.asdict(md)))
     garbage = d / "garbage.vfb"
-    garbage.write_bytes(b"\x89VFB\r\n\x1a\nVFRB" + os.urandom(500))
+    rng = random.Random(20240611)  # seeded: the same garbage, and so the same refusal, every run
+    garbage.write_bytes(b"\x89VFB\r\n\x1a\nVFRB" + rng.randbytes(500))
     bombs = d / "bombs"
     bombs.mkdir()
     HI.png_bomb(bombs / "png_bomb.png")
@@ -65,7 +67,7 @@ def w(tmp_path_factory, vgg16_gem64):
     big_header = d / "big_header.csv"
     big_header.write_text("image,place" + "y" * (1 << 20) + "\npng_bomb.png,a\n")
     (d / "bad.key").write_text("-----BEGIN PRIVATE KEY-----\nnot base64\n-----END PRIVATE KEY-----\n")
-    (d / "garbage.rrd").write_bytes(b"RRF2" + os.urandom(300))
+    (d / "garbage.rrd").write_bytes(b"RRF2" + rng.randbytes(300))
     good_img = d / "q.png"
     cv2.imwrite(str(good_img), imgs[1])
     return {"d": d, "good": good, "evil": evil, "huge": huge, "ext": ext, "garbage": garbage, "bombs": bombs,
@@ -79,49 +81,63 @@ def _vforest(args: list, cwd: Path, timeout: int = 300) -> subprocess.CompletedP
                           capture_output=True, text=True, timeout=timeout)
 
 
-# (command, arguments built from the fixture, text the one stderr line must contain)
+# Exit statuses (sdk/cli.py, sdk/query_cli.py): 2 for a user error the command refuses (the project's
+# ValueError / OSError subclasses), 1 when `vforest query` could not read some query image; 70 is the
+# fallback for a library exception that leaked, which no hostile input may reach.
+USER_ERROR, SOME_IMAGE_UNREADABLE, LEAKED = 2, 1, 70
+
+# (command, arguments built from the fixture, text the one stderr line must contain, exit status)
 CASES = [
-    ("inspect", lambda w: [w["garbage"]], "error"),
-    ("inspect", lambda w: [w["bombs"]], "directory"),
-    ("query", lambda w: [w["good"], w["bombs"] / "png_bomb.png"], "30000x30000"),
-    ("query", lambda w: [w["good"], w["bombs"] / "jpeg_bomb.jpg"], "60000x60000"),
-    ("query", lambda w: [w["good"], w["bombs"] / "text.jpg"], "cannot decode image"),
-    ("query", lambda w: [w["huge"], w["img"]], "max_features"),
-    ("query", lambda w: [w["ext"], w["img"]], "not self-contained"),
-    ("query", lambda w: [w["garbage"], w["img"]], "error"),
+    ("inspect", lambda w: [w["garbage"]], "garbage.vfb: bundle format version", USER_ERROR),
+    ("inspect", lambda w: [w["bombs"]], "bombs: is a directory, not a bundle file", USER_ERROR),
+    ("query", lambda w: [w["good"], w["bombs"] / "png_bomb.png"], "image too large: its PNG header declares 30000x30000 pixels",
+     SOME_IMAGE_UNREADABLE),
+    ("query", lambda w: [w["good"], w["bombs"] / "jpeg_bomb.jpg"], "image too large: its JPEG header declares 60000x60000 pixels",
+     SOME_IMAGE_UNREADABLE),
+    ("query", lambda w: [w["good"], w["bombs"] / "text.jpg"], "cannot decode image", SOME_IMAGE_UNREADABLE),
+    ("query", lambda w: [w["huge"], w["img"]], "local_config: max_features=4294967295 outside 1..1048576", USER_ERROR),
+    ("query", lambda w: [w["ext"], w["img"]], "the ONNX model is not self-contained", USER_ERROR),
+    ("query", lambda w: [w["garbage"], w["img"]], "garbage.vfb: bundle format version", USER_ERROR),
     ("export-model", lambda w: ["--arch", "vgg16", "--random-init", "--input-size", "64", "--calibration-images",
-                                w["bombs"], "-o", w["d"] / "m.onnx"], "could be read"),
-    ("build", lambda w: [w["bombs"], "--model", w["model"], "-o", w["d"] / "o.vfb", "--quiet"], "none of the"),
+                                w["bombs"], "-o", w["d"] / "m.onnx"], "none of the 3 calibration images could be read", USER_ERROR),
+    ("build", lambda w: [w["bombs"], "--model", w["model"], "-o", w["d"] / "o.vfb", "--quiet"],
+     "none of the 3 images could be used", USER_ERROR),
     ("build", lambda w: [w["bombs"], "--metadata", w["big_header"], "--model", w["model"], "-o", w["d"] / "o.vfb", "--quiet"],
-     "field larger than field limit"),
-    ("build", lambda w: [w["bombs"], "--model", w["d"] / "external.onnx", "-o", w["d"] / "o.vfb", "--quiet"], "not self-contained"),
-    ("sweep", lambda w: [w["bombs"], "--model", w["model"], "-o", w["d"] / "s.png"], "none of the"),
-    ("eval", lambda w: ["--dataset", w["big_csv"], "--bundle", w["good"]], "field larger than field limit"),
-    ("trace", lambda w: [w["good"], w["bombs"] / "png_bomb.png", "-o", w["d"] / "t.rrd"], "30000x30000"),
-    ("trace", lambda w: [w["huge"], w["img"], "-o", w["d"] / "t2.rrd"], "max_features"),
-    ("view", lambda w: [w["garbage"].with_suffix(".rrd"), "--no-spawn"], "error"),
-    ("keygen", lambda w: [w["d"] / "no" / "such" / "dir" / "k"], "folder does not exist"),
-    ("sign", lambda w: [w["good"], "--key", w["d"] / "bad.key"], "not an Ed25519 private key"),
-    ("verify", lambda w: [w["good"], "--key", w["d"] / "bad.key"], "error"),
+     "unreadable header row: field larger than field limit", USER_ERROR),
+    ("build", lambda w: [w["bombs"], "--model", w["d"] / "external.onnx", "-o", w["d"] / "o.vfb", "--quiet"],
+     "the ONNX model is not self-contained", USER_ERROR),
+    ("sweep", lambda w: [w["bombs"], "--model", w["model"], "-o", w["d"] / "s.png"], "none of the 3 images could be described",
+     USER_ERROR),
+    ("eval", lambda w: ["--dataset", w["big_csv"], "--bundle", w["good"]], "big.csv: field larger than field limit", USER_ERROR),
+    ("trace", lambda w: [w["good"], w["bombs"] / "png_bomb.png", "-o", w["d"] / "t.rrd"],
+     "image too large: its PNG header declares 30000x30000 pixels", USER_ERROR),
+    ("trace", lambda w: [w["huge"], w["img"], "-o", w["d"] / "t2.rrd"], "local_config: max_features=4294967295 outside 1..1048576",
+     USER_ERROR),
+    ("view", lambda w: [w["garbage"].with_suffix(".rrd"), "--no-spawn"], "cannot read recording", USER_ERROR),
+    ("keygen", lambda w: [w["d"] / "no" / "such" / "dir" / "k"], "its folder does not exist", USER_ERROR),
+    ("sign", lambda w: [w["good"], "--key", w["d"] / "bad.key"], "bad.key is not an Ed25519 private key", USER_ERROR),
+    ("verify", lambda w: [w["good"], "--key", w["d"] / "bad.key"], "bad.key is not an Ed25519 public key", USER_ERROR),
 ]
 
 
 def test_every_command_is_covered():
-    assert {c for c, _, _ in CASES} == set(COMMANDS)
+    assert {c for c, _, _, _ in CASES} == set(COMMANDS)
 
 
-@pytest.mark.parametrize("command,build_args,expect", CASES, ids=[f"{c}-{i}" for i, (c, _, _) in enumerate(CASES)])
-def test_hostile_input_gives_one_clear_line_and_no_traceback(w, command, build_args, expect):
+@pytest.mark.parametrize("command,build_args,expect,status", CASES, ids=[f"{c}-{i}" for i, (c, _, _, _) in enumerate(CASES)])
+def test_hostile_input_gives_one_clear_line_and_no_traceback(w, command, build_args, expect, status):
     args = build_args(w)
     if command in ("keygen", "sign", "verify"):
         pytest.importorskip("cryptography")
     r = _vforest([command, *args], cwd=w["d"])
     err = r.stderr.strip()
-    assert r.returncode != 0, (r.stdout[-1000:], err[-1000:])
     assert "Traceback" not in r.stderr and "Traceback" not in r.stdout
     lines = err.splitlines()
     assert len(lines) == 1, err[-2000:]
+    assert r.returncode != LEAKED, lines[0]  # a library exception escaped the command
+    assert r.returncode == status, (r.returncode, r.stdout[-1000:], lines[0])
     assert expect in lines[0], lines[0]
+    assert "error: " in lines[0] and "(an unexpected error" not in lines[0], lines[0]
     assert ESC not in r.stderr and BEL not in r.stderr
 
 

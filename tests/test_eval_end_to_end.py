@@ -40,7 +40,7 @@ def test_eval_cli_ukbench_sane_numbers(ukb_bundle, capsys):
     assert res["n_queries"] == 56 and res["bundle"]["n_images_matched"] == 56
     # chance: Recall@1 = 3/55 = 5.5 %, UKBench score ~ 1 + 3 * 3/55 = 1.16
     assert res["recall@1"] > 3 * res["chance"]["recall@1"], res
-    assert res["recall@1"] >= res["chance"]["recall@1"] and res["recall@10"] >= res["recall@5"] >= res["recall@1"]
+    assert res["recall@10"] >= res["recall@5"] >= res["recall@1"]
     assert res["ukbench_score"] > 1.8, res  # the database holds the query image (the standard protocol)
     # the query left out: other views only (at most 3), fewer than the standard score, which also finds the query
     assert 0.0 <= res["ukbench_held_out_score"] < res["ukbench_score"], res
@@ -69,25 +69,52 @@ def test_eval_refuses_a_bundle_of_another_dataset(ukb_bundle, corridor_dir: Path
         E.evaluate_bundle(ds, bundle)
 
 
-def test_eval_bad_arguments_are_clear_errors(tmp_path: Path, ukbench_dir: Path):
+def test_eval_bad_arguments_are_clear_errors(tmp_path: Path, capsys):
+    """Needs no dataset: a registered name that is not there, an unknown name, a small CSV dataset in tmp_path."""
+    from vforest.sdk.cli import main as cli
+
+    ds_csv = tmp_path / "ds.csv"
+    ds_csv.write_text("image,place,split\na.png,p1,gallery\nb.png,p1,query\n")
+    assert cli(["eval", "--dataset", "nosuch", "--bundle", "x.vfb"]) == 2
+    assert capsys.readouterr().err.strip() == ("vforest eval: error: unknown dataset 'nosuch': use one of ie_tower, "
+                                               "ukbench_subset, vprbench_corridor or a path to a CSV file")
+    nodata = tmp_path / "nodata"
+    assert cli(["eval", "--dataset", "ukbench_subset", "--bundle", "x.vfb", "--data-root", str(nodata)]) == 2
+    assert capsys.readouterr().err.strip() == (f"vforest eval: error: dataset 'ukbench_subset' not found at "
+                                               f"{nodata / 'ukbench_subset'} (use --data-root DIR or set VFOREST_DATA)")
+    assert cli(["eval", "--dataset", str(ds_csv), "--bundle", str(tmp_path / "none.vfb")]) == 2
+    assert capsys.readouterr().err.strip() == f"vforest eval: error: bundle not found: {tmp_path / 'none.vfb'}"
+    with pytest.raises(E.EvalError, match=r"^--bundle is required \(or --write-build-csv\)$"):
+        E.main(["--dataset", str(ds_csv)])  # no --bundle
+
+
+def test_eval_on_ukbench_missing_bundle_and_build_csv(tmp_path: Path, ukbench_dir: Path, capsys):
     from vforest.sdk.cli import main as cli
 
     assert cli(["eval", "--dataset", "ukbench_subset", "--bundle", str(tmp_path / "none.vfb"),
                 "--data-root", str(ukbench_dir.parent)]) == 2
-    assert cli(["eval", "--dataset", "nosuch", "--bundle", "x.vfb"]) == 2
-    with pytest.raises(E.EvalError):
-        E.main(["--dataset", "ukbench_subset", "--data-root", str(ukbench_dir.parent)])  # no --bundle
+    assert capsys.readouterr().err.strip() == f"vforest eval: error: bundle not found: {tmp_path / 'none.vfb'}"
     csv_out = tmp_path / "g.csv"
     assert E.main(["--dataset", "ukbench_subset", "--data-root", str(ukbench_dir.parent),
                    "--write-build-csv", str(csv_out)]) == 0
-    assert csv_out.read_text().splitlines()[0] == "image,place"
+    lines = csv_out.read_text().splitlines()
+    assert lines[0] == "image,place" and len(lines) == 1 + 56
 
 
 def test_eval_writes_a_rerun_trace(ukb_bundle, capsys):
     pytest.importorskip("rerun")
+    from rrd_recording import Recording, one
+
     bundle, root, work = ukb_bundle
     rrd = work / "eval.rrd"
     assert E.main(["--dataset", "ukbench_subset", "--bundle", str(bundle), "--data-root", str(root),
                    "--limit", "4", "--top-k", "5", "--trace", str(rrd), "--quiet"]) == 0
-    assert rrd.stat().st_size > 1000
     assert "Recall@1" in capsys.readouterr().out
+    rec = Recording(rrd)
+    assert [r.application_id for r in rec.recordings] == ["vforest-query"]
+    assert {"/query/image", "/query/prediction", "/query/hits_table", "/timings_ms", "/summary"} <= rec.entities
+    assert sorted(rec.values("query/image", "EncodedImage:blob")) == [0, 1, 2, 3]  # the 4 queries of --limit 4
+    # eval knows each query's true place and hands it to the tracer: every query is marked right or wrong
+    assert sorted(rec.values("metrics/correct", "Scalars:scalars")) == [0, 1, 2, 3]
+    summary = [c for t, c in rec.rows["/summary"] if not t][0]
+    assert "queries: 4" in one(summary["TextDocument:text"])

@@ -38,14 +38,15 @@ def test_average_precision_hand_example():
 
 
 def test_average_precision_rejects_inconsistent():
-    with pytest.raises(M.MetricError):
+    with pytest.raises(M.MetricError, match=r"average_precision: the query has no relevant gallery image \(R = 0\)"):
         M.average_precision([1, 0], 0)
-    with pytest.raises(M.MetricError):
+    with pytest.raises(M.MetricError, match="average_precision: 3 hits but only R = 2 relevant images"):
         M.average_precision([1, 1, 1], 2)
-    with pytest.raises(M.MetricError):
+    with pytest.raises(M.MetricError, match="mAP: 1 ranked lists but 2 relevant counts"):
         M.mean_average_precision([[1]], [1, 2])
-    with pytest.raises(ValueError):  # our errors are ValueErrors
+    with pytest.raises(M.MetricError, match="recall_at_k needs at least one query"):
         M.recall_at_k([])
+    assert issubclass(M.MetricError, ValueError)  # our errors are ValueErrors
 
 
 def test_ukbench_score_hand_example():

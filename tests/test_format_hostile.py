@@ -295,13 +295,18 @@ def test_inconsistent_statistics_refused_at_first_use(seed_path, tmp_path, name,
     _one_line(ei.value)
 
 
-@pytest.mark.parametrize("field,value", [("local_config/kind", b"surf"), ("local_config/descriptor_dim", 64),
-                                         ("local_config/max_features", 0), ("global_config/distance", b"l7"),
-                                         ("decomposition/distance", b"xx")])
-def test_unknown_local_feature_kind_and_settings_refused_at_open(seed_path, tmp_path, field, value):
+@pytest.mark.parametrize("field,value,message", [
+    ("local_config/kind", b"surf", r"local_config: local feature kind 'surf' is not supported \(known: sift, orb\)"),
+    ("local_config/descriptor_dim", 64, "local_config: local feature kind 'sift' has 128-column descriptors, "
+                                        "the config says descriptor_dim=64"),
+    ("local_config/max_features", 0, r"local_config: max_features=0 outside 1\.\.1048576"),
+    ("global_config/distance", b"l7", "global_config: distance 'l7' is not one of l1, l2"),
+    ("decomposition/distance", b"xx", "decomposition: distance 'xx' is not one of l1, l2"),
+])
+def test_unknown_local_feature_kind_and_settings_refused_at_open(seed_path, tmp_path, field, value, message):
     bp = _parts(seed_path)
     bp.set_field(field, value)
-    with pytest.raises(CorruptBundleError) as ei:
+    with pytest.raises(CorruptBundleError, match=message) as ei:
         open_bundle(_save(bp, tmp_path))
     _one_line(ei.value)
 

@@ -264,59 +264,108 @@ def test_metadata_flip_detected_at_open(tmp_path, small_bytes):
 
 
 # ------------------------------------------------------------------ fuzz
-def _outcome(tmp_path: Path, data: bytes) -> None:
+ACCEPTED, REFUSED = "accepted", "refused"
+
+
+def _outcome(tmp_path: Path, data: bytes) -> str:
+    """Read the bundle through every accessor: ACCEPTED, or REFUSED with a BundleError (anything else escapes)."""
     p = _write(tmp_path, data, "fuzz.vfb")
     try:
         full_read(p, cache_bytes=4096)
     except BundleError:
-        pass
+        return REFUSED
+    return ACCEPTED
+
+
+def _crc_covered(data: bytes) -> np.ndarray:
+    """Which bytes a CRC covers (SPEC §2, §4, §6): the 128-byte header (its CRC field included), the metadata,
+    the section table and every section's stored bytes.  The rest is alignment padding, which readers ignore."""
+    h = L.HEADER_STRUCT.unpack(data[: L.HEADER_SIZE])
+    covered = np.zeros(len(data), dtype=bool)
+    covered[: L.HEADER_SIZE] = True
+    covered[h[7] : h[7] + h[8]] = True
+    covered[h[9] : h[9] + h[10]] = True
+    for e in _sections(data):
+        covered[int(e["offset"]) : int(e["offset"]) + int(e["length"])] = True
+    return covered
 
 
 _FUZZ = dict(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow], derandomize=True)
 
 
-@settings(max_examples=1200, **_FUZZ)
-@given(data=st.data())
-def test_fuzz_byte_flips_anywhere(tmp_path, small_bytes, data):
-    """Flip 1-4 random bytes (anywhere): clean full read or BundleError, nothing else."""
-    buf = bytearray(small_bytes)
-    for _ in range(data.draw(st.integers(1, 4))):
-        pos = data.draw(st.integers(0, len(buf) - 1))
-        buf[pos] ^= data.draw(st.integers(1, 255))
-    _outcome(tmp_path, bytes(buf))
+def test_fuzz_byte_flips_anywhere(tmp_path, small_bytes):
+    """Flip 1-4 random bytes (anywhere): a change in any CRC-covered byte is refused with a BundleError; a change
+    only in alignment padding reads cleanly; nothing else escapes."""
+    covered = _crc_covered(small_bytes)
+    assert not covered.all()  # the bundle has padding, so both kinds of flips are drawn
+    original = np.frombuffer(small_bytes, dtype=np.uint8)
+    seen = {ACCEPTED: 0, REFUSED: 0}
+
+    @settings(max_examples=1200, **_FUZZ)
+    @given(data=st.data())
+    def flip(data):
+        buf = bytearray(small_bytes)
+        for _ in range(data.draw(st.integers(1, 4))):
+            pos = data.draw(st.integers(0, len(buf) - 1))
+            buf[pos] ^= data.draw(st.integers(1, 255))
+        changed = np.flatnonzero(np.frombuffer(bytes(buf), dtype=np.uint8) != original)
+        got = _outcome(tmp_path, bytes(buf))
+        seen[got] += 1
+        if covered[changed].any():
+            assert got == REFUSED, f"flipped CRC-covered bytes {changed[covered[changed]].tolist()} were accepted"
+        else:
+            assert got == ACCEPTED, f"flips only in padding {changed.tolist()} were refused"
+
+    flip()
+    assert seen[REFUSED] > 0 and seen[ACCEPTED] > 0, seen
 
 
-@settings(max_examples=800, **_FUZZ)
-@given(data=st.data())
-def test_fuzz_resealed_front_matter(tmp_path, small_bytes, data):
-    """Adversarial: mutate header/metadata/section table, then fix the CRC so the checked accessors are exercised."""
-    buf = bytearray(small_bytes)
+def test_fuzz_resealed_front_matter(tmp_path, small_bytes):
+    """Adversarial: mutate header/metadata/section table, then fix the CRC so the checked accessors are exercised:
+    only BundleErrors escape, and the fuzz reaches both outcomes (refused, and read cleanly despite the edit)."""
     h = L.HEADER_STRUCT.unpack(small_bytes[: L.HEADER_SIZE])
     end = h[9] + h[10]
-    for _ in range(data.draw(st.integers(1, 3))):
-        pos = data.draw(st.integers(0, end - 1).filter(lambda x: not 124 <= x < 128))
-        if data.draw(st.booleans()):
-            buf[pos] ^= 1 << data.draw(st.integers(0, 7))
-        else:
-            buf[pos] = data.draw(st.sampled_from([0, 1, 0x7F, 0x80, 0xFF]))
-    _outcome(tmp_path, bytes(reseal(buf)))
+    seen = {ACCEPTED: 0, REFUSED: 0}
+
+    @settings(max_examples=800, **_FUZZ)
+    @given(data=st.data())
+    def mutate(data):
+        buf = bytearray(small_bytes)
+        for _ in range(data.draw(st.integers(1, 3))):
+            pos = data.draw(st.integers(0, end - 1).filter(lambda x: not 124 <= x < 128))
+            if data.draw(st.booleans()):
+                buf[pos] ^= 1 << data.draw(st.integers(0, 7))
+            else:
+                buf[pos] = data.draw(st.sampled_from([0, 1, 0x7F, 0x80, 0xFF]))
+        seen[_outcome(tmp_path, bytes(reseal(buf)))] += 1
+
+    mutate()
+    assert seen[REFUSED] > 0 and seen[ACCEPTED] > 0, seen
 
 
-@settings(max_examples=500, **_FUZZ)
-@given(data=st.data())
-def test_fuzz_resealed_sections(tmp_path, small_bytes, data):
-    """Adversarial: corrupt a section's payload and fix its CRC, so decoding and semantic checks are exercised."""
-    tab = _sections(small_bytes)
-    i = data.draw(st.integers(0, len(tab) - 1))
-    off, ln = int(tab[i]["offset"]), int(tab[i]["length"])
-    if ln == 0:
-        return
-    buf = bytearray(small_bytes)
-    for _ in range(data.draw(st.integers(1, 3))):
-        pos = off + data.draw(st.integers(0, ln - 1))
-        buf[pos] = data.draw(st.sampled_from([0, 1, 0x7F, 0x80, 0xFF, buf[pos] ^ 1, buf[pos] ^ 0x80]))
-    tab[i]["crc32"] = zlib.crc32(bytes(buf[off : off + ln]))
-    _outcome(tmp_path, bytes(_put_sections(buf, tab)))
+def test_fuzz_resealed_sections(tmp_path, small_bytes):
+    """Adversarial: corrupt a section's payload and fix its CRC, so decoding and semantic checks are exercised:
+    only BundleErrors escape, and the fuzz reaches both outcomes."""
+    tab0 = _sections(small_bytes)
+    seen = {ACCEPTED: 0, REFUSED: 0}
+
+    @settings(max_examples=500, **_FUZZ)
+    @given(data=st.data())
+    def corrupt(data):
+        tab = tab0.copy()
+        i = data.draw(st.integers(0, len(tab) - 1))
+        off, ln = int(tab[i]["offset"]), int(tab[i]["length"])
+        if ln == 0:
+            return
+        buf = bytearray(small_bytes)
+        for _ in range(data.draw(st.integers(1, 3))):
+            pos = off + data.draw(st.integers(0, ln - 1))
+            buf[pos] = data.draw(st.sampled_from([0, 1, 0x7F, 0x80, 0xFF, buf[pos] ^ 1, buf[pos] ^ 0x80]))
+        tab[i]["crc32"] = zlib.crc32(bytes(buf[off : off + ln]))
+        seen[_outcome(tmp_path, bytes(_put_sections(buf, tab)))] += 1
+
+    corrupt()
+    assert seen[REFUSED] > 0 and seen[ACCEPTED] > 0, seen
 
 
 def test_non_finite_values_rejected(tmp_path, small_bytes):

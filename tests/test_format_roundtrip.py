@@ -108,12 +108,23 @@ def test_views_are_read_only_and_zero_copy(bundle_path):
     with open_bundle(bundle_path) as b:
         desc = b.image_descriptors
         assert not desc.flags.writeable
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match="assignment destination is read-only"):
             desc[0, 0] = 1
         assert not b.decomposition.centroids.flags.writeable
         cl = b.cluster(0)
         assert not cl.inverted.images.flags.writeable and not cl.tree.centres.flags.writeable
         assert not cl.idf.flags.writeable
+        # raw sections are views into the memory map itself, at their section's offset (SPEC §5), not copies
+        mapped = np.frombuffer(b._mm, dtype=np.uint8)
+        start = mapped.__array_interface__["data"][0]
+        sections = {s.name: s for s in b.sections}
+        for name, view in (("image_descriptors", desc), ("decomposition.centroids", b.decomposition.centroids),
+                           ("cluster/0/idf", cl.idf)):
+            assert sections[name].codec == "raw", name
+            assert np.shares_memory(view, mapped), name
+            assert view.__array_interface__["data"][0] - start == sections[name].offset, name
+            assert view.nbytes == sections[name].length, name
+        del mapped
 
 
 def test_open_is_lazy(bundle_path):

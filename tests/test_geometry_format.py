@@ -60,18 +60,28 @@ def test_geometry_is_decoded_lazily_block_by_block(path, content):
 
 
 def test_positions_cost_at_most_a_sixteenth_of_a_pixel():
+    from itertools import permutations
+
     rng = np.random.default_rng(0)
     kp = rng.uniform(0, 640, size=(500, 2)).astype(np.float32)
     w = rng.integers(0, 1000, 500)
     g = make_cluster_geometry([kp], [w], units_per_pixel=units_per_pixel_for(640))
     pts, words = g.image(0)
-    order = np.lexsort((kp[:, 0], kp[:, 1], w))  # stored sorted by word; match each stored feature back
-    back = {(int(a), round(float(x), 3), round(float(y), 3)) for a, (x, y) in zip(words, pts)}
-    assert len(back) == 500
-    err = np.abs(np.sort(pts[:, 0]) - np.sort(kp[:, 0]))
-    assert err.max() <= 1 / 16 + 1e-4
+    assert len(pts) == len(words) == 500
+    assert sorted(words.tolist()) == sorted(w.tolist())  # the same words, each as often
+    # match each stored (word, x, y) back to its own source keypoint: one to one, within its word, the pairing with
+    # the smallest worst error (a word has a handful of features here, so every pairing is tried)
+    err = np.empty((500, 2))
+    used = np.zeros(500, dtype=bool)
+    for word in np.unique(w):
+        src, got = np.flatnonzero(w == word), np.flatnonzero(words == word)
+        assert len(src) == len(got) <= 6
+        best = min(permutations(src), key=lambda perm: np.abs(pts[got] - kp[list(perm)]).max())
+        err[got] = np.abs(pts[got] - kp[list(best)])
+        used[list(best)] = True
+    assert used.all()
+    assert err.max() <= 1 / 16 + 1e-4, err.max()  # |dx| and |dy| alike
     assert units_per_pixel_for(640) == 8 and units_per_pixel_for(16000) == 4 and units_per_pixel_for(65535) == 1
-    del order
 
 
 def test_word_delta_code_round_trips():

@@ -130,7 +130,10 @@ def test_query_result_gives_each_level(built_columns, decks):
     with Index.open(out) as idx:
         ph = PlaceHierarchy.from_bundle(idx.bundle)
         res = idx.query(str(root / rows[0]["image"]), top_k=3)
-        levels = getattr(res, "levels", ()) or ph.estimate(res.votes)
+        levels = res.levels
+        assert len(levels) == 3  # a bundle built with levels answers at each level
+        # the documented relation (Index._answer): the hierarchy's estimate from the result's votes, no filter
+        assert tuple(levels) == tuple(ph.estimate(res.votes))
         assert [e.level for e in levels] == ["site", "deck", "area"]
         assert levels[0].value == "A" and levels[0].probability == pytest.approx(1.0)
         for e in levels:

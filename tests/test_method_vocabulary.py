@@ -138,11 +138,11 @@ def test_quantize_chunking_and_empty_and_errors():
     assert np.array_equal(w[:300], quantize(tree, x[:300]))
     assert np.array_equal(w[-300:], quantize(tree, x[-300:]))
     assert quantize(tree, np.zeros((0, 16), np.float32)).shape == (0,)
-    with pytest.raises(VocabularyError):
+    with pytest.raises(VocabularyError, match="descriptor dimension 15 != vocabulary dimension 16"):
         quantize(tree, np.zeros((3, 15), np.float32))
-    with pytest.raises(VocabularyError):
+    with pytest.raises(VocabularyError, match="descriptors contain NaN or inf"):
         quantize(tree, np.full((2, 16), np.nan, np.float32))
-    with pytest.raises(ValueError):
+    with pytest.raises(VocabularyError, match=r"descriptors must be a 2-D array \(n, 16\), got shape \(16,\)"):
         quantize(tree, np.zeros(16, np.float32))
 
 

@@ -223,12 +223,10 @@ def test_export_argument_errors(tmp_path, calib_images):
     assert not (tmp_path / "m.onnx").exists()
 
 
-def test_cli_errors(tmp_path, vgg_int8, capsys):
+def test_cli_errors(tmp_path, capsys):
     from vforest.sdk.cli import main as vforest_main
 
-    res, _ = vgg_int8
-    assert res.model.weights == "random-init:seed=3"
-    assert res.report["calibration"]["used"] == 8
+    # (the export's weights tag and calibration count are checked by the tests of the vgg_int8 export above)
     # errors come out as `vforest export-model: error: ...`, exit 2, no traceback
     junk = tmp_path / "vgg16-397923af.pth"
     junk.write_bytes(os.urandom(1000))

@@ -145,7 +145,11 @@ def test_export_refuses_to_write_an_external_data_model(external, tmp_path):
     # an inline model goes through
     src.write_bytes(H.tiny_onnx_model())
     out = _finalise(str(src), str(dst), md, {})
-    assert dst.read_bytes() == out and hashlib.sha256(out).hexdigest()
+    assert dst.read_bytes() == out
+    # the written model carries the descriptor, and the sha256 the runtime records is that of the written bytes
+    got = read_model_descriptor(dst)
+    assert got.onnx_sha256 == hashlib.sha256(dst.read_bytes()).hexdigest()
+    assert dataclasses.replace(got, onnx_sha256=md.onnx_sha256) == md
 
 
 def _dynamic_output_model() -> bytes:

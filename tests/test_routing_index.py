@@ -169,7 +169,7 @@ def deep(routed, tmp_path_factory):
 def test_auto_stops_once_the_answer_is_verified_and_confident(wide):
     index = wide
     assert index.routing.auto_max_visit == index.n_clusters > 1
-    stopped = 0
+    stopped = default_stopped = 0
     for path, _ in _queries():
         full = index.query(path, stop_confidence=1.0)  # 1.0: every "auto" cluster
         assert "stopped" not in full.visit_reason
@@ -178,6 +178,7 @@ def test_auto_stops_once_the_answer_is_verified_and_confident(wide):
         default = index.query(path)  # stop_confidence=DEFAULT_STOP_CONFIDENCE
         if len(default.clusters_visited) < len(full.clusters_visited):
             assert "stopped" in default.visit_reason and default.confidence >= DEFAULT_STOP_CONFIDENCE
+            default_stopped += 1
         if len(early.clusters_visited) == len(full.clusters_visited):
             assert "stopped" not in early.visit_reason
             continue
@@ -191,6 +192,7 @@ def test_auto_stops_once_the_answer_is_verified_and_confident(wide):
         assert [h.image_index for h in early.hits] == [h.image_index for h in fixed.hits]
         assert early.place == fixed.place and early.confidence == pytest.approx(fixed.confidence)
     assert stopped, "no sample query visits more than one cluster and verifies: the stop is untested"
+    assert default_stopped, "no sample query stops early at the default stop_confidence: that stop is untested"
 
 
 def test_a_wrong_stop_confidence_is_a_query_error(index):

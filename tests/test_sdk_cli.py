@@ -70,7 +70,7 @@ def test_cli_errors(small, tmp_path, capsys):
     cap = capsys.readouterr()
     assert rc == 1 and "cannot decode image" in cap.err and "you are here" in cap.out
     rc = query_cli.main([str(tmp_path / "missing.vfb"), small["images"][1]])
-    assert rc == 2 and "error:" in capsys.readouterr().err
+    assert rc == 2 and capsys.readouterr().err.strip() == f"vforest query: error: {tmp_path / 'missing.vfb'}: no such file"
     other = tmp_path / "other.onnx"
     other.write_bytes(H.tiny_onnx_model(seed=7))
     rc = query_cli.main([small["bundle"], small["images"][1], "--model", str(other)])
@@ -83,14 +83,20 @@ def test_cli_errors(small, tmp_path, capsys):
 
 def test_cli_trace(small, tmp_path, capsys):
     pytest.importorskip("rerun")
-    try:
-        import vforest.viewer  # noqa: F401
-    except ImportError as exc:
-        pytest.skip(f"viewer not available: {exc}")
+    import vforest.viewer  # noqa: F401  (with rerun installed, the viewer must import: a failure here is a bug)
+    from rrd_recording import Recording, one
+
     rrd = tmp_path / "q.rrd"
     rc = query_cli.main([small["bundle"], small["images"][2], small["grey"], "--trace", str(rrd)])
     assert rc == 0, capsys.readouterr()
-    assert rrd.is_file() and rrd.stat().st_size > 1000
+    rec = Recording(rrd)
+    assert [r.application_id for r in rec.recordings] == ["vforest-query"]
+    assert {"/query/image", "/query/prediction", "/query/hits_table", "/timings_ms", "/summary"} <= rec.entities
+    assert sorted(rec.values("query/image", "EncodedImage:blob")) == [0, 1]  # one entry per query image
+    pred = {k: one(v) for k, v in rec.values("query/prediction", "TextDocument:text").items()}
+    assert sorted(pred) == [0, 1] and f"# {small['places'][2]}" in pred[0]
+    summary = [c for t, c in rec.rows["/summary"] if not t][0]
+    assert "queries: 2" in one(summary["TextDocument:text"])
 
 
 _BLOCKER = textwrap.dedent(

@@ -96,8 +96,9 @@ def test_min_confidence_says_not_sure_on_a_query_with_no_true_match(index, image
     # what tells the two apart is geometry: this small bundle has no fitted confidence (too few wrong self-test
     # answers to fit one), and two uncalibrated vote shares need not order a true match above no match
     assert match.verified is True and match.hits[0].inliers > 4 * max(h.inliers or 0 for h in sure.hits)
-    if match.calibrated and sure.calibrated:
-        assert match.confidence > sure.confidence
+    # (the branch "both calibrated => match.confidence > sure.confidence" never ran here: say so, so that a bundle
+    # that starts fitting a confidence makes this test ask for that comparison instead of passing silently)
+    assert not match.calibrated and not sure.calibrated
 
 
 def test_old_bundle_opens_and_says_it_is_not_verified(tmp_path, built, images):

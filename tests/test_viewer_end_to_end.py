@@ -21,7 +21,7 @@ import pytest
 pytest.importorskip("rerun")
 
 from conftest import data_root  # noqa: E402
-from test_viewer_trace import Recording, bar, jpeg, one, stage_timings  # noqa: E402
+from rrd_recording import Recording, bar, jpeg, one, stage_timings  # noqa: E402
 from vforest.viewer import BuildTracer, QueryTracer  # noqa: E402
 from vforest.viewer import blueprints as bp  # noqa: E402
 
@@ -104,9 +104,7 @@ def test_build_trace_from_a_real_build(world):
     assert one(one(list(rec.values(f"{bp.B_METRICS}/distortion", "Scalars:scalars", ts).values()))
                ) == pytest.approx(distortion, rel=1e-6)
     wp = bar(one(list(rec.values(bp.B_WORDS, "BarChart:values", ts).values())))
-    n_words = [w["n_words"] if isinstance(w, dict) else getattr(w, "n_words", None) for w in words]
-    if all(v is not None for v in n_words):
-        np.testing.assert_array_equal(wp, n_words)
+    np.testing.assert_array_equal(wp, [w.n_words for w in words])  # each cluster's vocabulary, as the bundle records it
     mosaics = [e for e in rec.entities if e.startswith(f"/{bp.B_THUMBS}/") and e.endswith("/mosaic")]
     assert len(mosaics) == len(sizes)  # one per cluster, from the real source files
     stages = bar(one(list(rec.values(bp.B_STAGE_TIMINGS, "BarChart:values", ts).values())))
@@ -221,9 +219,8 @@ def test_rerun_itself_verifies_the_recordings(world):
 
     from vforest.viewer.cli import find_viewer
 
-    viewer = find_viewer()
-    if viewer is None:
-        pytest.skip("the rerun binary is not installed")
+    viewer = find_viewer()  # rerun-sdk (the [viewer] extra, imported above) ships the viewer: `python -m rerun` at least
+    assert viewer is not None
     q = world["tmp"] / "verify_q.rrd"
     with QueryTracer(q) as tr:
         tr.log_query(cv2.imread(str(world["files"][0])), None)  # tolerated: no result at all

@@ -7,85 +7,17 @@ timings, hit scores, thumbnails, ...), not only that a file exists.
 
 from __future__ import annotations
 
-from collections import defaultdict
-
 import cv2
 import numpy as np
 import pytest
 
 rr = pytest.importorskip("rerun")
-from rerun.chunk import RrdReader  # noqa: E402
+from rrd_recording import Recording, bar, jpeg, one, stage_timings  # noqa: E402,F401  (shared by other test files)
 
 from vforest.sdk.result import Hit, QueryResult, StageTimings  # noqa: E402
 from vforest.viewer import BuildTracer, QueryTracer, TraceError  # noqa: E402
 from vforest.viewer import blueprints as bp  # noqa: E402
 from vforest.viewer import cli as vcli  # noqa: E402
-
-
-# ---- reading recordings back ------------------------------------------------------
-class Recording:
-    """entity path -> rows (timeline values, {component column: cell}) via RrdReader."""
-
-    def __init__(self, path):
-        reader = RrdReader(path)
-        self.recordings = reader.recordings()
-        self.blueprints = reader.blueprints()
-        self.rows = defaultdict(list)
-        for chunk in reader.stream().to_chunks():
-            rb = chunk.to_record_batch()
-            cols = {n: _pylist(rb.column(n)) for n in rb.schema.names}
-            for i in range(rb.num_rows):
-                times = {t: cols[t][i] for t in chunk.timeline_names if t in cols}
-                comps = {n: cols[n][i] for n in cols if ":" in n}
-                self.rows[chunk.entity_path].append((times, comps))
-        self.blueprint_origins = set()
-        for store in self.blueprints:
-            for chunk in reader.stream(store=store).to_chunks():
-                rb = chunk.to_record_batch()
-                if "ViewBlueprint:space_origin" in rb.schema.names:
-                    for v in rb.column("ViewBlueprint:space_origin").to_pylist():
-                        self.blueprint_origins.update(v or [])
-
-    @property
-    def entities(self):
-        return set(self.rows)
-
-    def values(self, entity, column, timeline="query"):
-        out = {}
-        for times, comps in self.rows.get("/" + entity, []):
-            if comps.get(column) is not None:
-                out[times.get(timeline)] = comps[column]
-        return out
-
-
-def _pylist(col):
-    import pyarrow as pa
-
-    if pa.types.is_timestamp(col.type) or pa.types.is_duration(col.type):
-        col = col.cast(pa.int64())  # nanoseconds; datetime cannot hold them
-    return col.to_pylist()
-
-
-def stage_timings(rec):
-    """{query number: {stage: ms}} from the multi-series timings_ms entity."""
-    (names,) = [c["SeriesLines:names"] for t, c in rec.rows["/timings_ms"] if not t and "SeriesLines:names" in c]
-    return {k: dict(zip(names, v)) for k, v in rec.values("timings_ms", "Scalars:scalars").items()}
-
-
-def bar(cell):
-    (tensor,) = cell
-    return np.asarray(tensor["buffer"], dtype=np.float64)
-
-
-def one(cell):
-    (v,) = cell
-    return v
-
-
-def jpeg(cell):
-    img = cv2.imdecode(np.frombuffer(bytes(one(cell)), np.uint8), cv2.IMREAD_COLOR)
-    assert img is not None
-    return img
 
 
 # ---- synthetic but real inputs ---------------------------------------------------------
@@ -239,27 +171,34 @@ def test_hits_without_image_root_get_a_placeholder(tmp_path, gallery):
 
 
 def test_thumbnails_resolve_through_the_bundle_records(tmp_path, gallery):
-    """Hits without ``source`` are looked up in index.bundle.image(i) / index.images()."""
-    from vforest.format.model import ImageRecord
+    """Hits without ``source`` are looked up in the real bundle's records (index.bundle.image(i))."""
+    import dataclasses
+
+    from vforest.format import write_bundle
+    from vforest.format.testing import make_queryable_content
+    from vforest.sdk import Index
 
     root, sources = gallery
-
-    class Bundle:  # the attributes a real Bundle offers for this: image(i), n_clusters
-        n_clusters = 2
-
-        def image(self, i):
-            return ImageRecord(image_id=f"img{i}", place="deck 3", source=sources[i], cluster=0)
-
-    class Idx:
-        bundle = Bundle()
-
-    res = _result(0, [""] * len(sources), n_hits=2)
+    content = make_queryable_content(n_images=len(sources), n_clusters=2, seed=4)
+    # record i names gallery file i+2: a thumbnail shows the file the bundle names, not the i-th file of the folder
+    content.images = [dataclasses.replace(r, source=sources[(i + 2) % len(sources)]) for i, r in enumerate(content.images)]
+    bundle = tmp_path / "site.vfb"
+    write_bundle(bundle, content)
+    res = _result(0, [""] * len(sources), n_hits=2)  # hits 0, 1 for images 0, 1, no source of their own
     out = tmp_path / "q.rrd"
-    with QueryTracer(out, image_root=root, thumb_side=64) as tracer:
-        tracer.log_query(_textured(50, 50, 3), res, keypoints=None, centroid_similarity=None, index=Idx())
+    with Index.open(bundle) as index, QueryTracer(out, image_root=root, thumb_side=64) as tracer:
+        assert index.n_clusters == 2 and index.bundle.image(1).source == sources[3]
+        tracer.log_query(_textured(50, 50, 3), res, keypoints=None, centroid_similarity=None, index=index)
     rec = Recording(out)
-    assert max(jpeg(rec.values(f"{bp.Q_HITS}/1/thumbnail", "EncodedImage:blob")[0]).shape[:2]) == 64
-    np.testing.assert_array_equal(bar(rec.values(bp.Q_VISITED, "BarChart:values")[0]), [1, 0])
+    thumb = jpeg(rec.values(f"{bp.Q_HITS}/1/thumbnail", "EncodedImage:blob")[0])
+    assert thumb.shape[:2] == (48, 64)  # 640x480 scaled to max side 64
+
+    def diff(src):
+        small = cv2.resize(cv2.imread(str(root / src)), (64, 48), interpolation=cv2.INTER_AREA)
+        return float(np.abs(small.astype(np.int16) - thumb.astype(np.int16)).mean())
+
+    assert diff(sources[3]) < min(diff(s) for s in sources if s != sources[3])  # the file record 1 names
+    np.testing.assert_array_equal(bar(rec.values(bp.Q_VISITED, "BarChart:values")[0]), [1, 0])  # n_clusters: the bundle's
 
 
 def test_query_tracer_errors(tmp_path, gallery):
