@@ -1337,6 +1337,12 @@ class Bundle:
 
     # ---------------------------------------------------------------- verify
     @_guard("verify")
+    def verify_checksums(self) -> None:
+        """Check every section's CRC-32 now (no decoding), so damage anywhere is refused before first use."""
+        for s in self.sections:
+            self._verify_section(s)
+
+    @_guard("verify")
     def verify(self) -> None:
         """Check every section checksum and the consistency of everything; raises BundleError."""
         for s in self.sections:

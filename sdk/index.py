@@ -302,8 +302,13 @@ class Index:
         threads: int = 2,
         cache_bytes: int = 64 << 20,
         trusted_keys=None,
+        verify_checksums: bool = True,
     ) -> "Index":
-        """Open a bundle (memory-mapped, O(1) in its size) and load its CNN.
+        """Open a bundle (memory-mapped) and load its CNN.
+
+        ``verify_checksums``: check every section's CRC-32 now, one read of the whole file, so a damaged
+        bundle is refused here and not by the first query that touches the damage; ``False`` leaves each
+        section's check to its first use, and opening then reads O(1) of the file.
 
         ``trusted_keys`` (Ed25519 public keys: paths, PEM/raw bytes or key objects; needs
         ``vforest[sign]``): refuse the bundle unless ``<path>.sig`` signs it with one of them
@@ -326,12 +331,16 @@ class Index:
         if isinstance(cache_bytes, bool) or not isinstance(cache_bytes, int) or cache_bytes < 0:
             raise QueryError(f"cache_bytes must be a non-negative integer, got {cache_bytes!r}")
         # The index's cluster cache is the only one: the reader keeps no decoded arrays of its own.
+        if not isinstance(verify_checksums, (bool, np.bool_)):
+            raise QueryError(f"verify_checksums must be True or False, got {shown(verify_checksums)}")
         bundle = open_bundle(path, cache_bytes=0)
         try:
-            if trusted_keys is not None:
+            if trusted_keys is not None:  # first: a signature says more about a changed byte than a checksum
                 from vforest.format.signing import verify_bundle
 
                 verify_bundle(bundle, trusted_keys)
+            if verify_checksums:
+                bundle.verify_checksums()
             onnx_bytes, source = cls._model_bytes(bundle, model_path, path)
             try:  # the describer checks the model's sha256 against the bundle's (once)
                 describer = GlobalDescriber(onnx_bytes, bundle.model, bundle.global_config, threads=threads)

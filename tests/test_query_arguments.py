@@ -88,3 +88,23 @@ def test_bad_open_arguments(bundle):
         Index.open(bundle, trusted_keys=5)
     with Index.open(str(bundle).encode()) as idx:  # a bytes path is a path
         assert idx.n_images == 16
+
+
+def test_damage_anywhere_is_refused_at_open(bundle, tmp_path):
+    """A flipped byte inside a cluster's section: Index.open refuses it (every section's checksum is read at
+    open), and with verify_checksums=False the query that decodes that cluster does."""
+    from vforest.format import CorruptBundleError, open_bundle
+
+    with open_bundle(bundle) as b:
+        sec = next(s for s in b.sections if s.name.startswith("cluster/") and s.length > 16)
+    data = bytearray(bundle.read_bytes())
+    data[sec.offset + sec.length // 2] ^= 0x40
+    damaged = tmp_path / "damaged.vfb"
+    damaged.write_bytes(bytes(data))
+    with pytest.raises(CorruptBundleError, match="checksum mismatch"):
+        Index.open(damaged)
+    with Index.open(damaged, verify_checksums=False) as idx:
+        with pytest.raises(CorruptBundleError, match="checksum mismatch"):
+            idx.query(query_image(3), visit=idx.n_clusters)
+    with pytest.raises(QueryError, match="verify_checksums must be True or False"):
+        Index.open(bundle, verify_checksums="yes")
