@@ -546,6 +546,19 @@ class Bundle:
             raise BundleClosedError(f"{self.path}: bundle is closed")
         return self._mm
 
+    def check_unchanged(self) -> None:
+        """Raise CorruptBundleError when the mapped file's size changed since open: it is being modified in
+        place (SPEC.md §8.3), and reading a truncated part would crash the process (SIGBUS)."""
+        mm = self._mmap()
+        try:
+            now = mm.size()
+        except OSError as exc:
+            raise BundleIOError(f"{self.path}: cannot check the file: {exc.strerror or exc}") from None
+        if now != self.header.file_size:
+            raise CorruptBundleError(
+                f"{self.path}: the file changed size since it was opened ({self.header.file_size} -> {now} bytes): "
+                f"it was modified in place; replace a bundle by renaming a new file over it, then open it again")
+
     def _memoize(self, key: str, fn: Callable[[], Any]) -> Any:
         v = self._memo.get(key)
         if v is None:

@@ -1015,3 +1015,4 @@ class Index:
     def _check_open(self) -> None:
         if self._closed:
             raise IndexClosedError("this Index is closed")
+        self._bundle.check_unchanged()  # reading a file truncated under its map would crash the process (SIGBUS)

@@ -108,3 +108,33 @@ def test_damage_anywhere_is_refused_at_open(bundle, tmp_path):
             idx.query(query_image(3), visit=idx.n_clusters)
     with pytest.raises(QueryError, match="verify_checksums must be True or False"):
         Index.open(bundle, verify_checksums="yes")
+
+
+def test_a_bundle_truncated_in_place_is_an_error_not_a_crash(bundle, tmp_path):
+    """`cp new.vfb site.vfb` over an open bundle truncates the mapped file; reading the lost pages would kill
+    the process with SIGBUS. The next call refuses instead. Run in a child, so a crash cannot take pytest."""
+    import shutil
+    import subprocess
+    import sys
+    import textwrap
+
+    live = tmp_path / "live.vfb"
+    shutil.copy(bundle, live)
+    code = textwrap.dedent(f"""
+        from vforest.format import CorruptBundleError
+        from vforest.format.testing import query_image
+        from vforest.sdk import Index
+        idx = Index.open({str(live)!r}, cache_bytes=0)
+        idx.query(query_image(3))
+        with open({str(live)!r}, "r+b") as fh:
+            fh.truncate(4096)
+        for call in (lambda: idx.query(query_image(3)), lambda: idx.describe(query_image(3))):
+            try:
+                call()
+            except CorruptBundleError as exc:
+                print("refused:", exc)
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-800:]
+    lines = r.stdout.splitlines()
+    assert len(lines) == 2 and all("changed size since it was opened" in line and "renaming" in line for line in lines)
