@@ -187,3 +187,25 @@ def test_a_library_exception_that_escapes_is_one_line_exit_70(monkeypatch, capsy
     monkeypatch.setattr(inspect_mod, "main", lambda argv: (_ for _ in ()).throw(MemoryError()))
     assert main(["inspect", "x.vfb"]) == 2
     assert capsys.readouterr().err.strip() == "vforest inspect: error: out of memory"
+
+
+def test_decoder_warnings_do_not_reach_the_terminal(w, tmp_path):
+    """OpenCV logs a TIFF whose tags are out of order and decodes it: the CLI answers without that log line
+    (vforest.sdk imports cv2 before the CLI runs, so OPENCV_LOG_LEVEL set then was read too late)."""
+    ok, buf = cv2.imencode(".tif", cv2.imread(str(w["img"])))
+    b = bytearray(buf.tobytes())
+    ifd = int.from_bytes(b[4:8], "little")
+    first, second = ifd + 2, ifd + 14
+    b[first:first + 12], b[second:second + 12] = b[second:second + 12], b[first:first + 12]
+    unsorted = tmp_path / "unsorted.tif"
+    unsorted.write_bytes(bytes(b))
+    assert cv2.imread(str(unsorted)) is not None
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENCV_LOG_LEVEL", "VFOREST_TRACEBACK")}
+    r = subprocess.run([sys.executable, "-m", "vforest.sdk.cli", "query", str(w["good"]), str(unsorted)],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr
+    assert "you are here" in r.stdout
+    assert r.stderr.strip() == "", r.stderr
+    loud = subprocess.run([sys.executable, "-c", f"import cv2; cv2.imread({str(unsorted)!r})"],
+                          capture_output=True, text=True, timeout=60, env=env)
+    assert "TIFFReadDirectoryCheckOrder" in loud.stderr  # what the CLI keeps off the terminal
