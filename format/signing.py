@@ -16,6 +16,7 @@ import hashlib
 import hmac
 import mmap
 import os
+import stat
 import struct
 import sys
 from dataclasses import dataclass
@@ -273,6 +274,8 @@ def read_signature(bundle_path: Union[str, "os.PathLike[str]"]) -> Optional[Sign
         return None
     except OSError as exc:
         raise SignatureError(f"cannot read signature {sig_path}: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(st.st_mode):  # a directory or a FIFO (reading one could block) is no signature
+        raise SignatureError(f"signature {sig_path} is not a regular file")
     if st.st_size != SIG_SIZE:
         raise SignatureError(f"signature {sig_path} is {st.st_size} bytes, expected {SIG_SIZE}: not a vforest signature")
     try:

@@ -181,3 +181,12 @@ def test_without_cryptography_the_runtime_opens_unsigned_use_and_says_what_to_in
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith("SigningUnavailableError") and "vforest[sign]" in r.stdout
+
+
+def test_a_signature_path_that_is_a_directory_is_refused_in_plain_words(site, tmp_path):
+    b = _copy(site, tmp_path, signed=False)
+    signature_path(b).mkdir()
+    with pytest.raises(SignatureError, match="is not a regular file"):
+        read_signature(b)
+    with pytest.raises(SignatureError, match="is not a regular file"):
+        Index.open(b, trusted_keys=[site["vendor"][1]])
