@@ -67,15 +67,21 @@ class ModelExternalDataError(ModelLoadError):
     """The ONNX model references data outside itself (external data); only self-contained models load."""
 
 
-def check_self_contained(data: bytes) -> None:
-    """Refuse an ONNX model whose tensors reference external data, or that is not an ONNX model.
+class ModelOperatorError(ModelLoadError):
+    """The ONNX model uses an operator a vforest model may not contain (control flow, value-shaped outputs, ...)."""
 
-    The one check used by export, build and open (see :mod:`vforest.sdk.onnx_scan`).
+
+def check_self_contained(data: bytes) -> None:
+    """Refuse an ONNX model that is not an ONNX model, whose tensors reference external data, or that
+    is not a plain feed-forward network (:func:`vforest.sdk.onnx_scan.find_refused_operator`).
+
+    The one check used by export, build and open, before any onnxruntime session sees the bytes.
     """
-    from .onnx_scan import MalformedModelError, find_external_data
+    from .onnx_scan import MalformedModelError, find_external_data, find_refused_operator
 
     try:
         ref = find_external_data(data)
+        refused = find_refused_operator(data) if ref is None else None
     except MalformedModelError as exc:
         raise ModelLoadError(f"cannot load the ONNX model (corrupt or not an ONNX file): {exc}") from None
     if ref is not None:
@@ -83,14 +89,31 @@ def check_self_contained(data: bytes) -> None:
             f"the ONNX model is not self-contained: {ref} keeps its values in an external file; "
             f"re-save it with all tensors inside the model (onnx.save(..., save_as_external_data=False))"
         )
+    if refused is not None:
+        raise ModelOperatorError(
+            f"the model uses {refused}, which a vforest model may not contain (allowed: plain feed-forward CNN operators)"
+        )
+
+
+MAX_THREADS = 64
+
+
+def check_threads(threads) -> int:
+    """``threads`` when it is an int in 1..MAX_THREADS (onnxruntime's intra-op count), else CnnError."""
+    from .query import shown
+
+    if isinstance(threads, bool) or not isinstance(threads, int) or not 1 <= threads <= MAX_THREADS:
+        raise CnnError(f"threads must be an integer in 1..{MAX_THREADS}, got {shown(threads)}")
+    return threads
 
 
 def _session(data: bytes, threads: int):
+    threads = check_threads(threads)
     import onnxruntime as ort
 
     check_self_contained(data)
     so = ort.SessionOptions()
-    so.intra_op_num_threads = max(1, int(threads))
+    so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.log_severity_level = 3  # errors only; we raise our own
@@ -143,13 +166,17 @@ def _descriptor_from_session(sess, data: bytes) -> ModelDescriptor:
         raise ModelMismatchError("the ONNX model carries no vforest model descriptor (not made by `vforest export-model`)")
     try:
         d = json.loads(meta[METADATA_KEY])
+        if not isinstance(d, dict):
+            raise TypeError(f"it is a JSON {type(d).__name__}, not an object")
         d["mean"] = tuple(float(v) for v in d["mean"])
         d["std"] = tuple(float(v) for v in d["std"])
         d["onnx_sha256"] = sha256_hex(data)
         known = set(ModelDescriptor.__dataclass_fields__)
         return ModelDescriptor(**{k: v for k, v in d.items() if k in known})
+    except RecursionError:  # json.loads on nesting deeper than the interpreter's stack
+        raise ModelMismatchError("the ONNX model's vforest descriptor is unreadable: JSON nested too deeply") from None
     except (ValueError, KeyError, TypeError) as exc:
-        raise ModelMismatchError(f"the ONNX model's vforest descriptor is unreadable: {exc}") from None
+        raise ModelMismatchError(f"the ONNX model's vforest descriptor is unreadable: {_first_line(exc)}") from None
 
 
 def read_model_descriptor(source: ModelSource) -> ModelDescriptor:
@@ -186,9 +213,11 @@ class GlobalDescriber:
         *,
         threads: int = 2,
     ):
+        check_threads(threads)  # before reading the model
         self._setup(_read_model(model), descriptor, config, threads, None)
 
     def _setup(self, data: bytes, descriptor: ModelDescriptor, config, threads: int, session) -> None:
+        threads = check_threads(threads)
         digest = sha256_hex(data)
         expected = (descriptor.onnx_sha256 or "").lower()
         if digest != expected:
@@ -198,7 +227,7 @@ class GlobalDescriber:
         _check_descriptor(descriptor)
         self.descriptor = descriptor
         self.sha256 = digest
-        self.threads = int(threads)
+        self.threads = threads
         self.config = config
         self._mean, self._matrix = self._check_config(config)  # cheap checks before loading the graph
         self._session = session if session is not None else _session(data, self.threads)
@@ -317,6 +346,7 @@ class GlobalDescriber:
         cls, model: ModelSource, config: GlobalDescriptorConfig | None = None, *, threads: int = 2
     ) -> "GlobalDescriber":
         """Open an exported model using the descriptor embedded in it."""
+        check_threads(threads)
         data = _read_model(model)
         sess = _session(data, threads)
         self = object.__new__(cls)

@@ -37,7 +37,7 @@ from typing import Any, Iterable, Mapping, Optional, Protocol, runtime_checkable
 import numpy as np
 
 from vforest.sdk.budget import Budget, CostModel
-from vforest.sdk.cnn import GlobalDescriber, ModelMismatchError
+from vforest.sdk.cnn import CnnError, GlobalDescriber, ModelMismatchError, check_threads
 from vforest.sdk.features import ImageError, ImageInput, make_extractor, prepare_image
 from vforest.sdk.query import (
     DEFAULT_STOP_CONFIDENCE,
@@ -321,8 +321,10 @@ class Index:
         clusters the index keeps between queries (least recently used first out; a cluster
         larger than the cap is decoded for each query that visits it and not kept).
         """
-        if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
-            raise QueryError(f"threads must be a positive integer, got {threads!r}")
+        try:
+            check_threads(threads)  # before any file is read
+        except CnnError as exc:
+            raise QueryError(str(exc)) from None
         from vforest.format import open_bundle
 
         path = _file_path("path", path)

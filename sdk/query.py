@@ -111,6 +111,8 @@ MAX_GLOBAL_WEIGHT = 1000.0  # beyond it the merge is the global descriptor alone
 
 def shown(v) -> str:
     """``repr(v)`` cut to one short line, for error messages about values a caller passed."""
+    if isinstance(v, int) and v.bit_length() > 64:  # repr of a huge int is slow, or refused past 4300 digits
+        return f"an integer of {v.bit_length()} bits"
     r = repr(v)
     return r if len(r) <= 60 else r[:57] + "..."
 
