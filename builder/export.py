@@ -140,10 +140,16 @@ def _check_self_contained(data: bytes) -> None:
 def _session(path_or_bytes, threads: int = 2):
     import onnxruntime as ort
 
+    from vforest.sdk.cnn import CnnError, check_threads
+
+    try:
+        threads = check_threads(threads)
+    except CnnError as exc:
+        raise ExportError(str(exc)) from None
     data = Path(path_or_bytes).read_bytes() if isinstance(path_or_bytes, (str, os.PathLike)) else bytes(path_or_bytes)
     _check_self_contained(data)
     so = ort.SessionOptions()
-    so.intra_op_num_threads = int(threads)
+    so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.log_severity_level = 3
     return ort.InferenceSession(data, sess_options=so, providers=["CPUExecutionProvider"])
