@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
+import stat
 from pathlib import Path
 from typing import BinaryIO, Iterator, Union
 
@@ -104,6 +105,36 @@ def _fsync_folder(parent: Path) -> None:
         pass
 
 
+class OutputPathError(ValueError):
+    """An output path vforest will not write: an existing directory, device, FIFO or socket, or a folder that
+    does not exist."""
+
+
+def check_output_path(target: PathLike) -> Path:
+    """``target`` as a Path when a file may be written there atomically, else :class:`OutputPathError`.
+
+    Writers call it before their work (a command fails in a second, not after the job); :func:`staged_path`
+    calls it again before every write.  Renaming over a device node would replace the node itself (as root,
+    ``--json /dev/full`` turned /dev/full into a JSON file), so only a regular file (or a link, which the
+    rename replaces) may already be there."""
+    path = Path(target)
+    if not str(path) or path.name in ("", ".", ".."):
+        raise OutputPathError(f"{str(path)!r} is not a file path to write")
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        st = None
+    except OSError as exc:
+        raise OutputPathError(f"cannot write {path}: {exc.strerror or exc}") from None
+    if st is not None and not (stat.S_ISREG(st.st_mode) or stat.S_ISLNK(st.st_mode)):
+        what = "a directory" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        raise OutputPathError(f"cannot write {path}: it is {what}")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise OutputPathError(f"cannot write {path}: its folder does not exist")
+    return path
+
+
 @contextlib.contextmanager
 def atomic_output(target: PathLike, *, clean_stale: bool = True) -> Iterator[BinaryIO]:
     """Yield a binary file; when the block ends normally it replaces ``target`` atomically.
@@ -133,7 +164,7 @@ def staged_path(target: PathLike, *, clean_stale: bool = True) -> Iterator[Path]
     ``target`` atomically, and if the block raises (or is interrupted) it is removed and ``target`` is left
     untouched.  The path has the helper's temporary-file name, so a killed writer's file is an orphan the next
     write of ``target`` removes (``clean_stale``: as for :func:`atomic_output`)."""
-    target = Path(target)
+    target = check_output_path(target)
     parent = target.parent if str(target.parent) else Path(".")
     if clean_stale:
         remove_stale_temporaries(target)
