@@ -188,6 +188,11 @@ def gem(x: torch.Tensor, p: float = 3.0, eps: float = 1e-6) -> torch.Tensor:
     return x.clamp(min=eps).pow(p).mean(dim=(2, 3)).pow(1.0 / p)
 
 
+# GeM's exponent: 1 is average pooling, larger tends to max pooling; at 0 the root divides by zero, and far
+# above 16 the power of an activation overflows float32.
+GEM_P_RANGE = (1.0, 16.0)
+
+
 class DescriptorNet(nn.Module):
     """Backbone + pooling; forward(image NCHW) -> descriptor (N, D)."""
 
@@ -198,6 +203,9 @@ class DescriptorNet(nn.Module):
         self.arch = arch
         self.backbone = backbone
         self.pooling = pooling
+        lo, hi = GEM_P_RANGE
+        if isinstance(gem_p, bool) or not isinstance(gem_p, (int, float)) or not lo <= float(gem_p) <= hi:
+            raise BackboneError(f"gem_p must be a number in {lo:g}..{hi:g} (1: average pooling), got {gem_p!r}")
         self.gem_p = float(gem_p)
 
     def feature_map(self, x: torch.Tensor) -> torch.Tensor:

@@ -29,7 +29,7 @@ from vforest.format.model import LocalFeatureConfig, ModelDescriptor
 from vforest.sdk.features import ImageError, prepare_image
 from vforest.sdk.features import cnn_input as network_input
 
-from .backbones import ARCHITECTURES, POOLINGS, BackboneError, build_descriptor_net
+from .backbones import ARCHITECTURES, GEM_P_RANGE, POOLINGS, BackboneError, build_descriptor_net
 from .extract import CNN_INPUT, CNN_INPUTS, MAX_SIDE_RANGE
 from .quantize import QUANTIZATION_LABEL, quantize_int8
 
@@ -424,8 +424,26 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_outputs(args) -> None:
+    """Every output path writable and distinct, before the export's work (minutes, with calibration)."""
+    from vforest.format.atomic import check_output_path
+
+    outputs = [p for p in (args.output, args.report, args.keep_fp32) if p]
+    for p in outputs:
+        check_output_path(p)
+    resolved = [Path(p).resolve() for p in outputs]
+    if len(set(resolved)) != len(resolved):
+        raise ExportError("-o, --report and --keep-fp32 must be different files")
+    if args.weights and Path(args.weights).resolve() in resolved:
+        raise ExportError(f"an output path is the --weights file {args.weights}; it would be overwritten")
+    lo, hi = GEM_P_RANGE
+    if not lo <= args.gem_p <= hi:  # also refuses nan
+        raise ExportError(f"--gem-p must be in {lo:g}..{hi:g} (1: average pooling), got {args.gem_p}")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    _check_outputs(args)
     if args.arch == "vgg16" and not args.weights and not args.random_init:
         raise ExportError("vgg16 needs --weights PATH (torchvision's vgg16-397923af.pth) or --random-init [--seed N]")
     quantize = not args.no_quantize

@@ -12,12 +12,13 @@ rule), and ``--clusters auto`` picks by it, as the build does.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
+
+from vforest.format.text import strict_json
 
 from .build import PRESETS, BuildConfig, write_text_atomic
 from .decompose import ALGORITHMS, choose_k, sweep
@@ -172,9 +173,14 @@ def main(argv: Optional[list[str]] = None) -> int:
     bad = [a for a in algorithms if a not in ALGORITHMS]
     if bad or not algorithms:
         raise BuildError(f"unknown algorithm(s) {bad}; choose from {', '.join(ALGORITHMS)}")
-    out = Path(args.output)
-    if not out.parent.exists() and str(out.parent):
-        raise BuildError(f"output folder does not exist: {out.parent}")
+    from vforest.format.atomic import check_output_path
+
+    out = check_output_path(args.output)
+    json_path = check_output_path(args.json if args.json else out.with_suffix(".json"))
+    if json_path.resolve() == out.resolve():
+        raise BuildError(f"--json {json_path} is the plot's own path")
+    if not 0.0 <= args.balance_floor <= 1.0:  # also refuses nan
+        raise BuildError(f"--balance-floor must be in 0..1, got {args.balance_floor}")
     over = {"workers": args.workers, "seed": args.seed}
     if args.no_whiten:
         over["whiten"] = False
@@ -188,8 +194,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     result["preset"] = args.preset
     result["skipped"] = [i.to_dict() for i in issues if i.kind in SKIP_KINDS]
     plot_sweep(result, out)
-    json_path = Path(args.json) if args.json else out.with_suffix(".json")
-    write_text_atomic(json_path, json.dumps(result, indent=2) + "\n")
+    write_text_atomic(json_path, strict_json(result, indent=2) + "\n")
     if not args.quiet:
         for a, v in result["auto_k"].items():
             print(f"{a:<10} auto k = {v['k']:<3} ({v['rule']})")

@@ -10,7 +10,7 @@ from typing import Any, Optional
 from .errors import BundleError
 from .layout import FORMAT_VERSION
 from .reader import Bundle, open_bundle
-from .text import printable
+from .text import printable, strict_json
 
 RANDOM_INIT_WARNING = (
     "WARNING: RANDOM-INIT WEIGHTS - this bundle's CNN was NOT trained; global descriptors "
@@ -235,7 +235,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         return 2
     info["signature"] = signature_summary(args.bundle)
     if args.json:
-        print(json.dumps(info, indent=2))
+        print(strict_json(info, indent=2))
     else:
         _print_text(info, sys.stdout)
     if info["model"]["random_init"]:

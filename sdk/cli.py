@@ -39,9 +39,34 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+BROKEN_PIPE = 141  # the shell's status for a process ended by SIGPIPE (128 + 13)
+
+
 def _dispatch(argv: list[str]) -> int:
-    """Run one subcommand; a KeyboardInterrupt propagates (after the one-line message)."""
-    if not argv or argv[0] in ("-h", "--help", "help"):
+    """Run one subcommand; a KeyboardInterrupt propagates (after the one-line message).  When the reader of
+    stdout goes away (``vforest inspect B | head -1``) the command ends quietly with :data:`BROKEN_PIPE`."""
+    try:
+        return _dispatch_command(argv)
+    except BrokenPipeError:
+        _drop_stdout()
+        return BROKEN_PIPE
+
+
+def _drop_stdout() -> None:
+    """Point stdout at /dev/null, so the interpreter's final flush does not fail on the closed pipe again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
+
+
+def _dispatch_command(argv: list[str]) -> int:
+    if not argv:
+        print(_usage(), file=sys.stderr)
+        return 2
+    if argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0
     if argv[0] == "--version":
@@ -68,6 +93,8 @@ def _dispatch(argv: list[str]) -> int:
             return 2
         try:
             return int(module.main(args) or 0)
+        except BrokenPipeError:
+            raise
         except (ValueError, OSError) as exc:
             if _SIGINT_SEEN.is_set():
                 raise KeyboardInterrupt from None

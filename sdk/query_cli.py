@@ -12,11 +12,10 @@ Exit status: 0 when every image was answered, 1 when some image could not be rea
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Optional
 
-from vforest.format.text import printable
+from vforest.format.text import printable, strict_json
 from vforest.sdk.features import ImageError
 from vforest.sdk.index import Index
 from vforest.sdk.result import QueryResult
@@ -137,6 +136,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                     out_json.append({"image": img, **res.to_dict()})
                 else:
                     print(format_result(img, res))
+    except BrokenPipeError:  # the reader of stdout went away: the console script ends quietly
+        raise
     except (ValueError, OSError) as exc:  # QueryError, BundleError, ModelMismatchError, SignatureError, ...
         print(printable(f"vforest query: error: {exc}"), file=sys.stderr)
         return 2
@@ -144,7 +145,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         if tracer is not None:
             tracer.close()
     if args.json:
-        print(json.dumps({"bundle": args.bundle, "results": out_json}, indent=2))
+        print(strict_json({"bundle": args.bundle, "results": out_json}, indent=2))
     if tracer is not None and not args.json:
         print(f"trace written to {args.trace}")
     return 1 if failures else 0
