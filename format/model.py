@@ -200,8 +200,8 @@ class ClusterIndex:
     guests: Optional[ClusterGuests] = None  # format 1.5: other clusters' images also indexed here (None: none)
 
 
-@dataclass
-class ImageRecord:
+@dataclass(frozen=True)
+class ImageRecord:  # frozen: a reader hands the same records to every caller
     image_id: str
     place: str
     source: str  # source file name, relative to the build's image folder

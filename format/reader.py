@@ -516,6 +516,7 @@ class Bundle:
     # ------------------------------------------------------------ lifecycle
     def _release(self) -> None:
         self._cache.clear()
+        self._memo.clear()  # its arrays are views into the map: without them the map can be unmapped now
         mm, self._mm = self._mm, None
         if mm is not None:
             try:

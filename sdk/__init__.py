@@ -27,10 +27,8 @@ from vforest.sdk.hierarchy import LevelEstimate, PlaceHierarchy
 from vforest.sdk.query import QueryFeatures
 from vforest.sdk.result import Hit, QueryResult, StageTimings
 
-try:  # HMM smoothing of per-frame answers (sdk/smoothing.py)
-    from vforest.sdk.smoothing import PlaceFilter, SmoothedPlace
-except ImportError:  # pragma: no cover
-    PlaceFilter = SmoothedPlace = None  # type: ignore[assignment,misc]
+from vforest.sdk.smoothing import PlaceFilter, PlaceFilterError, SmoothedPlace
+from vforest.sdk.verify import VerifyConfigError
 
 __all__ = [
     "Index",
@@ -53,4 +51,6 @@ __all__ = [
     "MissingModelError",
     "QueryError",
     "IndexClosedError",
+    "PlaceFilterError",
+    "VerifyConfigError",
 ]

@@ -28,6 +28,8 @@ answers as serial ones.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import inspect
 import os
 import threading
 import time
@@ -36,6 +38,7 @@ from typing import Any, Iterable, Mapping, Optional, Protocol, runtime_checkable
 
 import numpy as np
 
+from vforest.format.errors import BundleClosedError
 from vforest.sdk.budget import Budget, CostModel
 from vforest.sdk.cnn import CnnError, GlobalDescriber, ModelMismatchError, check_threads
 from vforest.sdk.features import ImageError, ImageInput, make_extractor, prepare_image
@@ -126,6 +129,31 @@ def _file_path(name: str, value) -> str:
         return os.fsdecode(value)
     except TypeError:
         raise QueryError(f"{name} must be a file path (str, bytes or os.PathLike), got {type(value).__name__}") from None
+
+
+class _ClosedPart:
+    """What a closed Index holds in place of its released parts: any use says the index is closed."""
+
+    def __getattr__(self, name):
+        raise IndexClosedError("this Index is closed")
+
+    def __getitem__(self, key):
+        raise IndexClosedError("this Index is closed")
+
+
+def _closed_is_index_error(method):
+    """A query racing :meth:`Index.close` meets the closed bundle or a released part: say the index closed."""
+
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        try:
+            return method(self, *args, **kwargs)
+        except BundleClosedError:
+            if self._closed:
+                raise IndexClosedError("this Index was closed during the call") from None
+            raise
+
+    return wrapper
 
 
 def _check_tracer(tracer) -> None:
@@ -382,10 +410,18 @@ class Index:
         return bytes(data), "embedded in the bundle"
 
     def close(self) -> None:
-        if not self._closed:
-            self._closed = True
-            if self._owns_bundle:
-                self._bundle.close()
+        """Release the CNN session, the decoded clusters, the descriptor tables and (when the index opened it)
+        the bundle's memory map.  A query still running in another thread ends with :class:`IndexClosedError`;
+        arrays it already holds stay valid until it drops them."""
+        if self._closed:
+            return
+        self._closed = True
+        closed = _ClosedPart()
+        self._describer, self._clusters, self._geometry = closed, closed, closed
+        self._image_descriptors, self._centroids, self._global_rows, self._routing = closed, closed, None, None
+        self._hierarchy, self._filters = None, None
+        if self._owns_bundle:
+            self._bundle.close()
 
     def __enter__(self) -> "Index":
         return self
@@ -461,6 +497,7 @@ class Index:
         return {"a_ms": a, "b_ms_per_posting": b}
 
     # ------------------------------------------------------------------ query
+    @_closed_is_index_error
     def query(self, image: ImageInput, *, top_k: int = 5, visit: Optional[int] = None,
               budget_ms: Optional[float] = None, metric: str = "l1", exclude: Optional[Iterable[int]] = None,
               global_weight: Optional[float] = None, verify: Optional[int] = None,
@@ -499,6 +536,7 @@ class Index:
         _check_tracer(tracer)
         return self._search(self.describe(image), options, tracer, answer, filt)
 
+    @_closed_is_index_error
     def describe(self, image: ImageInput) -> QueryFeatures:
         """Stage 1: decode the image, its CNN global descriptor and its local features."""
         self._check_open()
@@ -513,6 +551,7 @@ class Index:
                              descriptors=local.descriptors, scale=img.scale, timings=dict(watch.ms),
                              started=watch.started)
 
+    @_closed_is_index_error
     def search(self, features: QueryFeatures, *, top_k: int = 5, visit: Optional[int] = None,
                budget_ms: Optional[float] = None, metric: str = "l1", exclude: Optional[Iterable[int]] = None,
                global_weight: Optional[float] = None, verify: Optional[int] = None,
@@ -573,9 +612,7 @@ class Index:
     def _search(self, features: QueryFeatures, options: SearchOptions, tracer, answer: "_AnswerOptions",
                 filt=None) -> QueryResult:
         self._check_open()
-        if features.global_descriptor.shape != (self._centroids.shape[1],):
-            raise QueryError(f"the features' global descriptor has shape {features.global_descriptor.shape}; "
-                             f"this bundle's is ({self._centroids.shape[1]},): describe with the same Index")
+        self._check_features(features)
         watch = Stopwatch()
         budget = Budget(options.budget_ms, features.started, self._cost)
         with watch.stage("routing"):
@@ -991,14 +1028,24 @@ class Index:
         place, conf = ranked[0][0], shares[ranked[0][0]]
         return tuple(hits), place, float(min(max(conf, 0.0), 1.0)), shares
 
+    @_closed_is_index_error
     def query_batch(self, images: Iterable[ImageInput], *, workers: int = 1, **kw) -> list[QueryResult]:
         """Query several images (same keyword arguments as :meth:`query`).
 
-        ``workers > 1`` runs them on a thread pool (results in input order).
+        ``workers > 1`` runs them on a thread pool (results in input order).  The images are read into a list
+        first; the first image that fails raises its error and no results are returned.
         """
-        images = list(images)
+        if isinstance(images, (str, bytes, os.PathLike, np.ndarray)):
+            raise QueryError("query_batch takes an iterable of images (paths or arrays); for one image use query()")
+        try:
+            images = list(images)
+        except TypeError:
+            raise QueryError(f"query_batch takes an iterable of images, got {type(images).__name__}") from None
+        unknown = sorted(set(kw) - _QUERY_KEYWORDS)
+        if unknown:
+            raise QueryError(f"query_batch got unknown keyword(s) {', '.join(unknown)} (it takes query()'s keywords)")
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise QueryError(f"workers must be a positive integer, got {workers!r}")
+            raise QueryError(f"workers must be a positive integer, got {shown(workers)}")
         if workers == 1 or len(images) <= 1:
             return [self.query(im, **kw) for im in images]
         from concurrent.futures import ThreadPoolExecutor
@@ -1014,7 +1061,35 @@ class Index:
             self._local.extractor = ex
         return ex
 
+    def _check_features(self, features: QueryFeatures) -> None:
+        """Features a caller built or edited must still be what describe() makes for this bundle."""
+        g, kp, d = features.global_descriptor, features.keypoints, features.descriptors
+        dim = self._centroids.shape[1]
+        if not isinstance(g, np.ndarray) or g.shape != (dim,) or g.dtype != np.float32:
+            raise QueryError(f"the features' global descriptor must be a ({dim},) float32 array (this bundle's), got "
+                             f"{type(g).__name__} {getattr(g, 'shape', '')}: describe with the same Index")
+        if not np.isfinite(g).all():
+            raise QueryError("the features' global descriptor holds NaN or infinity")
+        lc = self._local_config
+        dtype = np.uint8 if lc.descriptor_layout == "bits-u8" else np.float32
+        if not (isinstance(d, np.ndarray) and d.ndim == 2 and d.shape[1] == lc.descriptor_dim and d.dtype == dtype):
+            raise QueryError(f"the features' local descriptors must be (n, {lc.descriptor_dim}) {np.dtype(dtype).name}, "
+                             f"got {type(d).__name__} {getattr(d, 'shape', '')} {getattr(d, 'dtype', '')}")
+        if not (isinstance(kp, np.ndarray) and kp.ndim == 2 and kp.shape[0] == d.shape[0] and kp.shape[1] >= 2):
+            raise QueryError(f"the features' keypoints must be one row per descriptor ({d.shape[0]}), "
+                             f"got {type(kp).__name__} {getattr(kp, 'shape', '')}")
+        # SIFT components are at most 512 (RootSIFT's at most 1): anything larger was not made by describe()
+        if dtype == np.float32 and d.size and not float(np.abs(d).max()) <= 512.0 or not np.isfinite(kp[:, :2]).all():
+            raise QueryError("the features' local descriptors or keypoints hold NaN, infinity or out-of-range values")
+        scale, started = real_number(features.scale), real_number(features.started)
+        if scale is None or not 0.0 < scale <= 1.0 or started is None:
+            raise QueryError(f"the features' scale must be in (0, 1] and started a finite time, got "
+                             f"{shown(features.scale)} / {shown(features.started)}")
+
     def _check_open(self) -> None:
         if self._closed:
             raise IndexClosedError("this Index is closed")
         self._bundle.check_unchanged()  # reading a file truncated under its map would crash the process (SIGBUS)
+
+
+_QUERY_KEYWORDS = frozenset(inspect.signature(Index.query).parameters) - {"self", "image"}  # query_batch passes these on

@@ -31,9 +31,14 @@ from typing import Iterable, Mapping, Optional, Sequence
 import numpy as np
 
 from vforest.sdk.hierarchy import LevelEstimate, PlaceHierarchy
+from vforest.sdk.query import real_number, shown
 
 #: a walk-model level is settled (reported, not "unknown") once its posterior reaches this
 DEFAULT_SETTLE_PROBABILITY = 0.9
+
+
+class PlaceFilterError(ValueError):
+    """Arguments the place filter cannot use (no places, a probability outside [0, 1], NaN scores, ...)."""
 
 
 @dataclass(frozen=True)
@@ -69,13 +74,22 @@ class PlaceFilter:
     """
 
     def __init__(self, places: Iterable[str], *, stay_probability: float = 0.7, floor: float = 0.05):
-        self.places: list[str] = sorted(set(places))
+        if isinstance(places, (str, bytes)):
+            raise PlaceFilterError("places must be an iterable of place labels, not one string")
+        try:
+            self.places: list[str] = sorted(set(places))
+        except TypeError:
+            raise PlaceFilterError("places must be an iterable of place labels (strings)") from None
         if not self.places:
-            raise ValueError("PlaceFilter needs at least one place")
-        if not 0.0 <= stay_probability <= 1.0:
-            raise ValueError(f"stay_probability must be in [0, 1], got {stay_probability}")
-        if floor <= 0:
-            raise ValueError(f"floor must be > 0, got {floor}")
+            raise PlaceFilterError("PlaceFilter needs at least one place")
+        if not all(isinstance(p, str) for p in self.places):
+            raise PlaceFilterError("places must be strings (the bundle's place labels)")
+        stay, fl = real_number(stay_probability), real_number(floor)
+        if stay is None or not 0.0 <= stay <= 1.0:
+            raise PlaceFilterError(f"stay_probability must be a number in [0, 1], got {shown(stay_probability)}")
+        if fl is None or fl <= 0:
+            raise PlaceFilterError(f"floor must be a finite number > 0, got {shown(floor)}")
+        stay_probability, floor = stay, fl
         self._pos = {p: i for i, p in enumerate(self.places)}
         self.stay = float(stay_probability)
         self.floor = float(floor)
@@ -102,9 +116,16 @@ class PlaceFilter:
         return self.belief * self.stay + (1.0 - self.belief) * move
 
     def update(self, hit_places: Sequence[str], hit_scores: Sequence[float], raw_place: str | None = None) -> SmoothedPlace:
-        """Fold one frame's hits (places and non-negative scores) into the belief."""
+        """Fold one frame's hits (places and finite scores, one per place) into the belief."""
+        if isinstance(hit_places, str) or len(hit_places) != len(hit_scores):
+            raise PlaceFilterError("update takes one score per hit place (two sequences of the same length)")
         evidence = np.full(len(self.places), self.floor)
-        scores = np.asarray(hit_scores, dtype=np.float64)
+        try:
+            scores = np.asarray(hit_scores, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise PlaceFilterError("hit_scores must be numbers") from None
+        if not np.isfinite(scores).all():
+            raise PlaceFilterError("hit_scores must be finite numbers")
         if scores.size:
             scores = scores - min(0.0, float(scores.min()))  # make non-negative
             total = float(scores.sum())
@@ -118,7 +139,10 @@ class PlaceFilter:
     def _fold(self, evidence: np.ndarray, raw_place: str | None) -> SmoothedPlace:
         """One HMM step: the predicted belief times this frame's evidence, normalised."""
         posterior = self._predict() * evidence
-        posterior /= posterior.sum()
+        total = float(posterior.sum())
+        if not np.isfinite(total) or total <= 0:  # never poison the belief: keep the prediction
+            posterior, total = self._predict(), 1.0
+        posterior /= total
         self.belief = posterior
         best = int(np.argmax(posterior))
         return SmoothedPlace(self.places[best], float(posterior[best]), raw_place)
@@ -127,7 +151,10 @@ class PlaceFilter:
         """Fold one frame's calibrated answer: ``place`` is right with ``probability``, and every other place
         shares the rest equally (the likelihood a calibrated confidence states)."""
         n = len(self.places)
-        p = float(min(max(probability, 1e-6), 1.0 - 1e-6))
+        q = real_number(probability)
+        if q is None or not 0.0 <= q <= 1.0:
+            raise PlaceFilterError(f"probability must be a number in [0, 1], got {shown(probability)}")
+        p = min(max(q, 1e-6), 1.0 - 1e-6)
         i = self._pos.get(place) if place is not None else None
         evidence = np.full(n, (1.0 - p) / max(1, n - 1) if i is not None else 1.0 / n)
         if i is not None:
@@ -142,9 +169,11 @@ class PlaceFilter:
 
         Walk model only: ``priors`` maps a level name to weights per value for this frame (an external
         floor estimate, e.g. ``{"deck": {"4": 0.6, "5": 0.4}}``; values left out get 0)."""
+        if not (hasattr(result, "votes") and hasattr(result, "hits") and hasattr(result, "place")):
+            raise PlaceFilterError(f"update_from_result takes a QueryResult, got {type(result).__name__}")
         if self.hierarchy is None:
             if priors:
-                raise ValueError("priors need the walk model (PlaceFilter.from_index on a bundle with --levels)")
+                raise PlaceFilterError("priors need the walk model (PlaceFilter.from_index on a bundle with --levels)")
             if getattr(result, "calibrated", False) and result.votes:
                 answer = result.place if result.place is not None else max(result.votes, key=result.votes.get)
                 return self.update_answer(answer, result.confidence, raw_place=result.place)
@@ -164,7 +193,7 @@ class PlaceFilter:
         if ph is None:
             ph = PlaceHierarchy.from_bundle(index.bundle)
         if ph is None:
-            raise ValueError("the bundle has no place hierarchy (build it with --levels); use PlaceFilter(places)")
+            raise PlaceFilterError("the bundle has no place hierarchy (build it with --levels); use PlaceFilter(places)")
         return cls.from_hierarchy(ph, exclude_walks=exclude_walks, settle_probability=settle_probability,
                                   stay_probability=stay_probability, evidence_exponent=evidence_exponent)
 
@@ -173,11 +202,12 @@ class PlaceFilter:
                        settle_probability: float = DEFAULT_SETTLE_PROBABILITY,
                        stay_probability: Optional[float] = None,
                        evidence_exponent: Optional[float] = None) -> "PlaceFilter":
-        if not 0.0 < settle_probability <= 1.0:
-            raise ValueError(f"settle_probability must be in (0, 1], got {settle_probability}")
-        alpha = ph.walk_evidence_exponent if evidence_exponent is None else float(evidence_exponent)
-        if not 0.0 < alpha <= 1.0:
-            raise ValueError(f"evidence_exponent must be in (0, 1], got {alpha}")
+        settle = real_number(settle_probability)
+        if settle is None or not 0.0 < settle <= 1.0:
+            raise PlaceFilterError(f"settle_probability must be in (0, 1], got {shown(settle_probability)}")
+        alpha = ph.walk_evidence_exponent if evidence_exponent is None else real_number(evidence_exponent)
+        if alpha is None or not 0.0 < alpha <= 1.0:
+            raise PlaceFilterError(f"evidence_exponent must be in (0, 1], got {shown(evidence_exponent)}")
         model = walk_transitions(ph, exclude_walks=exclude_walks, stay_probability=stay_probability)
         f = cls(model.places, stay_probability=model.stay)
         order = [model.places.index(p) for p in f.places]  # PlaceFilter keeps places sorted
@@ -196,7 +226,7 @@ class PlaceFilter:
         """Fold one frame's place vote (``QueryResult.votes``) through the per-level evidence."""
         ph = self.hierarchy
         if ph is None:
-            raise ValueError("update_levels needs the walk model (PlaceFilter.from_index)")
+            raise PlaceFilterError("update_levels needs the walk model (PlaceFilter.from_index)")
         level_priors = prior_vectors(ph, priors)
         evidence = np.ones(len(self.places))
         for lv, ratio in enumerate(ph.likelihood_ratios(votes, level_priors)):
@@ -233,19 +263,20 @@ def prior_vectors(ph: PlaceHierarchy, priors: Optional[Mapping[str, Mapping[str,
         try:
             lv = ph.level_index(name)
         except KeyError:
-            raise ValueError(f"unknown level {name!r} in priors; the bundle's levels are {', '.join(ph.level_names)}") from None
+            raise PlaceFilterError(f"unknown level {name!r} in priors; the bundle's levels are {', '.join(ph.level_names)}") from None
         vec = np.zeros(len(ph.values[lv]))
         for value, w in weights.items():
             try:
                 k = ph.value_index(lv, str(value))
             except KeyError:
-                raise ValueError(f"unknown {name} {value!r} in priors") from None
-            w = float(w)
-            if not np.isfinite(w) or w < 0:
-                raise ValueError(f"prior weight for {name}={value!r} must be finite and >= 0, got {w}")
-            vec[k] = w
-        if vec.sum() <= 0:
-            raise ValueError(f"the prior for level {name!r} gives every value weight 0")
+                raise PlaceFilterError(f"unknown {name} {value!r} in priors") from None
+            f = real_number(w)
+            if f is None or f < 0:
+                raise PlaceFilterError(f"prior weight for {name}={value!r} must be finite and >= 0, got {shown(w)}")
+            vec[k] = f
+        if vec.max() <= 0:
+            raise PlaceFilterError(f"the prior for level {name!r} gives every value weight 0")
+        vec /= vec.max()  # each <= 1 first, so the sum cannot overflow
         out[lv] = vec / vec.sum()
     return out
 
@@ -315,7 +346,7 @@ def walk_transitions(ph: PlaceHierarchy, *, exclude_walks: Iterable[str] = (),
     else:
         stay = float(stay_probability)
     if not 0.0 <= stay <= 1.0:
-        raise ValueError(f"stay_probability must be in [0, 1], got {stay}")
+        raise PlaceFilterError(f"stay_probability must be in [0, 1], got {stay}")
     coarse_same = np.ones((n, n), bool)
     for j in range(lv.shape[1] - 1):
         coarse_same &= lv[:, j][:, None] == lv[:, j][None, :]

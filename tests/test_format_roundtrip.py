@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import os
 import threading
 import zlib
@@ -190,7 +192,7 @@ def test_writer_rejects_bad_content(tmp_path, content):
     with pytest.raises(InvalidContentError, match="cluster 1"):
         write_bundle(tmp_path / "bad.vfb", c)
     c = copy.deepcopy(content)
-    c.images[3].cluster = 99
+    c.images[3] = dataclasses.replace(c.images[3], cluster=99)
     with pytest.raises(InvalidContentError, match="image 3"):
         write_bundle(tmp_path / "bad.vfb", c)
     assert not list(tmp_path.iterdir())
