@@ -1,7 +1,11 @@
 """`vforest eval`: evaluate a bundle on a dataset (Recall@k, mAP, UKBench score, φ, latency).
 
     vforest eval --dataset ie_tower --bundle site.vfb [--protocol given|cross-clip]
-                 [--clusters L] [--top-k 10] [--limit N] [--json out.json] [--trace eval.rrd]
+                 [--visit L|auto] [--top-k 10] [--limit N] [--json out.json] [--trace eval.rrd]
+    vforest eval --dataset walks.csv --levels site,deck,area --bundle site.vfb --protocol walk
+                 [--filter-level deck] [--limit-walks N] [--json out.json]
+
+Options a protocol does not use are refused, not ignored; output paths are checked before the run.
 
 The bundle's images are matched to the dataset's gallery items by their source
 path (``ImageRecord.source``, relative to the folder the bundle was built from;
@@ -25,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -34,7 +39,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from vforest.builder import metrics as M
-from vforest.builder.datasets import PROTOCOLS, Dataset, load_dataset, write_build_csv
+from vforest.builder.datasets import BUILTIN, PROTOCOLS, Dataset, load_dataset, write_build_csv
 from vforest.sdk.query import VISIT_HELP, visit_arg
 
 
@@ -82,6 +87,8 @@ def score_rankings(
         kept = [j for j in rank if j < 0 or j not in excl][:top_k]
         hits_all.append(np.array([j >= 0 and dataset.is_correct(q, dataset.gallery[j]) for j in kept], bool))
         n_rel.append(len(dataset.relevant(q)))
+        if n_rel[-1] == 0:
+            raise EvalError(f"query {q.source!r} has no correct gallery image; leave it out (drop_unanswerable)")
         top1.append(kept[0] if kept and kept[0] >= 0 else None)
     ks = [k for k in ks if k <= top_k] or [top_k]
     rec = M.recall_at_k(hits_all, ks)
@@ -437,6 +444,7 @@ def _match_bundle(dataset: Dataset, index) -> tuple[Dataset, np.ndarray, dict, i
         renum = {old: new for new, old in enumerate(kept)}
         dataset = dataset.restrict_gallery(kept)
         to_gallery = np.array([renum.get(int(j), -1) for j in to_gallery], np.int64)
+    dataset = drop_unanswerable(dataset)
     # the bundle's place labels may be spelled differently from the dataset's: translate each bundle
     # label to the dataset place most of its matched images have
     label_votes: dict[str, Counter] = {}
@@ -445,6 +453,25 @@ def _match_bundle(dataset: Dataset, index) -> tuple[Dataset, np.ndarray, dict, i
             label_votes.setdefault(r.place, Counter())[dataset.gallery[int(j)].place] += 1
     place_of_label = {lab: c.most_common(1)[0][0] for lab, c in label_votes.items()}
     return dataset, to_gallery, place_of_label, n_matched, n_full
+
+
+def drop_unanswerable(dataset: Dataset) -> Dataset:
+    """``dataset`` without the queries that have no correct gallery image (e.g. a place the gallery lacks),
+    counted in ``n_dropped_queries`` as ``Dataset.restrict_gallery`` counts them; EvalError when none is left."""
+    import dataclasses
+
+    kept = [q for q in dataset.queries if dataset.relevant(q)]
+    if len(kept) == len(dataset.queries):
+        return dataset
+    if not kept:
+        raise EvalError(f"dataset {dataset.name!r}: none of its {len(dataset.queries)} queries has a correct "
+                        f"answer among the {len(dataset.gallery)} gallery images the bundle holds")
+    truth = dataset._truth
+    if truth is not None:
+        truth = {new: truth.get(q.index, frozenset()) for new, q in enumerate(kept)}
+    return dataclasses.replace(dataset, queries=[dataclasses.replace(q, index=i) for i, q in enumerate(kept)],
+                               n_dropped_queries=dataset.n_dropped_queries + len(dataset.queries) - len(kept),
+                               _truth=truth)
 
 
 # ------------------------------------------------------------------------------------ CLI
@@ -538,12 +565,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-confidence", type=float, default=None, metavar="P",
                    help="'auto' visiting stops once the answer is verified at this calibrated confidence and visits "
                         "one cluster more when nothing is verified (default 0.9; 1.0: neither)")
-    p.add_argument("--metric", default="l1", choices=["l1", "l2"])
+    p.add_argument("--metric", default=None, choices=["l1", "l2"], help="descriptor distance (default l1)")
     p.add_argument("--top-k", type=int, default=None,
                    help="hits per query (default 10; walk protocol: 5, the SDK default its calibration used)")
     p.add_argument("--limit", type=int, default=None, help="evaluate at most N queries (evenly spread)")
     p.add_argument("--model", default=None, help="ONNX model, for bundles built without an embedded model")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=None, help="threads per index (default 2)")
     p.add_argument("--build-report", default=None, metavar="REPORT.json",
                    help="the builder's --report JSON, for build times (default: <bundle stem>.report.json if present)")
     p.add_argument("--d-max", type=float, default=None, help="acceptance distance for φ (datasets with x,y,z)")
@@ -553,18 +580,87 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Optional[list[str]] = None) -> int:
-    args = _parser().parse_args(argv)
-    if args.top_k is None:
-        args.top_k = 5 if args.protocol == "walk" else 10
-    if args.top_k < 1:
-        raise EvalError("--top-k must be >= 1")
+# options that only one protocol (or only evaluation, not --write-build-csv) uses
+_WALK_ONLY = ("filter_level", "limit_walks")
+_GIVEN_ONLY = ("trace", "limit", "budget_ms", "stop_confidence", "metric", "d_max", "build_report", "write_build_csv")
+_EVAL_ONLY = ("bundle", "json", "trace", "visit", "budget_ms", "stop_confidence", "metric", "top_k", "limit", "d_max",
+              "build_report", "model", "threads") + _WALK_ONLY
+
+
+def _flag(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def _refuse_given(args, dests: Sequence[str], why: str) -> None:
+    for d in dests:
+        if getattr(args, d) is not None:
+            raise EvalError(f"{_flag(d)} {why}")
+
+
+def _check_values(args) -> None:
+    """Values out of range, refused whatever the protocol (one line each, before any work)."""
+    for dest in ("top_k", "limit", "limit_walks", "threads"):
+        if getattr(args, dest) is not None and getattr(args, dest) < 1:
+            raise EvalError(f"{_flag(dest)} must be >= 1, got {getattr(args, dest)}")
     if isinstance(args.visit, int) and args.visit < 1:
         raise EvalError("--visit must be >= 1 or 'auto'")
-    if args.json:
-        jdir = os.path.dirname(os.path.abspath(args.json))
-        if not os.path.isdir(jdir):
-            raise EvalError(f"folder for --json does not exist: {jdir}")
+    if args.budget_ms is not None and not (math.isfinite(args.budget_ms) and args.budget_ms > 0):
+        raise EvalError(f"--budget-ms must be a positive number of milliseconds, got {args.budget_ms:g}")
+    if args.stop_confidence is not None and not (math.isfinite(args.stop_confidence) and 0.0 < args.stop_confidence <= 1.0):
+        raise EvalError(f"--stop-confidence must be a number in (0, 1], got {args.stop_confidence:g}")
+    if args.d_max is not None and not (math.isfinite(args.d_max) and args.d_max >= 0):
+        raise EvalError(f"--d-max must be a finite distance >= 0, got {args.d_max:g}")
+    if args.trace is not None and Path(args.trace).suffix.lower() != ".rrd":
+        raise EvalError(f"--trace writes a Rerun recording: give a .rrd path, got {args.trace!r}")
+
+
+def _check_outputs(args) -> None:
+    """Every output path must be writable before the run (check_output_path)."""
+    from vforest.format.atomic import OutputPathError, check_output_path
+
+    for dest in ("json", "trace", "write_build_csv"):
+        path = getattr(args, dest)
+        if path is None:
+            continue
+        if not path:
+            raise EvalError(f"{_flag(dest)} needs a file path")
+        try:
+            check_output_path(path)
+        except OutputPathError as exc:
+            raise EvalError(f"{_flag(dest)}: {exc}") from None
+
+
+def _levels_define_places(csv_path: str) -> bool:
+    """True when --levels makes places: the CSV has no place column or a row with an empty place
+    (load_csv_dataset then takes the place from the levels)."""
+    from vforest.builder.datasets import _read_csv
+
+    rows = _read_csv(Path(csv_path))
+    return any(not (r.get("place") or "").strip() for r in rows)
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    args = _parser().parse_args(argv)
+    _check_values(args)
+    if args.levels is not None and args.dataset in BUILTIN:
+        raise EvalError(f"--levels is for CSV datasets; {args.dataset} has its own levels")
+    if args.data_root is not None and args.dataset not in BUILTIN and (
+            args.dataset.lower().endswith(".csv") or os.path.isfile(args.dataset)):
+        raise EvalError(f"--data-root locates the built-in datasets ({', '.join(BUILTIN)}); "
+                        f"{args.dataset!r} is read from its own path")
+    if args.write_build_csv is not None:
+        _refuse_given(args, _EVAL_ONLY, "does not apply to --write-build-csv (it writes the gallery CSV and exits)")
+        if args.protocol != "given":
+            raise EvalError(f"--protocol {args.protocol} does not apply to --write-build-csv (the gallery is the same)")
+    elif args.protocol == "walk":
+        _refuse_given(args, _GIVEN_ONLY, "does not apply to --protocol walk")
+    else:
+        _refuse_given(args, _WALK_ONLY, "applies to --protocol walk only")
+    _check_outputs(args)
+    if args.top_k is None:
+        args.top_k = 5 if args.protocol == "walk" else 10
+    if args.threads is None:
+        args.threads = 2
     if args.protocol == "walk":
         return _main_walk(args)
     ds = load_dataset(args.dataset, args.data_root, protocol=args.protocol, levels=args.levels).limit(args.limit)
@@ -575,7 +671,12 @@ def main(argv: Optional[list[str]] = None) -> int:
         return 0
     if not args.bundle:
         raise EvalError("--bundle is required (or --write-build-csv)")
+    if args.levels is not None and not _levels_define_places(args.dataset):
+        raise EvalError("--levels changes nothing here: the CSV's place column gives every place (it applies to "
+                        "--protocol walk, --write-build-csv, or a CSV without places)")
     d_max = args.d_max
+    if d_max is not None and not ds.has_positions:
+        raise EvalError(f"--d-max needs positions (x,y,z for every image); dataset {ds.name!r} has none")
     if ds.has_positions and d_max is None:
         d_max = 2.0
     tracer = None
@@ -587,7 +688,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         tracer = _TruthTracer(QueryTracer(args.trace, image_root=ds.image_root, top_k=min(args.top_k, 10)))
     try:
         res = evaluate_bundle(ds, args.bundle, top_k=args.top_k, visit=args.visit,
-                              budget_ms=args.budget_ms, metric=args.metric, model_path=args.model,
+                              budget_ms=args.budget_ms, metric=args.metric or "l1", model_path=args.model,
                               threads=args.threads, d_max=d_max, tracer=tracer, progress=not args.quiet,
                               build_report=args.build_report, stop_confidence=args.stop_confidence)
     finally:
@@ -596,10 +697,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.trace:
         res["trace"] = os.path.abspath(args.trace)
     print(format_table(res))
-    if args.json:
+    if args.json is not None:
         from vforest.format.atomic import write_atomic
+        from vforest.format.text import strict_json
 
-        write_atomic(args.json, json.dumps(res, indent=2, sort_keys=True))
+        write_atomic(args.json, strict_json(res, indent=2, sort_keys=True))
         print(f"wrote {args.json}")
     return 0
 
@@ -614,7 +716,7 @@ def _main_walk(args) -> int:
                          limit_walks=args.limit_walks, model_path=args.model, threads=args.threads,
                          progress=not args.quiet)
     print(format_walk_table(res))
-    if args.json:
+    if args.json is not None:
         write_json(res, args.json)
         print(f"wrote {args.json}")
     return 0

@@ -92,6 +92,9 @@ def mean_average_precision(hits: Sequence, n_relevant: Sequence[int]) -> float:
         raise MetricError(f"mAP: {len(hits)} ranked lists but {len(n_relevant)} relevant counts")
     if not len(hits):
         raise MetricError("mAP needs at least one query")
+    for i, r in enumerate(n_relevant):
+        if r <= 0:
+            raise MetricError(f"mAP: query {i} has no relevant gallery image (R = 0); drop such queries first")
     return float(np.mean([average_precision(h, r) for h, r in zip(hits, n_relevant)]))
 
 

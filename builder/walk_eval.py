@@ -20,7 +20,6 @@ calibration error) of the single-frame per-level probabilities.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import time
@@ -39,6 +38,8 @@ class WalkEvalError(ValueError):
 def dataset_walks(dataset: Dataset, limit_walks: Optional[int] = None) -> list[tuple[str, list[Item]]]:
     """(video, frames in frame order) for every video that holds a query frame; at most ``limit_walks`` of them,
     evenly spread over the sorted video names."""
+    if limit_walks is not None and (isinstance(limit_walks, bool) or not isinstance(limit_walks, int) or limit_walks < 1):
+        raise WalkEvalError(f"--limit-walks must be a positive integer, got {limit_walks!r}")
     frames: dict[str, list[Item]] = defaultdict(list)
     with_query = set()
     for it in list(dataset.gallery) + list(dataset.queries):
@@ -71,6 +72,65 @@ def _calibration(probs: list[float], correct: list[bool], bins: int = 10) -> dic
     return {"ece": float(ece), "mean_p": float(p.mean()), "accuracy": float(y.mean()), "bins": rows}
 
 
+def _mean(values) -> Optional[float]:
+    """The mean, or None over no values (numpy would warn and give NaN)."""
+    return float(np.mean(values)) if len(values) else None
+
+
+def _median(values) -> Optional[float]:
+    return float(np.median(values)) if len(values) else None
+
+
+def _ratio(num: Optional[float], den: Optional[float]) -> Optional[float]:
+    return None if num is None or den is None else float(num / max(den, 1e-9))
+
+
+def check_levels(dataset: Dataset, walks: Sequence[tuple[str, list[Item]]], names: Sequence[str]) -> None:
+    """Every frame must carry a value for each of the bundle's levels; checked before any search."""
+    for _, frames in walks:
+        for it in frames:
+            if len(it.levels) != len(names):
+                raise WalkEvalError(f"{it.source}: dataset levels {it.levels} do not match the bundle's {names} "
+                                    f"(CSV datasets: pass --levels {','.join(names)})")
+
+
+def summarize_modes(names: Sequence[str], rec: dict, first_ok: dict, timing: dict, total_ms: dict) -> dict:
+    """Per mode: the per-level rates, walks settled correct, search timings; None where nothing was measured."""
+    out = {}
+    for m in rec:
+        r = rec[m]
+        per = {}
+        for key in ["place"] + list(names):
+            per[key] = {
+                "raw_r1": _mean(r[f"raw_{key}"]),
+                "smoothed_r1": _mean(r[f"smooth_{key}"]),
+                "settled_fraction": _mean(r[f"settled_{key}"]),
+                "settled_wrong_fraction": _mean(r[f"settled_wrong_{key}"]),
+            }
+        for name in names:
+            per[name]["calibration"] = _calibration(r[f"raw_p_{name}"], r[f"raw_{name}"])
+        got = [w["first_correct_settled"] for w in first_ok[m] if w["first_correct_settled"] is not None]
+        out[m] = {
+            "per_level": per,
+            "top_hit_place_r1": _mean(r["top_hit_place"]),
+            "walks_settled_correct": len(got),
+            "frames_to_correct_settled": {"median": _median(got), "mean": _mean(got)},
+            "walks": first_ok[m],
+            "search_ms": {"p50": _median(timing[m]), "mean": _mean(timing[m])},
+            "result_total_ms_p50": _median(total_ms[m]),
+        }
+    return out
+
+
+def summarize_timing(timing: dict, describe_ms: Sequence[float]) -> dict:
+    """Filtered over unfiltered search time; None where either side has no samples."""
+    t_none, t_filter, d = _mean(timing["none"]), _mean(timing["filter"]), _mean(describe_ms)
+    return {
+        "search_ratio_of_medians": _ratio(_median(timing["filter"]), _median(timing["none"])),
+        "search_ratio_of_means": _ratio(t_filter, t_none),
+        "with_describe_ratio_of_means": (None if None in (t_none, t_filter, d) else _ratio(t_filter + d, t_none + d)),
+        "describe_ms_mean": d,
+    }
 
 
 def evaluate_walks(dataset: Dataset, bundle_path: str | os.PathLike, *, top_k: int = 5, visit: Optional[int] = None,
@@ -91,6 +151,7 @@ def evaluate_walks(dataset: Dataset, bundle_path: str | os.PathLike, *, top_k: i
         if filter_level not in names:
             raise WalkEvalError(f"--filter-level {filter_level!r} is not a level of the bundle ({', '.join(names)})")
         flv = names.index(filter_level)
+        check_levels(dataset, walks, names)
         sources = [r.source for r in index.images]
         to_gallery = dataset.map_bundle_sources(sources)
         bundle_of_clip: dict[str, list[int]] = defaultdict(list)
@@ -109,8 +170,6 @@ def evaluate_walks(dataset: Dataset, bundle_path: str | os.PathLike, *, top_k: i
             filters = {m: PlaceFilter.from_index(index, exclude_walks=[clip]) for m in modes}
             first = {m: None for m in modes}
             for fi, it in enumerate(frames):
-                if len(it.levels) != len(names):
-                    raise WalkEvalError(f"{it.source}: dataset levels {it.levels} do not match the bundle's {names}")
                 truth = it.levels
                 t0 = time.perf_counter()
                 feats = index.describe(it.path)
@@ -156,57 +215,39 @@ def evaluate_walks(dataset: Dataset, bundle_path: str | os.PathLike, *, top_k: i
         out = {"dataset": dataset.name, "bundle": os.fspath(bundle_path), "levels": names,
                "filter_level": filter_level, "n_walks": len(walks), "n_frames": n_frames, "top_k": top_k,
                "visit": visit, "reliability": dict(zip(names, [float(x) for x in ph.reliability])),
-               "walk_evidence_exponent": ph.walk_evidence_exponent, "modes": {}}
-        for m in modes:
-            r = rec[m]
-            per = {}
-            for key in ["place"] + names:
-                per[key] = {
-                    "raw_r1": float(np.mean(r[f"raw_{key}"])),
-                    "smoothed_r1": float(np.mean(r[f"smooth_{key}"])),
-                    "settled_fraction": float(np.mean(r[f"settled_{key}"])),
-                    "settled_wrong_fraction": float(np.mean(r[f"settled_wrong_{key}"])),
-                }
-            for name in names:
-                per[name]["calibration"] = _calibration(r[f"raw_p_{name}"], r[f"raw_{name}"])
-            firsts = [w["first_correct_settled"] for w in first_ok[m]]
-            got = [f for f in firsts if f is not None]
-            out["modes"][m] = {
-                "per_level": per,
-                "top_hit_place_r1": float(np.mean(r["top_hit_place"])),
-                "walks_settled_correct": len(got),
-                "frames_to_correct_settled": {"median": float(np.median(got)) if got else None,
-                                              "mean": float(np.mean(got)) if got else None},
-                "walks": first_ok[m],
-                "search_ms": {"p50": float(np.median(timing[m])), "mean": float(np.mean(timing[m]))},
-                "result_total_ms_p50": float(np.median(total_ms[m])),
-            }
-        t_none, t_filter = np.asarray(timing["none"]), np.asarray(timing["filter"])
-        out["filtered_over_unfiltered"] = {
-            "search_ratio_of_medians": float(np.median(t_filter) / max(np.median(t_none), 1e-9)),
-            "search_ratio_of_means": float(t_filter.mean() / max(t_none.mean(), 1e-9)),
-            "with_describe_ratio_of_means": float((t_filter.mean() + np.mean(describe_ms))
-                                                  / max(t_none.mean() + np.mean(describe_ms), 1e-9)),
-            "describe_ms_mean": float(np.mean(describe_ms)),
-        }
+               "walk_evidence_exponent": ph.walk_evidence_exponent}
+        out["modes"] = summarize_modes(names, rec, first_ok, timing, total_ms)
+        out["filtered_over_unfiltered"] = summarize_timing(timing, describe_ms)
         return out
     finally:
         index.close()
 
 
+def _fmt(value: Optional[float], spec: str, suffix: str = "", width: int = 0) -> str:
+    """``value`` formatted, or '-' where nothing was measured (None, or a NaN from an old result)."""
+    if value is None or not np.isfinite(value):
+        return f"{'-':>{width}}"
+    return f"{format(value, spec)}{suffix}".rjust(width)
+
+
+def _pct(value: Optional[float], width: int) -> str:
+    return _fmt(None if value is None else 100 * value, ".1f", "%", width)
+
+
 def format_walk_table(res: dict) -> str:
     names = ["place"] + list(res["levels"])
+    rel = ", ".join(f"{k} {_fmt(v, '.3f')}" for k, v in (res.get("reliability") or {}).items())
     lines = [f"walk protocol: {res['dataset']}, {res['n_walks']} walks, {res['n_frames']} frames; bundle {res['bundle']}",
-             f"  per-level reliability (build-time calibration): {res['reliability']}; walk evidence exponent "
-             f"{res.get('walk_evidence_exponent', 1.0)}"]
+             f"  per-level reliability (build-time calibration): {rel or '-'}; walk evidence exponent "
+             f"{_fmt(res.get('walk_evidence_exponent', 1.0), 'g')}"]
     for m, r in res["modes"].items():
         label = "no hint" if m == "none" else f"{res['filter_level']} given as filter"
         lines.append(f"  [{label}]")
         lines.append(f"    {'level':<10} {'raw R@1':>8} {'smoothed':>9} {'settled':>8} {'settled&wrong':>14}")
         for k in names:
             p = r["per_level"][k]
-            lines.append(f"    {k:<10} {100 * p['raw_r1']:7.1f}% {100 * p['smoothed_r1']:8.1f}% "
-                         f"{100 * p['settled_fraction']:7.1f}% {100 * p['settled_wrong_fraction']:13.1f}%")
+            lines.append(f"    {k:<10} {_pct(p['raw_r1'], 8)} {_pct(p['smoothed_r1'], 9)} "
+                         f"{_pct(p['settled_fraction'], 8)} {_pct(p['settled_wrong_fraction'], 14)}")
         f = r["frames_to_correct_settled"]
         lines.append(f"    walks reaching a correct settled place: {r['walks_settled_correct']}/{res['n_walks']}"
                      + (f", after {f['median']:.0f} frames (median)" if f["median"] is not None else ""))
@@ -214,14 +255,17 @@ def format_walk_table(res: dict) -> str:
             c = r["per_level"][k]["calibration"]
             if c["ece"] is not None:
                 lines.append(f"    calibration {k}: mean p {c['mean_p']:.3f} vs accuracy {c['accuracy']:.3f}, ECE {c['ece']:.3f}")
-        lines.append(f"    search p50 {r['search_ms']['p50']:.2f} ms")
+        lines.append(f"    search p50 {_fmt(r['search_ms']['p50'], '.2f', ' ms')}")
     fr = res["filtered_over_unfiltered"]
-    lines.append(f"  filtered / unfiltered search time: {fr['search_ratio_of_means']:.2f}x (means), "
-                 f"{fr['search_ratio_of_medians']:.2f}x (medians); with describe {fr['with_describe_ratio_of_means']:.2f}x")
+    lines.append(f"  filtered / unfiltered search time: {_fmt(fr['search_ratio_of_means'], '.2f', 'x')} (means), "
+                 f"{_fmt(fr['search_ratio_of_medians'], '.2f', 'x')} (medians); "
+                 f"with describe {_fmt(fr['with_describe_ratio_of_means'], '.2f', 'x')}")
     return "\n".join(lines)
 
 
 def write_json(res: dict, path: str) -> None:
+    """Strict JSON (null where nothing was measured), written atomically."""
     from vforest.format.atomic import write_atomic
+    from vforest.format.text import strict_json
 
-    write_atomic(path, json.dumps(res, indent=2, sort_keys=True))
+    write_atomic(path, strict_json(res, indent=2, sort_keys=True))
