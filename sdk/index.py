@@ -831,7 +831,8 @@ class Index:
             rows, norms = self._global_table()
             idx, scores = hybrid_merge(search.visited, features.global_descriptor, rows, w, norms)
             if not len(idx):
-                reason = ("no database image in the searched clusters shares a visual word with the query; "
+                reason = ("bag-of-words scored no database image in the searched clusters (no visual word of the "
+                          "query is there, or each one that is appears in all of their images and weighs 0); "
                           "ranked by the global descriptor only")
         if reason is not None:
             idx, scores = self._global_rank(features.global_descriptor, search.clusters_visited)
