@@ -72,7 +72,9 @@ def _open_tracer(path: str, image_root: Optional[str]):
 def format_result(name: str, res: QueryResult) -> str:
     lines = []
     place = res.place if res.place is not None else "(no answer)"
-    lines.append(f"{name}: you are here: {place}  (confidence {res.confidence:.2f})")
+    # only a calibrated confidence is a probability; otherwise it is the answer's share of the place vote
+    how = f"confidence {res.confidence:.2f}" if res.calibrated else f"vote share {res.confidence:.2f}, not calibrated"
+    lines.append(f"{name}: you are here: {place}  ({how})")
     notes = [f"clusters visited {list(res.clusters_visited)} ({res.visit_reason})" if res.visit_reason
              else f"clusters visited {list(res.clusters_visited)}", f"{res.n_keypoints} keypoints"]
     if res.budget_exhausted:
