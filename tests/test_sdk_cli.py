@@ -251,3 +251,23 @@ def test_main_in_process_returns_130_when_interrupted(tmp_path, monkeypatch, cap
     monkeypatch.setitem(cli.COMMANDS, "stopme", ("fake_interrupted", "", ""))
     assert cli.main(["stopme"]) == 130
     assert "vforest stopme: interrupted" in capsys.readouterr().err
+
+
+def test_an_uncalibrated_confidence_is_printed_as_a_vote_share(tmp_path):
+    """Only a calibrated confidence is a probability; a bundle without a fitted one gets the vote share, labelled."""
+    import dataclasses
+
+    from vforest.format import write_bundle
+    from vforest.format.testing import make_queryable_content, query_image
+    from vforest.sdk import Index
+    from vforest.sdk.query_cli import format_result
+
+    p = tmp_path / "plain.vfb"
+    write_bundle(p, make_queryable_content(n_images=12, n_clusters=2, dim=8, seed=2, branching=4, depth=3,
+                                           words_per_image=20), zstd_level=3)
+    with Index.open(p) as idx:
+        res = idx.query(query_image(7))
+    assert not res.calibrated
+    assert f"(vote share {res.confidence:.2f}, not calibrated)" in format_result("q.png", res)
+    calibrated = dataclasses.replace(res, calibrated=True)
+    assert f"(confidence {res.confidence:.2f})" in format_result("q.png", calibrated)
