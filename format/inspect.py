@@ -95,7 +95,23 @@ def describe(b: Bundle) -> dict[str, Any]:
         "checksums": "ok",
         "hierarchy": _hierarchy_info(b),
         "routing": _routing_info(b),
+        "verification": _verification_info(b),
     }
+
+
+def _verification_info(b: Bundle) -> Optional[dict[str, Any]]:
+    vm = b.verification
+    if vm is None:
+        return None
+
+    def logistic(names, coefficients) -> Optional[dict[str, float]]:  # coefficients[0] is the intercept
+        if not names:
+            return None
+        return {"intercept": float(coefficients[0]), **{n: float(c) for n, c in zip(names, coefficients[1:])}}
+
+    return {"geometric_model": vm.geometric_model, "threshold_px": float(vm.threshold_px), "top_n": int(vm.top_n),
+            "fusion": logistic(vm.fusion_features, vm.fusion_coefficients),
+            "confidence": logistic(vm.confidence_features, vm.confidence_coefficients)}
 
 
 #: Keys of Routing.self_check_json that inspect summarises, in print order.
@@ -114,6 +130,8 @@ def _routing_info(b: Bundle) -> Optional[dict[str, Any]]:
                                              "input_dim": int(a.codebook.shape[1]), "dim": a.dim},
         "auto_images": r.auto_images,
         "auto_max_visit": r.auto_max_visit,
+        # auto_images >= n_images: the build had nothing to fit the rule on (SPEC.md §3.5), so "auto" is a fallback
+        "auto_fitted": r.auto_images < b.n_images,
         "self_check": {k: check[k] for k in SELF_CHECK_KEYS if k in check},
     }
 
@@ -188,8 +206,17 @@ def _print_text(info: dict[str, Any], out: Any) -> None:
         a = ro["aggregate"]
         agg = "none (CNN only)" if a is None else f"{a['kind']} {a['n_words']} words x {a['input_dim']} -> dim {a['dim']}"
         check = " ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in ro["self_check"].items()) or "none"
-        p(f"routing       router={ro['router']} aggregate={agg} auto_images={ro['auto_images']} "
-          f"auto_max_visit={ro['auto_max_visit']}; self-check {check}")
+        auto = (f"auto_images={ro['auto_images']} auto_max_visit={ro['auto_max_visit']}" if ro["auto_fitted"] else
+                f"auto=not fitted (the build had no held-out frame with another image of its place): visits the "
+                f"{ro['auto_max_visit']} nearest cluster(s)")
+        p(f"routing       router={ro['router']} aggregate={agg} {auto}; self-check {check}")
+    ve = info.get("verification")
+    if ve:
+        def weights(model) -> str:
+            return "not fitted" if model is None else " ".join(f"{k}={v:.3g}" for k, v in model.items())
+
+        p(f"verification  {ve['geometric_model']} {ve['threshold_px']:g} px, top {ve['top_n']}; "
+          f"fusion {weights(ve['fusion'])}; confidence {weights(ve['confidence'])}")
     p("sections")
     p(f"  {'#':>4} {'name':<34} {'offset':>12} {'stored':>11} {'codec':<5} {'decoded':>11} {'dtype':<4} {'shape':<16} crc32")
     for s in info["sections"]:

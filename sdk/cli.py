@@ -138,9 +138,20 @@ def _quiet_libraries() -> None:
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
 
 
+def _printable_streams() -> None:
+    """A terminal or pipe that cannot encode a character (PYTHONIOENCODING=ascii, a place named 'café') gets
+    it as an escape; otherwise the command computed its answer and then failed printing it."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.reconfigure(errors="backslashreplace")
+        except (AttributeError, ValueError, OSError):
+            pass
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``vforest ARGS...`` in this process and return its exit status (130 when interrupted)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    _printable_streams()
     _quiet_libraries()
     try:
         return _dispatch(argv)
@@ -188,6 +199,7 @@ def run() -> None:
     import signal
 
     signal.signal(signal.SIGINT, _on_sigint)
+    _printable_streams()
     _quiet_libraries()
     try:
         code = _dispatch(list(sys.argv[1:]))

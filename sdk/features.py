@@ -57,6 +57,10 @@ def load_image(image: ImageInput, *, keep_side: Optional[int] = None) -> np.ndar
     if isinstance(image, (str, os.PathLike)):
         path = os.fspath(image)
         if not os.path.isfile(path):
+            if os.path.isdir(path):
+                raise ImageError(f"image path is a directory, not an image file: {path}")
+            if os.path.exists(path):
+                raise ImageError(f"image path is not a regular file: {path}")
             raise ImageError(f"image file not found: {path}")
         size = os.path.getsize(path)
         if size == 0:

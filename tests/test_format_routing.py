@@ -222,8 +222,29 @@ def test_inspect_shows_routing(path, capsys):
     assert main([str(path), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["routing"] == {"router": "images", "aggregate": {"kind": "vlad", "n_words": 8, "input_dim": 128, "dim": 16},
-                               "auto_images": 3, "auto_max_visit": 2,
+                               "auto_images": 3, "auto_max_visit": 2, "auto_fitted": True,
                                "self_check": {"reach_at_1": 0.9, "r_at_1": 0.85, "queries": 40}}
+
+
+def test_inspect_says_when_no_auto_rule_was_fitted(content, tmp_path, capsys):
+    """auto_images >= n_images is the build's "nothing to fit on" value, not a fitted count of images."""
+    r = dataclasses.replace(content.routing, auto_images=N_IMAGES)
+    write_bundle(tmp_path / "unfitted.vfb", dataclasses.replace(content, routing=r))
+    assert main([str(tmp_path / "unfitted.vfb")]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("routing "))
+    assert "auto=not fitted" in line and f"auto_images={N_IMAGES}" not in line
+    assert main([str(tmp_path / "unfitted.vfb"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["routing"]["auto_fitted"] is False
+
+
+def test_inspect_prints_the_fitted_verification_model(path, capsys):
+    assert main([str(path)]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("verification "))
+    assert line.split(None, 1)[1] == ("homography 3 px, top 10; fusion intercept=-1 merged=0.5 inliers=0.25; "
+                                      "confidence intercept=-2 probability=4")
+    assert main([str(path), "--json"]) == 0
+    ve = json.loads(capsys.readouterr().out)["verification"]
+    assert ve["confidence"] == {"intercept": -2.0, "probability": 4.0} and ve["top_n"] == 10
 
 
 def test_inspect_escapes_self_check_strings(content, tmp_path, capsys):
