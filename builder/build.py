@@ -152,13 +152,12 @@ class BuildConfig:
             need(self.clusters == "auto", f"clusters must be a positive integer or 'auto', got {self.clusters!r}")
         else:
             need(isinstance(self.clusters, (int, np.integer)) and self.clusters >= 1, f"clusters must be >= 1, got {self.clusters!r}")
-        need(isinstance(self.branching, int) and self.branching >= 2, f"branching must be an integer >= 2, got {self.branching!r}")
+        from vforest.format.validate import MAX_BRANCHING
+
+        need(isinstance(self.branching, int) and 2 <= self.branching <= MAX_BRANCHING,
+             f"branching must be an integer in 2..{MAX_BRANCHING} (the bundle format's limit), got {self.branching!r}")
         need(self.depth == "auto" or (isinstance(self.depth, int) and 1 <= self.depth <= 12),
              f"depth must be an integer in 1..12 or 'auto', got {self.depth!r}")
-        from .fit_depth import DEPTH_CANDIDATES
-
-        deepest = self.depth if isinstance(self.depth, int) else max(max(c) for c in DEPTH_CANDIDATES.values())
-        need(self.branching ** deepest <= 4_000_000, f"branching**depth = {self.branching ** deepest} words per tree is too many (max 4,000,000)")
         need(self.max_features is None or (isinstance(self.max_features, int) and 1 <= self.max_features <= 100_000), f"max_features must be in 1..100000, got {self.max_features!r}")
         need(self.max_side is None or (isinstance(self.max_side, int) and MAX_SIDE_RANGE[0] <= self.max_side <= MAX_SIDE_RANGE[1]),
              f"max_side must be in {MAX_SIDE_RANGE[0]}..{MAX_SIDE_RANGE[1]} pixels, got {self.max_side!r}")
@@ -182,7 +181,21 @@ class BuildConfig:
              f"redundancy must be 'auto' or neighbours per image in 0..64, got {self.redundancy!r}")
         need(isinstance(self.routing_self_test, int) and self.routing_self_test >= 0,
              f"routing_self_test must be >= 0, got {self.routing_self_test!r}")
-        self.local_config()
+        self._check_words_per_tree(self.local_config().descriptor_layout)
+
+    def _check_words_per_tree(self, layout: str) -> None:
+        from .fit_depth import DEPTH_CANDIDATES, MAX_WORDS_PER_TREE, candidate_depths, deepest_fitting
+
+        b = self.branching
+        if isinstance(self.depth, int):
+            if b ** self.depth > MAX_WORDS_PER_TREE:
+                raise BuildError(f"branching**depth = {b}**{self.depth} = {b ** self.depth:,} words per tree is too many "
+                                 f"(max {MAX_WORDS_PER_TREE:,}); use --depth {deepest_fitting(b)} or less")
+        elif not candidate_depths(layout, b):
+            tried = DEPTH_CANDIDATES.get(layout, (4,))
+            which = f"depth {tried[0]} gives" if len(tried) == 1 else f"depths {', '.join(map(str, tried))} all give"
+            raise BuildError(f"--depth auto: at branching {b} {which} over {MAX_WORDS_PER_TREE:,} words per tree; "
+                             f"give --depth {deepest_fitting(b)} or less, or a smaller --branching")
 
     def local_config(self) -> LocalFeatureConfig:
         """The bundle's local-feature config; refuses settings of another kind (BuildError)."""
@@ -327,8 +340,13 @@ class BuildReport:
         if r:
             agg = r.get("aggregate")
             sc = r.get("self_check", {})
+            if r.get("auto_fitted", True):
+                auto = f"auto: the clusters of the best {r['auto_images']} images, at most {r['auto_max_visit']}"
+            else:
+                auto = (f"auto: no rule fitted (no held-out frame has another image of its place to fit on), so "
+                        f"\"auto\" visits the {r['auto_max_visit']} nearest cluster(s)")
             lines.append(f"routing     {r['router']} (CNN" + (f" + {agg['kind']} {agg['words']} words -> {agg['dim']}-D" if agg else "")
-                         + f"); auto: the clusters of the best {r['auto_images']} images, at most {r['auto_max_visit']}")
+                         + f"); {auto}")
             red = r.get("redundancy")
             if red:
                 lines.append(f"redundancy  {red['guests']} guests; {red['rule']}")
@@ -368,6 +386,10 @@ class BuildReport:
         for n in self.notes:
             lines.append(f"note        {n}")
         return "\n".join(lines)
+
+
+def _id_list(ids: list[int], most: int = 8) -> str:
+    return ", ".join(map(str, ids[:most])) + (f", ... {len(ids) - most} more" if len(ids) > most else "")
 
 
 def _strict_stop(issues: list[Issue]) -> None:
@@ -480,6 +502,71 @@ def _fit_verification(out_path: Path, content: BundleContent, config: BuildConfi
     return vm, rep
 
 
+def _names_of(path: Path) -> set:
+    """What a path can mean on disk: its name in its (resolved) folder, and its resolved target."""
+    parent = path.parent if str(path.parent) else Path(".")
+    names = {parent.resolve() / path.name}
+    try:
+        names.add(path.resolve())
+    except (OSError, RuntimeError):  # a symlink loop
+        pass
+    return names
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        if os.path.samefile(a, b):
+            return True
+    except OSError:  # one of them does not exist (yet)
+        pass
+    return bool(_names_of(a) & _names_of(b))
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    folder = folder.resolve()
+    return any(n.is_relative_to(folder) for n in _names_of(path))
+
+
+def check_build_paths(images_dir, out_path, *, metadata_csv=None, model_path, report_path=None, feature_cache=None,
+                      trace_path=None) -> None:
+    """Refuse (BuildError), before any work, an output the build cannot write (check_output_path) or one that would
+    replace an input (the metadata CSV, the model or its sidecar, an image the build reads) or another output."""
+    from vforest.format.atomic import OutputPathError, check_output_path
+
+    from .extract import IMAGE_EXTENSIONS, sidecar_candidates
+
+    outputs = [(label, Path(p)) for label, p in (("output", out_path), ("report", report_path), ("trace", trace_path))
+               if p is not None]
+    for label, p in outputs:
+        try:
+            check_output_path(p)
+        except OutputPathError as exc:
+            raise BuildError(f"{label}: {exc}") from None
+    inputs = []
+    if metadata_csv is not None:
+        inputs.append(("the metadata CSV", Path(metadata_csv)))
+    if model_path is not None:
+        inputs.append(("the model", Path(model_path)))
+        inputs += [("the model's sidecar", c) for c in sidecar_candidates(Path(model_path)) if c.is_file()]
+    others = list(outputs)
+    if feature_cache is not None:
+        cache = Path(feature_cache)
+        if cache.exists() and not cache.is_dir():
+            raise BuildError(f"feature cache {cache} is a file, not a folder")
+        others.append(("feature cache", cache))
+    images_dir = Path(images_dir)
+    for i, (label, p) in enumerate(others):
+        for what, q in inputs:
+            if _same_file(p, q):
+                raise BuildError(f"{label} {p} is {what} {q}: choose another path (the build would overwrite it)")
+        for other, q in others[i + 1:]:
+            if _same_file(p, q):
+                raise BuildError(f"{label} {p} and {other} {q} are the same file: give them different paths")
+        if label != "feature cache" and p.suffix.lower() in IMAGE_EXTENSIONS and _inside(p, images_dir):
+            raise BuildError(f"{label} {p} is an image file in the image folder {images_dir}: choose another path "
+                             f"(the build would overwrite or later read it)")
+
+
 def build_bundle(
     images_dir: Union[str, os.PathLike],
     out_path: Union[str, os.PathLike],
@@ -491,13 +578,15 @@ def build_bundle(
     tracer: Any = None,
     features_out: Optional[dict] = None,
     feature_cache: Union[str, os.PathLike, None] = None,
+    report_path: Union[str, os.PathLike, None] = None,
 ) -> BuildReport:
     """Build a bundle at ``out_path``; returns the :class:`BuildReport` (also on skips; raises BuildError to stop).
 
     ``features_out`` (for benchmarks): a dict that receives ``local`` (per-image local descriptors in
     bundle order), ``global`` (final descriptors, bundle order, float32) and ``starts`` (cluster image ranges).
     ``feature_cache``: a folder where extraction results are kept and reused by later builds
-    (:class:`~vforest.builder.extract.FeatureCache`).
+    (:class:`~vforest.builder.extract.FeatureCache`).  ``report_path``: also write the full report (JSON) there;
+    it is published just before the bundle, so a failed build publishes neither.
     """
     from .vocabulary import build_cluster_index, tree_trainer
 
@@ -509,10 +598,8 @@ def build_bundle(
     out_path = Path(out_path)
     csv_path = Path(metadata_csv) if metadata_csv is not None else None
     model_path = Path(model_path)
-    if out_path.is_dir():
-        raise BuildError(f"output path is a folder: {out_path} (give a file name such as site.vfb)")
-    if not out_path.parent.exists() and str(out_path.parent):
-        raise BuildError(f"output folder does not exist: {out_path.parent}")
+    check_build_paths(images_dir, out_path, metadata_csv=csv_path, model_path=model_path, report_path=report_path,
+                      feature_cache=feature_cache)
     bars = progress_enabled(progress)
     times = StageTimes()
     notes: list[str] = []
@@ -526,7 +613,13 @@ def build_bundle(
         if config.strict:
             _strict_stop(inputs.issues)
         if not inputs.entries:
-            why = "the metadata CSV lists none that exist" if csv_path is not None else "no image files (.jpg, .png, ...)"
+            if csv_path is None:
+                why = "no image files (.jpg, .png, ...)"
+            elif inputs.n_held_back and not any(i.kind in SKIP_KINDS for i in inputs.issues):
+                why = (f"every image the metadata CSV lists ({inputs.n_held_back}) is held back as a query (split=query "
+                       f"or test); give the gallery rows split=gallery or an empty split")
+            else:
+                why = "the metadata CSV lists none that exist"
             detail = f"; problems: {inputs.issues[0]}" if inputs.issues else ""
             raise BuildError(f"nothing to build in {images_dir}: {why}{detail}")
         if not isinstance(config.clusters, str) and config.clusters > len(inputs.entries):
@@ -541,6 +634,15 @@ def build_bundle(
 
     entries = inputs.entries
     issues: list[Issue] = list(inputs.issues)
+    if csv_path is not None:
+        from .extract import identical_images
+
+        same = identical_images(images_dir, entries)
+        if same:
+            shown = "; ".join(f"{e.source} = {o.source} ({e.place!r} / {o.place!r})" for e, o in same[:3])
+            more = f"; ... {len(same) - 3} more" if len(same) > 3 else ""
+            notes.append(f"{len(same)} image(s) are byte-identical to an image of another place ({shown}{more}): a query "
+                         f"cannot tell those places apart")
     with times.stage("extract"):
         bar = make_bar(len(entries), "extract", bars, unit="img")
         try:
@@ -643,8 +745,11 @@ def build_bundle(
                 local_config=lcfg, branching=config.branching, seed=config.seed,
                 max_train_descriptors=config.max_train_descriptors)
 
+    blind: dict[str, list[int]] = {}  # why BoW cannot rank inside a cluster -> those clusters
     with times.stage("vocabulary"):
         from vforest.format.geometry import units_per_pixel_for
+
+        from .vocabulary import bow_blind_reason
 
         units = units_per_pixel_for(config.local_config().max_side)
         clusters: list[ClusterIndex] = []
@@ -671,10 +776,18 @@ def build_bundle(
                     )
                 clusters.append(build_cluster_index(tree, descs, int(starts[c]),
                                                     keypoints=keypoints_b[starts[c] : starts[c + 1]], units_per_pixel=units))
+                why = bow_blind_reason(clusters[-1]) if total else None
+                if why:
+                    blind.setdefault(why, []).append(c)
                 words.append(int(tree.n_words))
                 bar.update(1)
         finally:
             bar.close()
+    for why, cs in blind.items():
+        which = f"cluster {cs[0]}: it" if len(cs) == 1 else f"clusters {_id_list(cs)}: each"
+        notes.append(f"bag-of-words cannot rank the images of {which} {why}, so every idf is 0: those images get no "
+                     f"bag-of-words score and are found only by the global-descriptor fallback (when no visited "
+                     f"cluster shares a word with the query)")
 
     records = []
     bundle_entries = []
@@ -793,12 +906,18 @@ def build_bundle(
                     staged, [str(images_dir / e.source) for e in bundle_entries],
                     max_queries=config.level_calibration_queries, seed=config.seed,
                     model_path=None if config.embed_model else model_path)
+        report.bundle_bytes = staged.stat().st_size
+        report.stages = times.stages
+        if report_path is not None:
+            # the report is published first, the bundle last (only its rename follows): a report that cannot be
+            # written fails the build before the bundle is touched, so exit 0 means both are new
+            from vforest.format.atomic import write_atomic
+
+            write_atomic(Path(report_path), report.to_json() + "\n")
     if features_out is not None:
         features_out["local"] = local_b
         features_out["global"] = final[order]
         features_out["starts"] = starts.copy()
-    report.bundle_bytes = out_path.stat().st_size
-    report.stages = times.stages
 
     if tracer is not None:
         _tracer_call(tracer, "log_descriptors", final[order], labels[order], centroids=dec.centroids)
@@ -979,6 +1098,9 @@ def write_text_atomic(path: Path, text: str) -> None:
 def main(argv: Optional[list[str]] = None) -> int:
     args = _parser().parse_args(argv)
     config = config_from_args(args)
+    config.validate()
+    check_build_paths(args.images, args.output, metadata_csv=args.metadata, model_path=args.model, report_path=args.report,
+                      feature_cache=args.feature_cache, trace_path=args.trace)
     tracer = None
     if args.trace:
         try:
@@ -996,12 +1118,11 @@ def main(argv: Optional[list[str]] = None) -> int:
             progress=not args.quiet,
             tracer=tracer,
             feature_cache=args.feature_cache,
+            report_path=args.report,
         )
     finally:
         if tracer is not None:
             tracer.close()
-    if args.report:
-        write_text_atomic(Path(args.report), report.to_json() + "\n")
     if not args.quiet:
         print(report.summary())
     return 0

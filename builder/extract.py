@@ -6,7 +6,8 @@ UTF-8, comma separated, **header row required**.  Columns (order free, names
 case-insensitive, each name at most once, unknown columns ignored):
 
 * ``image``   (required) image file, relative to the IMAGES folder (``/`` separators),
-* ``place``   (required) place label; images with the same label are the same place,
+* ``place``   (required) place label; images with the same label are the same place (cells are trimmed of
+  leading and trailing spaces: each trimmed name, and names that become one place, are listed as warnings),
 * ``x,y,z``   (optional, all three or none) position in metres, any site frame,
 * ``heading`` (optional) degrees.
 
@@ -38,7 +39,7 @@ import numpy as np
 
 from vforest.format.atomic import atomic_output, remove_stale_temporaries_in
 from vforest.format.model import LocalFeatureConfig, ModelDescriptor
-from vforest.format.validate import CNN_INPUTS
+from vforest.format.validate import CNN_INPUTS, MAX_IMAGE_STRING_BYTES
 from vforest.sdk.features import ImageError, ImageTooLargeError, cnn_input, make_extractor, prepare_image
 
 from .errors import BuildError, MetadataError, ModelFileError
@@ -51,7 +52,7 @@ MAX_METADATA_CSV_BYTES = 256 << 20
 
 # issue kinds that remove an image from the build (errors) vs. keep it (warnings)
 SKIP_KINDS = ("unreadable", "too_large", "empty_file", "missing_file", "duplicate_id", "bad_row", "cnn_failed")
-WARN_KINDS = ("no_keypoints",)
+WARN_KINDS = ("no_keypoints", "place_trimmed", "places_merged")
 
 
 @dataclass
@@ -214,6 +215,7 @@ def read_metadata(csv_path: Path, levels: tuple[str, ...] = (), transit_pattern:
     issues: list[Issue] = []
     held_back: list[str] = []
     pattern = compile_transit_pattern(transit_pattern) if levels else None
+    raw_places: dict[str, list[int]] = {}  # the place cell as written -> lines of the rows built
     for lineno, rec in enumerate(_records(reader, name), start=2):
         if isinstance(rec, MetadataError):  # a row the csv module cannot parse (e.g. a field over its size limit)
             issues.append(Issue("bad_row", name, f"{name} line {lineno}: {rec}", line=lineno))
@@ -238,6 +240,11 @@ def read_metadata(csv_path: Path, levels: tuple[str, ...] = (), transit_pattern:
                 raise MetadataError(f"{name} line {lineno}: image path {image!r} must be relative to the image folder")
             if not place:
                 raise MetadataError(f"{name} line {lineno}: empty 'place' cell for {image!r}")
+            for what, text in (("place", place), ("image path", image)):
+                size = len(text.encode("utf-8"))
+                if size > MAX_IMAGE_STRING_BYTES:
+                    raise MetadataError(f"{name} line {lineno}: {what} is {size} bytes of UTF-8, over the bundle's "
+                                        f"limit of {MAX_IMAGE_STRING_BYTES}")
             position = None
             if xyz:
                 vals = [parse_metadata_number(rec[cols[c]], c, f"{name} line {lineno}") for c in ("x", "y", "z")]
@@ -264,9 +271,65 @@ def read_metadata(csv_path: Path, levels: tuple[str, ...] = (), transit_pattern:
             if levels:
                 entry = dataclasses.replace(entry, levels=lv, transit=transit)
             rows.append((lineno, entry))
+            if "place" in cols:
+                raw_places.setdefault(rec[cols["place"]], []).append(lineno)
         except MetadataError as exc:
             issues.append(Issue("bad_row", name, str(exc), line=lineno))
-    return rows, issues, held_back
+    return rows, issues + trimmed_place_issues(raw_places, name), held_back
+
+
+def trimmed_place_issues(raw_places: dict[str, list[int]], name: str) -> list[Issue]:
+    """Warnings for place cells the reader trimmed (CSV convention): one per name changed, and one per place that
+    several differently written names became.  ``raw_places``: cell as written -> CSV lines."""
+    by_place: dict[str, list[str]] = {}
+    for raw in raw_places:
+        by_place.setdefault(raw.strip(), []).append(raw)
+    merged, trimmed = [], []
+    for place, raws in by_place.items():
+        if len(raws) > 1:
+            n = sum(len(raw_places[r]) for r in raws)
+            merged.append(Issue("places_merged", name, f"places {' and '.join(repr(r) for r in raws)} differ only in "
+                                f"leading or trailing spaces: all {n} rows are the one place {place!r}",
+                                line=min(raw_places[r][0] for r in raws)))
+        for raw in raws:
+            if raw != place:
+                lines = raw_places[raw]
+                trimmed.append(Issue("place_trimmed", name, f"place {raw!r} has leading or trailing spaces: read as "
+                                     f"{place!r} ({len(lines)} row{'s' if len(lines) > 1 else ''})", line=lines[0]))
+    return merged + trimmed
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def identical_images(images_dir: Path, entries: Sequence[ImageEntry]) -> list[tuple[ImageEntry, ImageEntry]]:
+    """(image, earlier byte-identical image of another place) pairs: no query can tell those places apart.
+    Only files whose sizes collide are hashed."""
+    by_size: dict[int, list[ImageEntry]] = {}
+    for e in entries:
+        try:
+            by_size.setdefault(os.stat(Path(images_dir) / e.source).st_size, []).append(e)
+        except OSError:
+            pass  # reported by extraction
+    pairs = []
+    for group in by_size.values():
+        if len(group) < 2 or len({e.place for e in group}) < 2:
+            continue
+        first: dict[str, ImageEntry] = {}
+        for e in group:
+            try:
+                digest = _file_sha256(Path(images_dir) / e.source)
+            except OSError:
+                continue
+            other = first.setdefault(digest, e)
+            if other.place != e.place:
+                pairs.append((e, other))
+    return pairs
 
 
 def _records(reader, name: str):

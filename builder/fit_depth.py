@@ -19,9 +19,25 @@ from typing import Sequence
 
 import numpy as np
 
+from .errors import BuildError
 from .metrics import wins_beyond_chance
 
 DEPTH_CANDIDATES = {"bits-u8": (4, 5), "float32": (4,)}
+#: The most words (branching ** depth) a build's tree may have: a typo such as depth 12 fails before any work.
+MAX_WORDS_PER_TREE = 4_000_000
+
+
+def candidate_depths(layout: str, branching: int) -> tuple[int, ...]:
+    """The ``--depth auto`` candidates for ``layout`` whose trees fit :data:`MAX_WORDS_PER_TREE` words at ``branching``."""
+    return tuple(d for d in DEPTH_CANDIDATES.get(layout, (4,)) if branching ** d <= MAX_WORDS_PER_TREE)
+
+
+def deepest_fitting(branching: int) -> int:
+    """The largest depth whose tree fits :data:`MAX_WORDS_PER_TREE` words at ``branching`` (>= 2)."""
+    depth = 0
+    while branching ** (depth + 1) <= MAX_WORDS_PER_TREE:
+        depth += 1
+    return depth
 
 
 def held_out_r1(cluster, image_words: Sequence[np.ndarray], places: Sequence[str], held_out: Sequence[int]) -> np.ndarray:
@@ -54,10 +70,15 @@ def choose_depth(descriptors: Sequence[np.ndarray], places: Sequence[str], held_
     from .vocabulary import index_from_words, tree_trainer
 
     layout = local_config.descriptor_layout
-    candidates = DEPTH_CANDIDATES.get(layout, (4,))
+    candidates = candidate_depths(layout, branching)
+    if not candidates:  # BuildConfig.validate refuses this first
+        raise BuildError(f"no candidate depth fits {MAX_WORDS_PER_TREE} words per tree at branching {branching}")
     report: dict = {"candidates": list(candidates), "held_out": int(len(held_out))}
     if len(candidates) == 1:
-        report["rule"] = f"depth {candidates[0]}: the only candidate for {layout} descriptors"
+        dropped = [d for d in DEPTH_CANDIDATES.get(layout, (4,)) if d not in candidates]
+        why = (f"depth {', '.join(map(str, dropped))} would give over {MAX_WORDS_PER_TREE:,} words per tree at branching "
+               f"{branching}" if dropped else f"for {layout} descriptors")
+        report["rule"] = f"depth {candidates[0]}: the only candidate ({why})"
         return candidates[0], report
     if len(held_out) == 0:
         report["rule"] = f"depth {candidates[0]}: no held-out frame has another image of its place to measure on"

@@ -271,7 +271,9 @@ def fit_routing(image_descriptors: np.ndarray, local: Sequence[np.ndarray], layo
     check = self_check(samples, auto_images, max_visit)
     if walks is not None and k > 1:
         check.update(new_walk_check(router, places, held_out, walks, auto_images, max_visit, starts, hosts))
-    report.update(auto_images=auto_images, auto_max_visit=max_visit, self_check=check)
+    # without a reachable held-out frame fit_auto has nothing to fit: "auto" then visits the nearest clusters
+    fitted = k > 1 and any(s.right_rank is not None for s in samples)
+    report.update(auto_images=auto_images, auto_max_visit=max_visit, auto_fitted=fitted, self_check=check)
     routing = Routing(router="images", aggregate=agg, auto_images=auto_images, auto_max_visit=max(1, min(max_visit, k)),
                       self_check_json=json.dumps(check, sort_keys=True, separators=(",", ":")))
     return routing, report, guests

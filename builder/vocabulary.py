@@ -17,7 +17,7 @@ from vforest.format.geometry import make_cluster_geometry
 from vforest.format.model import ClusterIndex, InvertedFile, VocabularyTree
 from vforest.sdk.vocabulary import VocabularyError, quantize
 
-__all__ = ["train_vocabulary_tree", "build_cluster_index", "kmeans"]
+__all__ = ["train_vocabulary_tree", "build_cluster_index", "kmeans", "bow_blind_reason"]
 
 # Hard cap on the number of tree nodes (branching ** depth leaves), so a typo such as
 # depth=12 fails clearly instead of trying to allocate terabytes.
@@ -266,3 +266,13 @@ def build_cluster_index(
             keypoints, [words[bounds[i]:bounds[i + 1]] for i in range(n_img)], units_per_pixel=units_per_pixel
         )
     return cluster
+
+
+def bow_blind_reason(cluster: ClusterIndex) -> str | None:
+    """Why bag-of-words cannot rank images inside ``cluster`` (None when it can), as words after "the cluster":
+    idf = ln(N / N_w) is 0 for every word of a one-image cluster and for a word in every image, which has no postings."""
+    if cluster.image_count < 2:
+        return "holds one image"
+    if cluster.inverted.images.size == 0:  # (or none of its images has local descriptors)
+        return "has every visual word in all of its images"
+    return None
