@@ -5,7 +5,8 @@ measured in ``--processes`` fresh subprocesses: RSS (VmRSS from
 /proc/self/status) just before and just after the first `open_bundle` (the
 largest delta is reported), the first open's wall time (median over the
 processes; all values are kept in the JSON), and the median / p95 of repeated
-open+close.  Prints a table and writes
+open+close, and ``Bundle.verify_checksums()`` (what ``Index.open`` adds by default): its time and the RSS it
+leaves.  Prints a table and writes
 benchmarks/results/open.json.  Targets: open <= 5 ms, RSS added < 10 MB.
 
     python benchmarks/bench_open.py [--sizes-mb 10 100 1000] [--repeats 50]
@@ -49,6 +50,7 @@ def make_bundle(path: Path, target_mb: int, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     c.image_descriptors = rng.standard_normal((n_images, DESC_DIM), dtype=np.float32).astype(np.float16)
     c.global_config.dim = DESC_DIM
+    c.model.output_dim = DESC_DIM  # without whitening the stored descriptor is the model's output
     c.decomposition.centroids = rng.standard_normal((n_clusters, DESC_DIM), dtype=np.float32)
     t = time.perf_counter()
     write_bundle(path, c, zstd_level=3)
@@ -66,6 +68,10 @@ def measure(path: str, repeats: int) -> dict:
     after = rss_kb()
     n_sections = len(b._tab)
     meta_bytes = b.header.metadata_length
+    t = time.perf_counter()
+    b.verify_checksums()  # what Index.open adds by default (the file is in the page cache: it was just written)
+    checksums_ms = (time.perf_counter() - t) * 1e3
+    after_checksums = rss_kb()
     b.close()
     times = []
     for _ in range(repeats):
@@ -78,6 +84,8 @@ def measure(path: str, repeats: int) -> dict:
         "open_ms_median": round(float(np.median(times)), 3),
         "open_ms_p95": round(float(np.percentile(times, 95)), 3),
         "rss_delta_kb": after - before,
+        "checksums_ms": round(checksums_ms, 3),
+        "checksums_rss_delta_kb": after_checksums - after,
         "n_sections": n_sections,
         "metadata_bytes": meta_bytes,
     }
@@ -94,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(measure(args.measure, args.repeats)))
         return 0
     rows = []
+    started = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    load0 = [round(v, 2) for v in os.getloadavg()]
     with tempfile.TemporaryDirectory(prefix="vforest-bench-") as tmp:
         for mb in args.sizes_mb:
             free = shutil.disk_usage(tmp).free
@@ -108,19 +118,22 @@ def main(argv: list[str] | None = None) -> int:
                                        check=True, capture_output=True, text=True)
                 runs.append(json.loads(child.stdout))
             row = {"target_mb": mb, "file_bytes": path.stat().st_size, **info, **runs[0]}
-            for key in ("open_ms_first", "open_ms_median", "open_ms_p95", "rss_delta_kb"):
-                row[key] = float(np.median([r[key] for r in runs])) if key != "rss_delta_kb" else int(max(r[key] for r in runs))
+            for key in ("open_ms_first", "open_ms_median", "open_ms_p95", "rss_delta_kb", "checksums_ms", "checksums_rss_delta_kb"):
+                row[key] = float(np.median([r[key] for r in runs])) if "rss" not in key else int(max(r[key] for r in runs))
             row["open_ms_first_all"] = [r["open_ms_first"] for r in runs]
             row["meets_targets"] = row["open_ms_median"] <= 5.0 and row["open_ms_first"] <= 5.0 and row["rss_delta_kb"] < 10 * 1024
             rows.append(row)
             path.unlink()
-    hdr = f"{'size':>8} {'file MB':>9} {'images':>8} {'sections':>8} {'meta B':>8} {'open first ms':>13} {'median ms':>9} {'p95 ms':>7} {'RSS +KB':>8}  ok"
+    hdr = (f"{'size':>8} {'file MB':>9} {'images':>8} {'sections':>8} {'meta B':>8} {'open first ms':>13} {'median ms':>9} "
+           f"{'p95 ms':>7} {'RSS +KB':>8}  ok  {'checksums ms':>12} {'RSS +KB':>8}")
     print(hdr)
     for r in rows:
         print(f"{r['target_mb']:>6}MB {r['file_bytes'] / 1e6:>9.1f} {r['n_images']:>8} {r['n_sections']:>8} {r['metadata_bytes']:>8} "
-              f"{r['open_ms_first']:>13.3f} {r['open_ms_median']:>9.3f} {r['open_ms_p95']:>7.3f} {r['rss_delta_kb']:>8}  {'yes' if r['meets_targets'] else 'NO'}")
+              f"{r['open_ms_first']:>13.3f} {r['open_ms_median']:>9.3f} {r['open_ms_p95']:>7.3f} {r['rss_delta_kb']:>8}  "
+              f"{'yes' if r['meets_targets'] else 'NO'}  {r['checksums_ms']:>12.1f} {r['checksums_rss_delta_kb']:>8}")
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count()},
+    RESULTS.write_text(json.dumps({"measured": started, "load_start": load0, "load_end": [round(v, 2) for v in os.getloadavg()],
+                                   "machine": {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count()},
                                    "targets": {"open_ms": 5.0, "rss_delta_mb": 10}, "results": rows}, indent=2) + "\n")
     print(f"wrote {RESULTS}")
     return 0 if all(r["meets_targets"] for r in rows) else 1

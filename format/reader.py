@@ -1352,9 +1352,12 @@ class Bundle:
     # ---------------------------------------------------------------- verify
     @_guard("verify")
     def verify_checksums(self) -> None:
-        """Check every section's CRC-32 now (no decoding), so damage anywhere is refused before first use."""
+        """Check every section's CRC-32 now (no decoding), so damage anywhere is refused before first use.  Each
+        section's pages leave the resident set once checked (:meth:`_release_pages`), so this pass does not leave
+        the whole file counted against the process."""
         for s in self.sections:
             self._verify_section(s)
+            self._release_pages(s.offset, s.length)
 
     @_guard("verify")
     def verify(self) -> None:
