@@ -718,7 +718,7 @@ class Index:
             return Route(order=order, scores=scores)
         n_auto = auto_visit_count(scores[order], kth_best(routed.image_scores, routing.auto_images), routing.auto_max_visit)
         if routing.auto_images >= self._n_images:  # the build had nothing to fit the auto rule on (SPEC.md §3.5)
-            why = (f"auto: the {n_auto} nearest cluster(s) (no fitted margin: the build had no held-out frame "
+            why = (f"auto: the {n_auto} nearest cluster(s) (no fitted auto rule: the build had no held-out frame "
                    f"with another image of its place)")
         else:
             why = (f"auto: the {n_auto} cluster(s) holding the {routing.auto_images} best-ranked images "

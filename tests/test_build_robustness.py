@@ -227,6 +227,6 @@ def test_a_gallery_without_two_images_of_a_place_says_no_auto_rule_was_fitted(wo
     assert blind and all(f"note        {n}" in text for n in blind)
     with Index.open(out, model_path=folder / "model.onnx", threads=1) as index:
         res = index.query(str(folder / "imgs" / keep[1][0]))
-        assert "no fitted margin" in res.visit_reason
+        assert "no fitted auto rule" in res.visit_reason
     with open_bundle(out) as b:
         assert "solo" in {r.place for r in b.images()}

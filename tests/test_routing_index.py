@@ -242,7 +242,7 @@ def test_auto_without_fitting_evidence_visits_the_default_nearest_clusters(tmp_p
         assert (idx.routing.auto_images, idx.routing.auto_max_visit) == (MAX_AUTO_IMAGES, min(DEFAULT_VISIT, idx.n_clusters))
         res = idx.query(DATA / "gallery" / rows[0]["image"], stop_confidence=1.0)
         assert len(res.clusters_visited) == min(DEFAULT_VISIT, idx.n_clusters) > 1
-        assert "no fitted margin" in res.visit_reason
+        assert "no fitted auto rule" in res.visit_reason
 
 
 @pytest.mark.parametrize("blank", [np.full((300, 400, 3), 100, np.uint8), np.full((1, 640, 3), 30, np.uint8)])
