@@ -1108,6 +1108,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         except ImportError as exc:
             raise BuildError(f"--trace needs the viewer extra (pip install 'vforest[viewer]'): {exc}") from None
         tracer = BuildTracer(args.trace, image_root=args.images)
+    ok = False  # the trace replaces its target only when the build got through
     try:
         report = build_bundle(
             args.images,
@@ -1120,9 +1121,10 @@ def main(argv: Optional[list[str]] = None) -> int:
             feature_cache=args.feature_cache,
             report_path=args.report,
         )
+        ok = True
     finally:
         if tracer is not None:
-            tracer.close()
+            tracer.close(success=ok)
     if not args.quiet:
         print(report.summary())
     return 0

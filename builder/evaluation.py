@@ -486,8 +486,8 @@ class _TruthTracer:
         kw.setdefault("ground_truth_place", self.truth)
         return self.inner.log_query(image_bgr, result, **kw)
 
-    def close(self):
-        self.inner.close()
+    def close(self, success: bool = True):
+        self.inner.close(success=success)
 
 
 def format_table(res: dict) -> str:
@@ -686,14 +686,16 @@ def main(argv: Optional[list[str]] = None) -> int:
         except ImportError as exc:
             raise EvalError(f"--trace needs the viewer extra (pip install 'vforest[viewer]'): {exc}") from None
         tracer = _TruthTracer(QueryTracer(args.trace, image_root=ds.image_root, top_k=min(args.top_k, 10)))
+    ok = False  # the trace replaces its target only when the run got through
     try:
         res = evaluate_bundle(ds, args.bundle, top_k=args.top_k, visit=args.visit,
                               budget_ms=args.budget_ms, metric=args.metric or "l1", model_path=args.model,
                               threads=args.threads, d_max=d_max, tracer=tracer, progress=not args.quiet,
                               build_report=args.build_report, stop_confidence=args.stop_confidence)
+        ok = True
     finally:
         if tracer is not None:
-            tracer.close()
+            tracer.close(success=ok)
     if args.trace:
         res["trace"] = os.path.abspath(args.trace)
     print(format_table(res))

@@ -114,6 +114,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     tracer = None
     failures = 0
     out_json = []
+    ok = False  # the trace replaces its target only when the run got through
     try:
         from vforest.sdk.filters import parse_where_args
 
@@ -138,6 +139,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                     out_json.append({"image": img, **res.to_dict()})
                 else:
                     print(format_result(img, res))
+        ok = True
     except BrokenPipeError:  # the reader of stdout went away: the console script ends quietly
         raise
     except (ValueError, OSError) as exc:  # QueryError, BundleError, ModelMismatchError, SignatureError, ...
@@ -145,7 +147,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         return 2
     finally:
         if tracer is not None:
-            tracer.close()
+            tracer.close(success=ok)
     if args.json:
         print(strict_json({"bundle": args.bundle, "results": out_json}, indent=2))
     if tracer is not None and not args.json:

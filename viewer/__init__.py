@@ -10,8 +10,8 @@
 The SDK never imports this package; tracing is opt-in.
 """
 
-from ._util import TraceError
+from ._util import TraceError, quiet_rerun_logs
 from .build_trace import BuildTracer
 from .query_trace import QueryTracer
 
-__all__ = ["QueryTracer", "BuildTracer", "TraceError"]
+__all__ = ["QueryTracer", "BuildTracer", "TraceError", "quiet_rerun_logs"]

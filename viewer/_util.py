@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
+import warnings
+import weakref
 from pathlib import Path
 from typing import Any, Iterable, Optional
 
@@ -163,58 +167,160 @@ def pca_2d(x: np.ndarray) -> np.ndarray:
 
 
 def prepare_output(path: Any) -> Path:
-    """Validate the .rrd output path (parent exists, not a directory)."""
+    """Validate the .rrd output path with the atomic writer's check (a regular file or nothing, in an existing folder)."""
+    from vforest.format.atomic import OutputPathError, check_output_path
+
     if path is None:
         raise TraceError("no output path given for the trace")
-    p = Path(os.fspath(path))
-    if p.is_dir():
-        raise TraceError(f"trace output is a directory, expected a .rrd file path: {p}")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise TraceError(f"cannot write trace {p}: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise TraceError(f"cannot write trace {p}: folder {parent} is not writable")
-    return p
-
-
-def open_stream(application_id: str, path: Path, blueprint: Any):
-    """A fresh RecordingStream (not the global one) saving to ``path`` with ``blueprint``."""
-    import rerun as rr
-
-    from datetime import timedelta
-
-    # Batch rows for up to 2 s / 8 MiB before a chunk is written: a query logs ~25 small
-    # rows, and one chunk per row would carry its Arrow schema each time (~2 KB apiece).
-    batcher = rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=2), flush_num_bytes=8 << 20)
-    rec = rr.RecordingStream(application_id, batcher_config=batcher)
     try:
-        rec.save(str(path), default_blueprint=blueprint)
-    except Exception as exc:  # rerun raises its own error types for I/O failures
-        raise TraceError(f"cannot write trace {path}: {exc}") from exc
-    return rec
+        return check_output_path(os.fspath(path))
+    except OutputPathError as exc:
+        raise TraceError(f"trace output: {exc}") from None
 
 
-def close_stream(rec: Any) -> None:
+def quiet_rerun_logs() -> None:
+    """For a command line: import rerun with its Rust log off (RUST_LOG=off), so no rerun log line reaches stderr;
+    the command reports failures itself.  rerun reads RUST_LOG once, when first imported, so this does nothing
+    when rerun is already imported or the user set RUST_LOG; the variable is removed again afterwards (a viewer
+    the command starts does not inherit it)."""
+    if "rerun" in sys.modules or "RUST_LOG" in os.environ:
+        return
+    os.environ["RUST_LOG"] = "off"
     try:
-        rec.flush()
+        import rerun  # noqa: F401
+    except ImportError:
+        pass
     finally:
-        rec.disconnect()
+        os.environ.pop("RUST_LOG", None)
+
+
+class IncompleteRecordingError(TraceError):
+    """A .rrd without Rerun's footer: its writer did not finish (killed, disk full) or the file was cut short."""
+
+
+def open_recording(path: Path):
+    """(``rerun.chunk.RrdReader``, its recording entries) for a complete .rrd; Rerun's warnings are not printed.
+
+    Raises :class:`IncompleteRecordingError` when the file has no footer/manifest (a truncated recording:
+    Rerun only warns and would read it as a smaller valid one), :class:`TraceError` when it cannot be read."""
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            reader = RrdReader(path)
+            recordings = reader.recordings()
+        except Exception as exc:  # rerun's own error types
+            raise TraceError(f"cannot read recording {path}: it is damaged or truncated ({exc})") from None
+    if any("no footer" in str(w.message) for w in caught):
+        raise IncompleteRecordingError(f"cannot read recording {path}: it is truncated or incomplete "
+                                       f"(no Rerun footer: its writer did not finish, or the file was cut short)")
+    return reader, recordings
+
+
+class StagedRecording:
+    """One Rerun recording written to the atomic writer's temporary path beside ``path``.
+
+    :meth:`commit` closes the stream, checks that the file is complete (Rerun's footer) and renames it over
+    ``path``; :meth:`discard` closes it and removes the temporary file, leaving ``path`` as it was.  A killed
+    process leaves the temporary file, which the next write of ``path`` removes (``staged_path``)."""
+
+    def __init__(self, application_id: str, path: Path, blueprint: Any):
+        from vforest.format.atomic import staged_path
+
+        self.path = Path(path)
+        self._stage = staged_path(self.path)
+        try:
+            self.tmp = self._stage.__enter__()
+        except ValueError as exc:  # OutputPathError
+            raise TraceError(f"trace output: {exc}") from None
+        self._done = False
+        try:
+            # Created here first, so an unwritable folder fails before rerun starts (no rerun log lines).
+            try:
+                os.close(os.open(self.tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            except OSError as exc:
+                raise TraceError(f"cannot write trace {self.path}: {exc.strerror or exc}") from None
+            self.rec = self._start(application_id, blueprint)
+        except BaseException as exc:
+            self._done = True
+            self._stage.__exit__(type(exc), exc, exc.__traceback__)  # removes the temporary file
+            raise
+
+    def _start(self, application_id: str, blueprint: Any):
+        import rerun as rr
+
+        from datetime import timedelta
+
+        # Batch rows for up to 2 s / 8 MiB before a chunk is written: a query logs ~25 small
+        # rows, and one chunk per row would carry its Arrow schema each time (~2 KB apiece).
+        batcher = rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=2), flush_num_bytes=8 << 20)
+        rec = rr.RecordingStream(application_id, batcher_config=batcher)
+        try:
+            rec.save(str(self.tmp), default_blueprint=blueprint)
+        except Exception as exc:  # rerun raises its own error types for I/O failures
+            with contextlib.suppress(Exception):
+                rec.disconnect()
+            raise TraceError(f"cannot write trace {self.path}: {exc}") from None
+        return rec
+
+    def commit(self) -> None:
+        """Close the stream and replace ``path`` with the recording; if it is incomplete, discard it and raise."""
+        if self._done:
+            return
+        try:
+            self.rec.disconnect()  # flushes the batcher and the file sink, which writes the footer
+            open_recording(self.tmp)
+        except BaseException as exc:
+            self._done = True
+            self._stage.__exit__(type(exc), exc, exc.__traceback__)
+            if isinstance(exc, TraceError):
+                raise TraceError(f"cannot write trace {self.path}: the recording came out incomplete (a write "
+                                 f"failed, e.g. the disk is full); {self.path} was left as it was") from None
+            raise
+        self._done = True
+        self._stage.__exit__(None, None, None)  # the rename
+
+    def discard(self) -> None:
+        """Close the stream and remove the temporary file; ``path`` is left untouched.  Idempotent."""
+        if self._done:
+            return
+        self._done = True
+        try:
+            with contextlib.suppress(Exception):
+                self.rec.disconnect()
+        finally:
+            exc = _Discarded()
+            self._stage.__exit__(_Discarded, exc, None)
+
+
+class _Discarded(Exception):
+    """Passed to the staged write's exit so that it removes its temporary file."""
 
 
 class RecordingFile:
-    """Lifecycle shared by the tracers: one open .rrd stream, closed once.
+    """Lifecycle shared by the tracers: one staged .rrd stream, closed once.
 
-    Subclasses set ``self._rec`` (from :func:`open_stream`) and ``self._lock``, and
+    Subclasses call :meth:`_open_recording` (which sets ``self._rec``), set ``self._lock``, and
     implement :meth:`_final_log`, which logs their summary just before the file closes.
+    ``close()`` (or leaving a ``with`` block normally) writes the file; ``close(success=False)``,
+    :meth:`discard`, a ``with`` block left by an exception, or a tracer never closed writes nothing.
     """
 
     _closed = False
+    _out: Optional[StagedRecording] = None
+
+    def _open_recording(self, application_id: str, path: Path, blueprint: Any) -> None:
+        self._out = StagedRecording(application_id, path, blueprint)
+        self._rec = self._out.rec
+        # never closed (garbage collected, or still open at exit): not known complete, so no file
+        self._finalizer = weakref.finalize(self, self._out.discard)
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(success=exc_type is None)
 
     @property
     def closed(self) -> bool:
@@ -223,20 +329,28 @@ class RecordingFile:
     def _final_log(self) -> None:  # pragma: no cover - overridden
         pass
 
-    def close(self) -> None:
-        """Write the summary, flush and close the file.  Idempotent."""
+    def close(self, success: bool = True) -> None:
+        """``success`` (default): write the summary and replace the target with the complete recording
+        (:class:`TraceError` when it cannot be completed).  ``success=False``: discard it, the target stays
+        as it was.  Idempotent: only the first call counts."""
         with self._lock:
             if self._closed:
                 return
             self._closed = True
+            out = self._out
+            if out is None:  # pragma: no cover - the constructor failed before the stream opened
+                return
+            self._finalizer.detach()
+            if not success:
+                out.discard()
+                return
             try:
                 self._final_log()
-            finally:
-                close_stream(self._rec)
+            except BaseException:
+                out.discard()
+                raise
+            out.commit()
 
-    def __del__(self) -> None:  # pragma: no cover - safety net only
-        try:
-            if not self._closed:
-                self.close()
-        except Exception:
-            pass
+    def discard(self) -> None:
+        """Close without writing: the target is left as it was (same as ``close(success=False)``)."""
+        self.close(success=False)

@@ -34,7 +34,8 @@ Methods
 ``log_stage_timings(timings)``
     dict stage -> milliseconds: a BarChart (stages in dict order) and scalars.
 ``log_text(message, level="INFO")`` and ``log_report(report)``: free text / the build report.
-``close()``: writes the summary, flushes and closes the file (idempotent).
+``close()``: writes the summary, closes the file and renames it over the target (idempotent);
+    ``close(success=False)`` / ``discard()`` (or a ``with`` block left by an exception) writes nothing.
 """
 
 from __future__ import annotations
@@ -58,7 +59,6 @@ from ._util import (
     first_attr,
     jpeg_bytes,
     load_reduced,
-    open_stream,
     palette,
     pca_basis,
     prepare_output,
@@ -85,7 +85,7 @@ class BuildTracer(RecordingFile):
         self.thumb_side = int(thumb_side)
         self.jpeg_quality = int(jpeg_quality)
         self._lock = threading.Lock()
-        self._rec = open_stream(application_id, self.path, bp.build_blueprint())
+        self._open_recording(application_id, self.path, bp.build_blueprint())
         self._step = 0
         self._closed = False
         self._summary: dict[str, Any] = {}

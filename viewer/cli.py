@@ -4,7 +4,8 @@
                   [--visit L] [--budget-ms MS] [--open]
     vforest view FILE.rrd [--no-spawn]
 
-``trace`` queries each image against the bundle and writes a Rerun recording.
+``trace`` queries each image against the bundle and writes a Rerun recording (to a temporary
+file renamed over the ``-o`` file once complete; a failed or interrupted trace leaves that file as it was).
 ``view`` checks that the file is a Rerun recording, prints what it holds, and opens
 the Rerun viewer (the ``rerun`` binary of rerun-sdk, else ``python -m rerun``) when
 one is installed *and* the session is interactive with a display.  Otherwise (CI,
@@ -17,15 +18,18 @@ file; it never waits for a viewer.  ``VFOREST_RERUN=/path/to/rerun`` picks the v
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Optional
 
-from ._util import TraceError
+from ._util import TraceError, open_recording, quiet_rerun_logs
 from vforest.sdk.query import VISIT_HELP, visit_arg
 
 RRD_MAGIC = b"RRF2"
@@ -95,28 +99,34 @@ def check_rrd(path: str | os.PathLike) -> Path:
 
 
 def describe_rrd(path: Path) -> str:
-    """One paragraph on what the recording holds (entities, number of queries)."""
-    try:
-        from rerun.chunk import RrdReader
+    """One line on what the recording holds (entities, number of queries).
 
-        reader = RrdReader(path)
-        recs = reader.recordings()
-        entities: set[str] = set()
-        n_rows = 0
-        max_seq = {}
-        for chunk in reader.stream().to_chunks():
-            entities.add(chunk.entity_path)
-            n_rows += chunk.num_rows
-            if not chunk.is_static:
-                rb = chunk.to_record_batch()
-                for tl in ("query", "build_step"):
-                    if tl in chunk.timeline_names:
-                        col = rb.column(tl)
-                        vals = [v for v in col.to_pylist() if v is not None]
-                        if vals:
-                            max_seq[tl] = max(max_seq.get(tl, -1), int(max(vals)))
+    A damaged or truncated file is a :class:`ViewerError` (one line; Rerun's warnings are not printed)."""
+    import warnings
+
+    try:
+        reader, recs = open_recording(path)
+    except TraceError as exc:
+        raise ViewerError(str(exc)) from None
+    entities: set[str] = set()
+    n_rows = 0
+    max_seq = {}
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for chunk in reader.stream().to_chunks():
+                entities.add(chunk.entity_path)
+                n_rows += chunk.num_rows
+                if not chunk.is_static:
+                    rb = chunk.to_record_batch()
+                    for tl in ("query", "build_step"):
+                        if tl in chunk.timeline_names:
+                            col = rb.column(tl)
+                            vals = [v for v in col.to_pylist() if v is not None]
+                            if vals:
+                                max_seq[tl] = max(max_seq.get(tl, -1), int(max(vals)))
     except Exception as exc:  # a damaged file: say so, do not crash
-        raise ViewerError(f"cannot read recording {path}: {exc}") from exc
+        raise ViewerError(f"cannot read recording {path}: {exc}") from None
     app = recs[0].application_id if recs else "?"
     parts = [f"{path}: Rerun recording '{app}', {path.stat().st_size / 1024:.1f} KiB, "
              f"{len(entities - {'/__properties'})} entities, {n_rows} rows"]
@@ -154,20 +164,73 @@ def view(path: str | os.PathLike, *, spawn: bool = True, out=None) -> int:
 
 
 # ---- trace -------------------------------------------------------------------------
+class _Terminated(BaseException):
+    """SIGTERM during ``vforest trace``: unwinds the command so the recording's temporary file is removed."""
+
+
+def _raise_terminated(signum, frame):  # pragma: no cover - exercised through subprocesses
+    raise _Terminated()
+
+
+@contextlib.contextmanager
+def _sigterm_unwinds():
+    """While the block runs, SIGTERM unwinds it (``finally`` clauses run); then the process ends by SIGTERM as
+    it would have.  Only in the main thread of a process that has the default SIGTERM action."""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
+        yield
+        return
+    signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    except _Terminated:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGTERM)
+        raise SystemExit(128 + signal.SIGTERM) from None  # pragma: no cover - the kill ends the process first
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def check_trace_args(args: argparse.Namespace) -> None:
+    """Refuse bad options and output paths once, before the bundle is opened (one line, no file written)."""
+    from vforest.format.atomic import check_output_path
+    from vforest.sdk.query import OptionsError, SearchOptions
+
+    if args.threads < 1:
+        raise TraceError(f"--threads must be at least 1, got {args.threads}")
+    try:
+        SearchOptions.checked(top_k=args.top_k, visit=args.visit, budget_ms=args.budget_ms, n_images=0)
+    except OptionsError as exc:  # the SDK's own checks, with the flag names of this command
+        msg = str(exc)
+        for name in ("top_k", "visit", "budget_ms"):
+            if msg.startswith(name + " "):
+                msg = "--" + name.replace("_", "-") + msg[len(name):]
+        raise TraceError(msg) from None
+    out = Path(args.output)
+    if out.suffix.lower() != ".rrd":
+        raise TraceError(f"the trace output should be a .rrd file, got {out}")
+    check_output_path(out)
+    if args.image_root is not None and not Path(args.image_root).is_dir():
+        raise TraceError(f"--image-root is not a folder: {args.image_root}")
+
+
 def trace(args: argparse.Namespace, out=None) -> int:
+    """Query every image and write the recording; it replaces ``args.output`` only when at least one image
+    was traced (exit 0, or 1 when some images failed); otherwise nothing is written (exit 2)."""
     out = out or sys.stdout
+    from vforest.sdk.features import ImageError
     from vforest.sdk.index import Index
 
     from .query_trace import QueryTracer
 
+    check_trace_args(args)
     failures = 0
-    with Index.open(args.bundle, model_path=args.model, threads=args.threads) as index:
+    with _sigterm_unwinds(), Index.open(args.bundle, model_path=args.model, threads=args.threads) as index:
         with QueryTracer(args.output, image_root=args.image_root, top_k=args.top_k) as tracer:
             for image in args.images:
                 try:
                     res = index.query(image, top_k=args.top_k, visit=args.visit, budget_ms=args.budget_ms,
                                       tracer=tracer.with_truth(None, label=str(image)))
-                except ValueError as exc:  # a bad image: report it and go on with the others
+                except ImageError as exc:  # a bad image: report it and go on with the others
                     failures += 1
                     print(f"{image}: error: {exc}", file=sys.stderr)
                     continue
@@ -176,14 +239,15 @@ def trace(args: argparse.Namespace, out=None) -> int:
                       f"clusters {list(res.clusters_visited)}"
                       f"{', budget exhausted' if res.budget_exhausted else ''})", file=out)
             n = tracer.n_queries
+            if n == 0:  # every image failed (each said why): no recording
+                tracer.discard()
+                return 2
     size = Path(args.output).stat().st_size
-    print(f"wrote {args.output}: {n} queries, {size / 1024:.1f} KiB"
-          f" ({size / max(n, 1) / 1024:.1f} KiB per query)", file=out)
+    print(f"wrote {args.output}: {n} {'query' if n == 1 else 'queries'}, {size / 1024:.1f} KiB"
+          f" ({size / n / 1024:.1f} KiB per query)", file=out)
     if args.open:
         view(args.output, out=out)
-    if failures:
-        return 1 if n else 2
-    return 0
+    return 1 if failures else 0
 
 
 def _trace_parser() -> argparse.ArgumentParser:
@@ -217,13 +281,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     cmd, rest = argv[0], argv[1:]
     if cmd == "view":
         args = _view_parser().parse_args(rest)
+        quiet_rerun_logs()
         return view(args.file, spawn=not args.no_spawn)
     args = _trace_parser().parse_args(rest)
-    if args.top_k < 1:
-        raise TraceError(f"--top-k must be at least 1, got {args.top_k}")
-    out = Path(args.output)
-    if out.suffix.lower() != ".rrd":
-        raise TraceError(f"the trace output should be a .rrd file, got {out}")
+    check_trace_args(args)
+    quiet_rerun_logs()
     return trace(args)
 
 

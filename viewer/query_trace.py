@@ -38,8 +38,10 @@ stage timings as one multi-series ``timings_ms`` Scalars (series names, logged s
 are the first query's stages, in order; NaN where a later query lacks one); the top-k hits as thumbnails (from database files
 resolved under ``image_root``; otherwise a placeholder TextDocument) plus a markdown
 table with score, place and correctness; the predicted place and confidence
-(TextDocument) and one TextLog line.  ``close()`` (or leaving the ``with`` block)
-writes a summary and flushes and closes the file.
+(TextDocument) and one TextLog line.  The recording is written to a temporary file beside
+``path``: ``close()`` (or leaving the ``with`` block normally) writes a summary, closes it and
+renames it over ``path``; ``close(success=False)`` / ``discard()``, a ``with`` block left by an
+exception, or a tracer never closed leaves ``path`` as it was.
 
 Thread-safe: ``Index.query_batch`` may call ``log_query`` from several threads; the
 encoding work runs in the caller's thread and only the log calls hold the lock (a
@@ -69,7 +71,6 @@ from ._util import (
     encoded_image,
     first_attr,
     load_reduced,
-    open_stream,
     prepare_output,
     to_bgr8,
 )
@@ -104,7 +105,7 @@ class QueryTracer(RecordingFile):
 
     Parameters
     ----------
-    path: the .rrd file to write (its folder must exist; an existing file is replaced).
+    path: the .rrd file to write (its folder must exist; an existing file is replaced on a successful close).
     image_root: folder under which the bundle's image ``source`` paths resolve, for thumbnails.
     top_k: number of hit views in the blueprint (hits beyond it are still logged).
     max_side / thumb_side: longest side of logged query images / hit thumbnails.
@@ -136,7 +137,7 @@ class QueryTracer(RecordingFile):
         self._lock = threading.Lock()
         self._thumb_lock = threading.Lock()
         self._thumbs: OrderedDict[int, Any] = OrderedDict()
-        self._rec = open_stream(application_id, self.path, bp.query_blueprint(top_k))
+        self._open_recording(application_id, self.path, bp.query_blueprint(top_k))
         self._closed = False
         self.n_queries = 0
         self.n_with_truth = 0
