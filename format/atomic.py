@@ -1,9 +1,9 @@
 """The one atomic file writer of the project: temporary file beside the target, fsync, rename.
 
-Every file vforest writes itself (bundles, signatures, keys, models, reports, CSVs, plots, feature
-cache entries; not the Rerun recordings, which rerun-sdk writes) goes through
-:func:`atomic_output` or :func:`write_atomic`, so a reader of the target sees the old file or
-the new one, never a partial one.
+Every file vforest writes (bundles, signatures, keys, models, reports, CSVs, plots, feature cache
+entries, and Rerun recordings, which rerun-sdk writes to a :func:`staged_path`) goes through
+:func:`atomic_output`, :func:`write_atomic` or :func:`staged_path`, so a reader of the target sees the
+old file or the new one, never a partial one.
 
 The temporary file is ``.<name>.<pid>-<random>.tmp`` in the target's folder.  A process killed
 before its rename (SIGKILL, power loss) leaves that file behind; the next write of the same
