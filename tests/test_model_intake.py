@@ -209,3 +209,34 @@ def test_threads_outside_1_to_64_are_refused(threads, tmp_path):
     with pytest.raises(QueryError, match=message):  # the same check, as the Index's argument error
         Index.open(_bundle(tmp_path, data), threads=threads)
     assert GlobalDescriber(data, _descriptor(data), threads=1).threads == 1
+
+
+def test_damaged_model_bytes_are_refused_by_the_project_or_pass_the_scan():
+    """300 seeded mutations (byte changes, cuts, insertions, truncations) of a real model: the scans either pass
+    or raise the project's CnnError, never a foreign exception."""
+    import random
+
+    from vforest.sdk.cnn import check_self_contained
+
+    base = tiny_onnx_model(input_size=SIZE, output_dim=DIM)
+    rng = random.Random(20261222)
+    outcomes = {"refused": 0, "passed": 0}
+    for _ in range(300):
+        b = bytearray(base)
+        for _ in range(rng.choice((1, 2, 4, 16))):
+            pos, r = rng.randrange(len(b)), rng.random()
+            if r < 0.5:
+                b[pos] = rng.randrange(256)
+            elif r < 0.7:
+                del b[pos:pos + rng.randrange(1, 64)]
+            elif r < 0.85:
+                b[pos:pos] = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 16)))
+            else:
+                del b[pos:]
+            b = b or bytearray(b"\0")
+        try:
+            check_self_contained(bytes(b))
+            outcomes["passed"] += 1
+        except CnnError:
+            outcomes["refused"] += 1
+    assert outcomes["refused"] > 0 and outcomes["passed"] > 0, outcomes
