@@ -322,8 +322,13 @@ class GlobalDescriber:
 
     def finalize(self, raw: np.ndarray) -> np.ndarray:
         """Apply the config (whitening, L2) to raw ONNX outputs: (n, output_dim) -> (n, dim) float32."""
-        return finalize_descriptors(raw, mean=self._mean, matrix_t=self._matrix,
-                                    l2_normalize=self.config is not None and bool(self.config.l2_normalize))
+        with np.errstate(all="ignore"):  # overflow shows as non-finite values, refused below
+            out = finalize_descriptors(raw, mean=self._mean, matrix_t=self._matrix,
+                                       l2_normalize=self.config is not None and bool(self.config.l2_normalize))
+        if not np.isfinite(out).all():
+            raise ModelMismatchError("the model and its settings (input mean/std, whitening) gave a non-finite global "
+                                     "descriptor: the bundle's model settings are out of range")
+        return out
 
     def describe(self, image: ImageInput) -> np.ndarray:
         """Final (dim,) float32 descriptor of one image (BGR array or path), resized as it is: for a bundle whose

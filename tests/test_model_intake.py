@@ -240,3 +240,18 @@ def test_damaged_model_bytes_are_refused_by_the_project_or_pass_the_scan():
         except CnnError:
             outcomes["refused"] += 1
     assert outcomes["refused"] > 0 and outcomes["passed"] > 0, outcomes
+
+
+def test_model_settings_that_overflow_are_the_bundles_fault_not_the_callers(tmp_path):
+    """A bundle whose input std is tiny (valid: finite and > 0) makes the descriptor overflow; the query says the
+    bundle's model settings are out of range (it used to blame the caller's features, or answer nothing)."""
+    from vforest.format import write_bundle
+    from vforest.format.testing import query_image
+    from vforest.sdk import Index
+
+    c = make_queryable_content(n_images=12, n_clusters=2, dim=8, seed=3)
+    c = dataclasses.replace(c, model=dataclasses.replace(c.model, std=(1e-40, 1e-40, 1e-40)))
+    write_bundle(tmp_path / "tiny_std.vfb", c, zstd_level=1)
+    with Index.open(tmp_path / "tiny_std.vfb") as idx, np.errstate(all="ignore"):
+        with pytest.raises(ModelMismatchError, match="non-finite global descriptor"):
+            idx.query(query_image(2))
