@@ -117,6 +117,6 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     try:
         sys.exit(main())
-    except ValueError as exc:  # the SDK's errors: one line, no traceback
+    except (ValueError, OSError) as exc:  # the SDK's errors (and files it cannot write): one line, no traceback
         print(f"handheld_app: error: {exc}", file=sys.stderr)
         sys.exit(2)

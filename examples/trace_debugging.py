@@ -70,4 +70,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except (ValueError, OSError) as exc:  # the SDK's errors (and a trace it cannot write): one line, no traceback
+        print(f"trace_debugging: error: {exc}", file=sys.stderr)
+        sys.exit(2)
