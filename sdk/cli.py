@@ -63,6 +63,10 @@ def _drop_stdout() -> None:
 
 
 def _dispatch_command(argv: list[str]) -> int:
+    if sys.stdout is None:  # started with stdout closed (`vforest inspect B >&-`): its output would be lost
+        if sys.stderr is not None:
+            print("vforest: error: standard output is closed", file=sys.stderr)
+        return 2
     if not argv:
         print(_usage(), file=sys.stderr)
         return 2

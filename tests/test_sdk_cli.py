@@ -271,3 +271,24 @@ def test_an_uncalibrated_confidence_is_printed_as_a_vote_share(tmp_path):
     assert f"(vote share {res.confidence:.2f}, not calibrated)" in format_result("q.png", res)
     calibrated = dataclasses.replace(res, calibrated=True)
     assert f"(confidence {res.confidence:.2f})" in format_result("q.png", calibrated)
+
+
+def test_a_closed_stdout_is_an_error_not_lost_output_and_a_closed_pipe_is_quiet(tmp_path):
+    import shlex
+    import subprocess
+    import sys
+
+    cli = f"{shlex.quote(sys.executable)} -m vforest.sdk.cli"
+    closed = subprocess.run(["sh", "-c", f"exec >&-; {cli} --help"], capture_output=True, text=True, timeout=120)
+    assert closed.returncode == 2 and closed.stderr.strip() == "vforest: error: standard output is closed"
+    # stdout is a pipe whose reader is already gone: no 'Broken pipe' error, no traceback, status 141
+    import os
+
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        piped = subprocess.run([sys.executable, "-m", "vforest.sdk.cli", "--help"], stdout=write_end,
+                               stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(write_end)
+    assert piped.returncode == 141 and piped.stderr == "", piped.stderr
