@@ -290,6 +290,13 @@ def _crc_covered(data: bytes) -> np.ndarray:
     return covered
 
 
+def _draw_edits(data, buf: bytearray, positions, new_value) -> None:
+    """1-3 edits of ``buf``: a position drawn from ``positions``, its byte replaced by ``new_value(data, old)``."""
+    for _ in range(data.draw(st.integers(1, 3))):
+        pos = data.draw(positions)
+        buf[pos] = new_value(data, buf[pos])
+
+
 _FUZZ = dict(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow], derandomize=True)
 
 
@@ -327,16 +334,16 @@ def test_fuzz_resealed_front_matter(tmp_path, small_bytes):
     end = h[9] + h[10]
     seen = {ACCEPTED: 0, REFUSED: 0}
 
+    def new_value(data, old: int) -> int:
+        if data.draw(st.booleans()):
+            return old ^ (1 << data.draw(st.integers(0, 7)))
+        return data.draw(st.sampled_from([0, 1, 0x7F, 0x80, 0xFF]))
+
     @settings(max_examples=800, **_FUZZ)
     @given(data=st.data())
     def mutate(data):
         buf = bytearray(small_bytes)
-        for _ in range(data.draw(st.integers(1, 3))):
-            pos = data.draw(st.integers(0, end - 1).filter(lambda x: not 124 <= x < 128))
-            if data.draw(st.booleans()):
-                buf[pos] ^= 1 << data.draw(st.integers(0, 7))
-            else:
-                buf[pos] = data.draw(st.sampled_from([0, 1, 0x7F, 0x80, 0xFF]))
+        _draw_edits(data, buf, st.integers(0, end - 1).filter(lambda x: not 124 <= x < 128), new_value)
         seen[_outcome(tmp_path, bytes(reseal(buf)))] += 1
 
     mutate()
@@ -358,9 +365,8 @@ def test_fuzz_resealed_sections(tmp_path, small_bytes):
         if ln == 0:
             return
         buf = bytearray(small_bytes)
-        for _ in range(data.draw(st.integers(1, 3))):
-            pos = off + data.draw(st.integers(0, ln - 1))
-            buf[pos] = data.draw(st.sampled_from([0, 1, 0x7F, 0x80, 0xFF, buf[pos] ^ 1, buf[pos] ^ 0x80]))
+        _draw_edits(data, buf, st.integers(0, ln - 1).map(lambda x: off + x),
+                    lambda data, old: data.draw(st.sampled_from([0, 1, 0x7F, 0x80, 0xFF, old ^ 1, old ^ 0x80])))
         tab[i]["crc32"] = zlib.crc32(bytes(buf[off : off + ln]))
         seen[_outcome(tmp_path, bytes(_put_sections(buf, tab)))] += 1
 
