@@ -599,13 +599,15 @@ def _refuse_given(args, dests: Sequence[str], why: str) -> None:
 
 def _check_values(args) -> None:
     """Values out of range, refused whatever the protocol (one line each, before any work)."""
-    for dest in ("top_k", "limit", "limit_walks", "threads"):
+    from vforest.sdk.query import OptionsError, check_search_flags
+
+    for dest in ("limit", "limit_walks", "threads"):
         if getattr(args, dest) is not None and getattr(args, dest) < 1:
             raise EvalError(f"{_flag(dest)} must be >= 1, got {getattr(args, dest)}")
-    if isinstance(args.visit, int) and args.visit < 1:
-        raise EvalError("--visit must be >= 1 or 'auto'")
-    if args.budget_ms is not None and not (math.isfinite(args.budget_ms) and args.budget_ms > 0):
-        raise EvalError(f"--budget-ms must be a positive number of milliseconds, got {args.budget_ms:g}")
+    try:  # the SDK's own checks of what the queries take
+        check_search_flags(top_k=args.top_k, visit=args.visit, budget_ms=args.budget_ms)
+    except OptionsError as exc:
+        raise EvalError(str(exc)) from None
     if args.stop_confidence is not None and not (math.isfinite(args.stop_confidence) and 0.0 < args.stop_confidence <= 1.0):
         raise EvalError(f"--stop-confidence must be a number in (0, 1], got {args.stop_confidence:g}")
     if args.d_max is not None and not (math.isfinite(args.d_max) and args.d_max >= 0):

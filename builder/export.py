@@ -29,7 +29,7 @@ from vforest.format.model import LocalFeatureConfig, ModelDescriptor
 from vforest.sdk.features import ImageError, prepare_image
 from vforest.sdk.features import cnn_input as network_input
 
-from .backbones import ARCHITECTURES, GEM_P_RANGE, POOLINGS, BackboneError, build_descriptor_net
+from .backbones import ARCHITECTURES, POOLINGS, BackboneError, build_descriptor_net
 from .extract import CNN_INPUT, CNN_INPUTS, MAX_SIDE_RANGE
 from .quantize import QUANTIZATION_LABEL, quantize_int8
 
@@ -436,9 +436,6 @@ def _check_outputs(args) -> None:
         raise ExportError("-o, --report and --keep-fp32 must be different files")
     if args.weights and Path(args.weights).resolve() in resolved:
         raise ExportError(f"an output path is the --weights file {args.weights}; it would be overwritten")
-    lo, hi = GEM_P_RANGE
-    if not lo <= args.gem_p <= hi:  # also refuses nan
-        raise ExportError(f"--gem-p must be in {lo:g}..{hi:g} (1: average pooling), got {args.gem_p}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -217,7 +217,7 @@ class GlobalDescriber:
         self._setup(_read_model(model), descriptor, config, threads, None)
 
     def _setup(self, data: bytes, descriptor: ModelDescriptor, config, threads: int, session) -> None:
-        threads = check_threads(threads)
+        """``threads`` was checked by the caller, before the model was read."""
         digest = sha256_hex(data)
         expected = (descriptor.onnx_sha256 or "").lower()
         if digest != expected:
@@ -351,7 +351,7 @@ class GlobalDescriber:
         cls, model: ModelSource, config: GlobalDescriptorConfig | None = None, *, threads: int = 2
     ) -> "GlobalDescriber":
         """Open an exported model using the descriptor embedded in it."""
-        check_threads(threads)
+        check_threads(threads)  # before reading the model (_session checks it again for its other callers)
         data = _read_model(model)
         sess = _session(data, threads)
         self = object.__new__(cls)

@@ -159,6 +159,21 @@ def visit_arg(text: str) -> Union[int, str]:
         raise argparse.ArgumentTypeError(f"must be a positive integer or {AUTO!r}, got {text!r}") from None
 
 
+def check_search_flags(**flags) -> None:
+    """A command line's ``--top-k`` / ``--visit`` / ``--budget-ms`` (as ``top_k=``, ...), checked before any work
+    by :meth:`SearchOptions.checked`, the SDK's own checks; the error names the flag (``--top-k must ...``).
+    A flag given as None (not on the command line) is not checked."""
+    flags = {k: v for k, v in flags.items() if v is not None}
+    try:
+        SearchOptions.checked(n_images=0, **flags)
+    except OptionsError as exc:
+        msg = str(exc)
+        for name in flags:
+            if msg.startswith(name + " "):
+                raise OptionsError("--" + name.replace("_", "-") + msg[len(name):]) from None
+        raise
+
+
 VISIT_HELP = ("clusters each query visits, best first: a number, or 'auto' (the bundle's fitted auto rule decides; "
               "the default for bundles with fitted routing; older bundles default to 3)")
 

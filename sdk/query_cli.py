@@ -19,7 +19,7 @@ from vforest.format.text import printable, strict_json
 from vforest.sdk.features import ImageError
 from vforest.sdk.index import Index
 from vforest.sdk.result import QueryResult
-from vforest.sdk.query import VISIT_HELP, visit_arg
+from vforest.sdk.query import VISIT_HELP, OptionsError, check_search_flags, visit_arg
 
 
 class TraceUnavailableError(OSError):
@@ -105,8 +105,10 @@ def format_result(name: str, res: QueryResult) -> str:
 
 def main(argv: Optional[list[str]] = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.top_k < 1:
-        print("vforest query: error: --top-k must be >= 1", file=sys.stderr)
+    try:  # before the bundle is opened; the query checks the rest itself
+        check_search_flags(top_k=args.top_k)
+    except OptionsError as exc:
+        print(f"vforest query: error: {exc}", file=sys.stderr)
         return 2
     if args.threads < 1:
         print("vforest query: error: --threads must be >= 1", file=sys.stderr)

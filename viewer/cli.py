@@ -193,18 +193,14 @@ def _sigterm_unwinds():
 def check_trace_args(args: argparse.Namespace) -> None:
     """Refuse bad options and output paths once, before the bundle is opened (one line, no file written)."""
     from vforest.format.atomic import check_output_path
-    from vforest.sdk.query import OptionsError, SearchOptions
+    from vforest.sdk.query import OptionsError, check_search_flags
 
     if args.threads < 1:
         raise TraceError(f"--threads must be at least 1, got {args.threads}")
     try:
-        SearchOptions.checked(top_k=args.top_k, visit=args.visit, budget_ms=args.budget_ms, n_images=0)
-    except OptionsError as exc:  # the SDK's own checks, with the flag names of this command
-        msg = str(exc)
-        for name in ("top_k", "visit", "budget_ms"):
-            if msg.startswith(name + " "):
-                msg = "--" + name.replace("_", "-") + msg[len(name):]
-        raise TraceError(msg) from None
+        check_search_flags(top_k=args.top_k, visit=args.visit, budget_ms=args.budget_ms)
+    except OptionsError as exc:
+        raise TraceError(str(exc)) from None
     out = Path(args.output)
     if out.suffix.lower() != ".rrd":
         raise TraceError(f"the trace output should be a .rrd file, got {out}")
