@@ -179,6 +179,29 @@ def test_sigterm_during_trace_leaves_the_target_and_no_temporary(w):
     assert _temporaries(w["d"]) == []
 
 
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="the recording pump needs os.mkfifo (POSIX)")
+def test_a_failed_write_is_one_error_not_a_hang(w, tmp_path):
+    """rerun 0.41's own file sink blocks forever once a write fails; the recording's pump reports it instead.
+    A file-size limit below the recording's size makes every write past it fail, as a full disk does."""
+    import resource
+
+    target, tmpdir = w["d"] / "limited.rrd", tmp_path / "tmp"
+    tmpdir.mkdir()
+    target.write_bytes(b"the previous trace")
+    limit = w["good"].stat().st_size // 2
+
+    def limit_file_size():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    r = subprocess.run([sys.executable, "-m", "vforest.sdk.cli", "trace", str(w["bundle"]), "q.png", "q2.png",
+                        "-o", str(target)], cwd=w["d"], env={**_env(), "TMPDIR": str(tmpdir)}, capture_output=True,
+                       text=True, timeout=120, preexec_fn=limit_file_size)
+    line = _one_line(r)
+    assert r.returncode != 0 and "File too large" in line and "limited.rrd" in line, line
+    assert target.read_bytes() == b"the previous trace"
+    assert _temporaries(w["d"]) == [] and not list(tmpdir.glob("vforest-rrd-*"))  # no staged file, no pipe left
+
+
 # ---- the tracer API the CLIs use -----------------------------------------------------------
 def test_a_tracer_commits_on_close_and_discards_on_failure(tmp_path, w):
     target = tmp_path / "t.rrd"

@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import tempfile
+import threading
 import warnings
 import weakref
 from pathlib import Path
@@ -256,13 +258,20 @@ class StagedRecording:
         # rows, and one chunk per row would carry its Arrow schema each time (~2 KB apiece).
         batcher = rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=2), flush_num_bytes=8 << 20)
         rec = rr.RecordingStream(application_id, batcher_config=batcher)
+        self._pump = SinkPump.start(self.tmp)
         try:
-            rec.save(str(self.tmp), default_blueprint=blueprint)
+            rec.save(self._pump.sink_path if self._pump is not None else str(self.tmp), default_blueprint=blueprint)
         except Exception as exc:  # rerun raises its own error types for I/O failures
             with contextlib.suppress(Exception):
                 rec.disconnect()
+            self._finish_pump()
             raise TraceError(f"cannot write trace {self.path}: {exc}") from None
         return rec
+
+    def _finish_pump(self) -> Optional[OSError]:
+        """Wait for the pump to drain rerun's sink (after ``disconnect``); the write error it met, if any."""
+        pump, self._pump = self._pump, None
+        return pump.finish() if pump is not None else None
 
     def commit(self) -> None:
         """Close the stream and replace ``path`` with the recording; if it is incomplete, discard it and raise."""
@@ -270,10 +279,15 @@ class StagedRecording:
             return
         try:
             self.rec.disconnect()  # flushes the batcher and the file sink, which writes the footer
+            failed = self._finish_pump()
+            if failed is not None:
+                raise _WriteFailed(failed.strerror or str(failed))
             open_recording(self.tmp)
         except BaseException as exc:
             self._done = True
             self._stage.__exit__(type(exc), exc, exc.__traceback__)
+            if isinstance(exc, _WriteFailed):
+                raise TraceError(f"cannot write trace {self.path}: {exc}; {self.path} was left as it was") from None
             if isinstance(exc, TraceError):
                 raise TraceError(f"cannot write trace {self.path}: the recording came out incomplete (a write "
                                  f"failed, e.g. the disk is full); {self.path} was left as it was") from None
@@ -289,9 +303,82 @@ class StagedRecording:
         try:
             with contextlib.suppress(Exception):
                 self.rec.disconnect()
+            self._finish_pump()
         finally:
             exc = _Discarded()
             self._stage.__exit__(_Discarded, exc, None)
+
+
+class SinkPump:
+    """Rerun's file sink writes into a private pipe that this thread copies into the staged file.
+
+    rerun 0.41's file sink wedges for good when a write fails (disk full, a file-size limit): ``flush``,
+    ``disconnect`` and the interpreter's exit then block forever.  Writing the file ourselves turns such a
+    failure into an error we report, while the sink only ever sees a pipe that is drained.  Needs ``os.mkfifo``
+    (POSIX); elsewhere :meth:`start` returns None and rerun writes the file itself."""
+
+    FINISH_TIMEOUT_S = 60.0  # rerun closes its end of the pipe within ``disconnect``; this only bounds a stall
+    CHUNK = 1 << 16
+
+    def __init__(self, target: Path):
+        self._folder = tempfile.mkdtemp(prefix="vforest-rrd-")  # mode 0700: no other user opens the pipe
+        self.sink_path = os.path.join(self._folder, "sink.rrd")
+        os.mkfifo(self.sink_path, 0o600)
+        self.error: Optional[OSError] = None
+        self._thread = threading.Thread(target=self._copy, args=(Path(target),), name="vforest-rrd-pump", daemon=True)
+        self._thread.start()
+
+    @classmethod
+    def start(cls, target: Path) -> Optional["SinkPump"]:
+        if not hasattr(os, "mkfifo"):
+            return None
+        return cls(target)
+
+    def _copy(self, target: Path) -> None:
+        try:
+            src = open(self.sink_path, "rb", buffering=0)  # blocks until rerun (or finish) opens the other end
+        except OSError as exc:
+            self.error = exc
+            return
+        with src:
+            out = None
+            try:
+                out = open(target, "wb")
+            except OSError as exc:
+                self.error = exc
+            while True:
+                data = src.read(self.CHUNK)
+                if not data:
+                    break
+                if out is not None and self.error is None:  # after a failure, keep draining: the sink must not block
+                    try:
+                        out.write(data)
+                    except OSError as exc:
+                        self.error = exc
+            if out is not None:
+                try:
+                    out.close()
+                except OSError as exc:
+                    self.error = self.error or exc
+
+    def finish(self) -> Optional[OSError]:
+        """After rerun's sink has closed: wait for the copy, remove the pipe; the write error met, if any."""
+        # a copy still waiting for a writer (rerun never opened the pipe) gets one that closes at once, so it ends;
+        # once rerun's end is open this changes nothing, and without a reader it fails (ENXIO)
+        with contextlib.suppress(OSError):
+            os.close(os.open(self.sink_path, os.O_WRONLY | os.O_NONBLOCK))
+        self._thread.join(self.FINISH_TIMEOUT_S)
+        if self._thread.is_alive():
+            self.error = self.error or OSError(f"the recording did not finish within {self.FINISH_TIMEOUT_S:g} s")
+        with contextlib.suppress(OSError):
+            os.unlink(self.sink_path)
+        with contextlib.suppress(OSError):
+            os.rmdir(self._folder)
+        return self.error
+
+
+class _WriteFailed(Exception):
+    """The pump could not write the recording (its OS error's text)."""
 
 
 class _Discarded(Exception):
