@@ -116,13 +116,18 @@ def _read_key_bytes(source: Union[str, "os.PathLike[str]"]) -> bytes:
         raise KeyError_(f"cannot read key file {p}: {exc.strerror or exc}") from None
 
 
+_PRIVATE_AS_TRUSTED = ("{what} is a private key; a trusted key must be the public one (KEY.pub from `vforest keygen`): "
+                       "a private key shipped with an app lets anyone who has the app sign bundles")
+
+
 def load_public_key(source: KeySource):
-    """An Ed25519 public key from a cryptography key object, raw 32 bytes, PEM / OpenSSH text, or a file of those."""
+    """An Ed25519 public key from a cryptography key object, raw 32 bytes, PEM / OpenSSH text, or a file of those.
+    A private key is refused: whoever holds the app would hold the signing key."""
     ed25519, serialization, _ = _crypto()
     if isinstance(source, ed25519.Ed25519PublicKey):
         return source
     if isinstance(source, ed25519.Ed25519PrivateKey):
-        return source.public_key()
+        raise KeyError_(_PRIVATE_AS_TRUSTED.format(what="the key given"))
     what = "key"
     if isinstance(source, str) and source.lstrip().startswith(("-----BEGIN", "ssh-ed25519 ")):
         data = source.encode("ascii", "replace")
@@ -140,7 +145,7 @@ def load_public_key(source: KeySource):
         if text.startswith(b"ssh-ed25519 "):
             key = serialization.load_ssh_public_key(text)
         elif b"PRIVATE KEY" in text[:64]:
-            key = serialization.load_pem_private_key(text, password=None).public_key()
+            raise KeyError_(_PRIVATE_AS_TRUSTED.format(what=what))
         else:
             key = serialization.load_pem_public_key(text)
     except (ValueError, TypeError) as exc:

@@ -27,6 +27,7 @@ from vforest.format.signing import (
     UnsignedBundleError,
     UntrustedSignerError,
     generate_key_pair,
+    load_private_key,
     read_signature,
     sign_bundle,
     signature_path,
@@ -163,6 +164,13 @@ def test_other_key_unsigned_and_damaged_signatures_are_refused(site, tmp_path):
         Index.open(b, trusted_keys=[])
     with pytest.raises(SignatureError, match="not an Ed25519 public key"):
         Index.open(b, trusted_keys=[b"not a key at all, definitely"])
+    # the vendor's private key would verify this signature, but it must never be shipped as a trusted key
+    private_path = site["vendor"][0]
+    for private in (private_path, private_path.read_bytes(), load_private_key(private_path)):
+        with pytest.raises(SignatureError, match="is a private key; a trusted key must be the public one"):
+            Index.open(b, trusted_keys=[private])
+    rc, _, err = _run(["query", str(b), str(tmp_path / "x.jpg"), "--trusted-key", str(private_path)])
+    assert rc == 2 and "is a private key" in err and len(err.strip().splitlines()) == 1
     rc, _, err = _run(["query", str(b), str(tmp_path / "x.jpg"), "--trusted-key", str(site["vendor"][1])])
     assert rc == 2 and "not signed" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
