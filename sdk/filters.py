@@ -25,8 +25,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from vforest.sdk.hierarchy import PlaceHierarchy
-from vforest.sdk.query import real_number, shown as shown_value
+from vforest.sdk.hierarchy import PlaceHierarchy, PriorError
 
 _CACHE_FILTERS = 64  # compiled filters kept per Index (a walk reuses a handful)
 
@@ -85,12 +84,7 @@ class FilterCompiler:
             if isinstance(spec, (str, int)) and not isinstance(spec, bool):
                 weights = {str(spec): 1.0}
             elif isinstance(spec, Mapping):
-                weights = {}
-                for v, w in spec.items():
-                    f = real_number(w)
-                    if f is None or f < 0:
-                        raise _query_error(f"where[{name!r}][{v!r}]: a prior weight must be a finite number >= 0, got {shown_value(w)}")
-                    weights[str(v)] = f
+                weights = spec
             elif isinstance(spec, (list, tuple, set, frozenset)):
                 if not spec:
                     raise _query_error(f"where[{name!r}] is empty; give at least one value")
@@ -98,16 +92,11 @@ class FilterCompiler:
             else:
                 raise _query_error(f"where[{name!r}] must be a value, a list of values or a mapping value -> prior, "
                                    f"got {type(spec).__name__}")
-            for v in weights:
-                if v not in ph.values[lv]:
-                    shown = ", ".join(ph.values[lv][:8]) + (", ..." if len(ph.values[lv]) > 8 else "")
-                    raise _query_error(f"no database image has {name}={v!r} (values: {shown})")
-            top = max(weights.values())
-            if top <= 0:
-                raise _query_error(f"where[{name!r}] gives every value weight 0")
-            scaled = {v: w / top for v, w in weights.items()}  # each <= 1, so the sum cannot overflow
-            total = sum(scaled.values())
-            out.append((lv, tuple(sorted((ph.value_index(lv, v), w / total) for v, w in scaled.items()))))
+            try:
+                prior = ph.prior_vector(lv, weights, f"where[{name!r}]")
+            except PriorError as exc:
+                raise _query_error(str(exc)) from None
+            out.append((lv, tuple(prior.tolist())))
         return tuple(out)
 
     # ------------------------------------------------------------------- compiling
@@ -132,11 +121,9 @@ class FilterCompiler:
             priors: list[Optional[np.ndarray]] = [None] * self.hierarchy.n_levels
             for lv, weights in key:
                 level_mask = np.zeros(self.n_images, bool)
-                prior = np.zeros(len(self.hierarchy.values[lv]))
-                for k, w in weights:
-                    prior[k] = w
-                    if w > 0:
-                        level_mask |= self._value_mask(lv, k)
+                prior = np.asarray(weights, np.float64)
+                for k in np.flatnonzero(prior > 0).tolist():
+                    level_mask |= self._value_mask(lv, k)
                 mask &= level_mask
                 priors[lv] = prior
             mask.flags.writeable = False

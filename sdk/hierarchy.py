@@ -17,9 +17,14 @@ from typing import Mapping, Optional, Sequence
 import numpy as np
 
 from vforest.format.model import FLAG_TRANSIT
+from vforest.sdk.query import real_number, shown
 
 #: below this probability a level is reported as unknown by :meth:`LevelEstimate.known` and ``describe``
 DEFAULT_KNOWN_PROBABILITY = 0.5
+
+
+class PriorError(ValueError):
+    """App prior weights a level cannot use; callers re-raise it as their own error (one line)."""
 
 
 @dataclass(frozen=True)
@@ -92,6 +97,26 @@ class PlaceHierarchy:
     def value_index(self, level: int, value: str) -> int:
         """Position of a value in a level; KeyError when unknown."""
         return self._value_pos[level][value]
+
+    def prior_vector(self, level: int, weights: Mapping, label: str) -> np.ndarray:
+        """(n_values,) prior of one level from an app's ``weights`` (value -> finite weight >= 0, not all 0),
+        summing to 1; :class:`PriorError` naming ``label`` (the argument as the caller wrote it) otherwise.
+        The one check of app priors, for ``where=`` filters and the place filter alike."""
+        name, values = self.level_names[level], self.values[level]
+        vec = np.zeros(len(values))
+        for value, w in weights.items():
+            k = self._value_pos[level].get(str(value))
+            if k is None:
+                some = ", ".join(values[:8]) + (", ..." if len(values) > 8 else "")
+                raise PriorError(f"no database image has {name}={str(value)!r} (values: {some})")
+            f = real_number(w)
+            if f is None or f < 0:
+                raise PriorError(f"{label}[{value!r}]: a prior weight must be a finite number >= 0, got {shown(w)}")
+            vec[k] = f
+        if vec.max(initial=0.0) <= 0:
+            raise PriorError(f"{label} gives every value weight 0")
+        vec /= vec.max()  # each <= 1 first, so the sum cannot overflow
+        return vec / vec.sum()
 
     def shares_given(self, priors: Optional[Sequence[Optional[np.ndarray]]]) -> list[np.ndarray]:
         """Each level's value shares among the gallery images whose values the priors allow (weight > 0): what

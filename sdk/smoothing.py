@@ -30,7 +30,7 @@ from typing import Iterable, Mapping, Optional, Sequence
 
 import numpy as np
 
-from vforest.sdk.hierarchy import LevelEstimate, PlaceHierarchy
+from vforest.sdk.hierarchy import LevelEstimate, PlaceHierarchy, PriorError
 from vforest.sdk.query import real_number, shown
 
 #: a walk-model level is settled (reported, not "unknown") once its posterior reaches this
@@ -259,25 +259,19 @@ def prior_vectors(ph: PlaceHierarchy, priors: Optional[Mapping[str, Mapping[str,
     out: list[Optional[np.ndarray]] = [None] * ph.n_levels
     if not priors:
         return out
+    if not isinstance(priors, Mapping):
+        raise PlaceFilterError(f"priors must be a mapping of level name to {{value: weight}}, got {type(priors).__name__}")
     for name, weights in priors.items():
         try:
             lv = ph.level_index(name)
-        except KeyError:
+        except (KeyError, TypeError):
             raise PlaceFilterError(f"unknown level {name!r} in priors; the bundle's levels are {', '.join(ph.level_names)}") from None
-        vec = np.zeros(len(ph.values[lv]))
-        for value, w in weights.items():
-            try:
-                k = ph.value_index(lv, str(value))
-            except KeyError:
-                raise PlaceFilterError(f"unknown {name} {value!r} in priors") from None
-            f = real_number(w)
-            if f is None or f < 0:
-                raise PlaceFilterError(f"prior weight for {name}={value!r} must be finite and >= 0, got {shown(w)}")
-            vec[k] = f
-        if vec.max() <= 0:
-            raise PlaceFilterError(f"the prior for level {name!r} gives every value weight 0")
-        vec /= vec.max()  # each <= 1 first, so the sum cannot overflow
-        out[lv] = vec / vec.sum()
+        if not isinstance(weights, Mapping):
+            raise PlaceFilterError(f"priors[{name!r}] must be a mapping of value to weight, got {type(weights).__name__}")
+        try:
+            out[lv] = ph.prior_vector(lv, weights, f"priors[{name!r}]")
+        except PriorError as exc:
+            raise PlaceFilterError(str(exc)) from None
     return out
 
 

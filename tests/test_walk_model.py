@@ -7,7 +7,7 @@ import pytest
 
 from vforest.format.model import FLAG_TRANSIT, Hierarchy
 from vforest.sdk.hierarchy import PlaceHierarchy
-from vforest.sdk.smoothing import PlaceFilter, walk_transitions
+from vforest.sdk.smoothing import PlaceFilter, PlaceFilterError, walk_transitions
 
 DECKS = ("4", "5")
 AREAS = ("mess", "pump room", "stairs")
@@ -89,10 +89,16 @@ def test_bad_priors_are_clear_errors():
     f = PlaceFilter.from_hierarchy(_hierarchy([]))
     with pytest.raises(ValueError, match="unknown level 'floor'"):
         f.update_levels({}, priors={"floor": {"4": 1.0}})
-    with pytest.raises(ValueError, match="unknown deck '9'"):
+    with pytest.raises(PlaceFilterError, match=r"no database image has deck='9' \(values: 4, 5\)"):
         f.update_levels({}, priors={"deck": {"9": 1.0}})
-    with pytest.raises(ValueError, match="weight 0"):
+    with pytest.raises(PlaceFilterError, match=r"priors\['deck'\] gives every value weight 0"):
         f.update_levels({}, priors={"deck": {"4": 0.0}})
+    with pytest.raises(PlaceFilterError, match=r"priors\['deck'\]\['4'\]: a prior weight must be a finite number >= 0"):
+        f.update_levels({}, priors={"deck": {"4": float("nan")}})
+    with pytest.raises(PlaceFilterError, match="must be a mapping"):
+        f.update_levels({}, priors={"deck": ["4"]})
+    with pytest.raises(PlaceFilterError, match="must be a mapping"):
+        f.update_levels({}, priors=[("deck", {"4": 1.0})])
 
 
 def test_stay_probability_is_learned_from_walks():
@@ -194,3 +200,18 @@ def test_a_walk_starts_from_the_gallery_place_shares():
     assert est.place == "5/mess"
     f.reset()
     assert f.belief == pytest.approx(np.array([share[p] for p in f.places]))
+
+
+def test_where_filters_and_the_place_filter_read_priors_alike():
+    from vforest.sdk.filters import FilterCompiler
+    from vforest.sdk.smoothing import prior_vectors
+
+    ph = _hierarchy([])
+    n = len(ph.image_values)
+    compiler = FilterCompiler(ph, [(0, n)], n)
+    for weights, expected in (({"4": 3, "5": 1}, [0.75, 0.25]), ({"4": 1e308, "5": 1e308}, [0.5, 0.5]),
+                              ({"5": 2.0, "4": 0}, [0.0, 1.0])):
+        flt = compiler.compile({"deck": weights})
+        np.testing.assert_allclose(flt.level_priors[0], expected)
+        np.testing.assert_allclose(prior_vectors(ph, {"deck": weights})[0], expected)
+    assert compiler.compile({"deck": {"4": 0, "5": 2.0}}).n_matching == 2 * len(AREAS)  # weight 0 excludes deck 4
