@@ -119,6 +119,7 @@ class FusedAnswer:
     rival_inliers: int  # most inliers of a verified candidate of another place
     confidence: Optional[float]  # calibrated P(answer right); None without a confidence model
     votes: dict  # place -> noisy-or probability, best first
+    features: Optional[np.ndarray] = None  # the answer's CONFIDENCE_FEATURES, the confidence model's input
 
 
 def fuse(
@@ -155,5 +156,6 @@ def fuse(
     place, pp = ranked[0]
     runner = ranked[1][1] if len(ranked) > 1 else 0.0
     rival = max((v for pl, v in best_inl.items() if pl != place), default=0)
-    conf = model.confidence(answer_features(pp, runner, best_inl[place], evidence, rival))
-    return FusedAnswer(order, p, place, float(pp), float(runner), best_inl[place], rival, conf, dict(ranked))
+    features = answer_features(pp, runner, best_inl[place], evidence, rival)
+    conf = model.confidence(features)
+    return FusedAnswer(order, p, place, float(pp), float(runner), best_inl[place], rival, conf, dict(ranked), features)

@@ -55,7 +55,7 @@ from vforest.sdk.query import (
     real_number,
     shown,
 )
-from vforest.sdk.fusion import FusionModel, evidence_of, fuse
+from vforest.sdk.fusion import CONFIDENCE_FEATURES, FusionModel, evidence_of, fuse
 from vforest.sdk.result import Hit, QueryResult, StageTimings
 from vforest.sdk.verify import BundleGeometry, Verification, VerifyConfig, VerifyMemo, VerifyQuery, verify
 from vforest.sdk.routing import ImageRouter, auto_visit_count, distances_to, kth_best, nearest_first
@@ -210,6 +210,7 @@ class _Decision:
     votes: dict
     calibrated: bool
     verified: Optional[bool]
+    confidence_features: dict = dataclasses.field(default_factory=dict)
 
 
 class _ClusterCache:
@@ -897,6 +898,7 @@ class Index:
         model (then the confidence is calibrated)."""
         calibrated = False
         verified = None
+        answer_inputs: dict = {}
         idx, scores = candidates.image_indices, candidates.scores
         inliers = probability = None
         fused = None
@@ -921,10 +923,11 @@ class Index:
             place, votes = fused.place, {pl: v / total for pl, v in fused.votes.items()}
             calibrated = fused.confidence is not None
             confidence = fused.confidence if calibrated else votes[place]
+            answer_inputs = dict(zip(CONFIDENCE_FEATURES, fused.features.tolist()))
         if verification is not None and place is not None:
             best = [h.inliers or 0 for h in hits if h.place == place and h.inliers is not None]
             verified = bool(best) and max(best) >= answer.config.min_inliers
-        return _Decision(hits, place, float(confidence), votes, calibrated, verified)
+        return _Decision(hits, place, float(confidence), votes, calibrated, verified, answer_inputs)
 
     def _answer(self, features: QueryFeatures, search: ClusterSearch, candidates: Candidates,
                 options: SearchOptions, watch: Stopwatch, verification: Optional[Verification] = None,
@@ -965,6 +968,7 @@ class Index:
             verification_reason=why_not,
             calibrated=calibrated,
             not_sure_reason=not_sure,
+            confidence_features=decision.confidence_features,
             verification=verification,
             levels=levels,
         )

@@ -92,6 +92,7 @@ class QueryResult:
     * ``calibrated`` — ``confidence`` is the bundle's fitted probability that the answer is right
       (else, for bundles without a fitted model, the vote share).  With ``min_confidence`` an
       answer below it becomes ``place=None`` ("not sure") and ``not_sure_reason`` says why.
+      ``confidence_features`` are the inputs the calibrated confidence was computed from (why it is high or low).
     """
 
     hits: tuple[Hit, ...]
@@ -117,6 +118,9 @@ class QueryResult:
     levels: tuple = field(default=(), compare=False)
     visit_reason: str = ""  # why the query visited as many clusters as it did ("auto: ...", "visit=3", budget)
     router: str = "centroids"  # "centroids" (nearest CNN centroid) | "images" (clusters of the nearest images)
+    # the fused answer's features (vforest.sdk.fusion.CONFIDENCE_FEATURES, by name) that the confidence is computed
+    # from; empty when no fused answer was made (no fitted model, nothing verified)
+    confidence_features: dict = field(default_factory=dict, compare=False)
 
     def level(self, name: str):
         """The :class:`~vforest.sdk.hierarchy.LevelEstimate` of level ``name`` (KeyError when absent)."""
@@ -154,5 +158,6 @@ class QueryResult:
             "verification_reason": self.verification_reason,
             "calibrated": self.calibrated,
             "not_sure_reason": self.not_sure_reason,
+            "confidence_features": dict(self.confidence_features),
             "levels": [e.to_dict() for e in self.levels],
         }

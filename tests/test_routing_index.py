@@ -245,6 +245,20 @@ def test_auto_without_fitting_evidence_visits_the_default_nearest_clusters(tmp_p
         assert "no fitted auto rule" in res.visit_reason
 
 
+def test_a_calibrated_answer_carries_the_features_its_confidence_came_from(index):
+    from vforest.sdk.fusion import CONFIDENCE_FEATURES, FusionModel
+
+    path, _ = _queries()[0]
+    res = index.query(path)
+    assert res.calibrated and list(res.confidence_features) == list(CONFIDENCE_FEATURES)
+    model, _ = FusionModel.from_verification(index.bundle.verification)
+    again = model.confidence(np.array([res.confidence_features[n] for n in CONFIDENCE_FEATURES]))
+    assert again == pytest.approx(res.confidence, abs=1e-12)
+    assert res.to_dict()["confidence_features"] == res.confidence_features
+    blank = index.query(np.full((300, 400, 3), 100, np.uint8))  # nothing verified: no fused answer
+    assert not blank.calibrated and blank.confidence_features == {}
+
+
 @pytest.mark.parametrize("blank", [np.full((300, 400, 3), 100, np.uint8), np.full((1, 640, 3), 30, np.uint8)])
 def test_min_confidence_withholds_an_answer_the_global_descriptor_alone_gave(index, blank):
     """A photo without keypoints (lens cap, pocket, a 1-pixel strip): the vote share of its global-only ranking
