@@ -200,6 +200,25 @@ class _AnswerOptions:
     stop_confidence: float = DEFAULT_STOP_CONFIDENCE  # "auto" visiting stops once a verified answer reaches it
 
 
+GEOMETRY_CACHE_BYTES = 32 << 20  # decoded geometric records an Index keeps for verification, at most
+_SPENT_BEFORE_VERIFICATION = "ms budget was spent before verification"
+
+
+def answer_verified(verification: Verification, place_of, place: str, min_inliers: int) -> bool:
+    """Whether some checked candidate of ``place`` (``place_of(image_index)``) has at least ``min_inliers``: over
+    every candidate verification checked, not only the ``top_k`` hits returned, so that ``top_k`` never changes
+    whether an answer is verified (nor, through "auto"'s stop, which clusters are visited)."""
+    best = max((h.inliers for h in verification.hits if place_of(int(h.image_index)) == place), default=None)
+    return best is not None and best >= int(min_inliers)
+
+
+def _verification_cut(verification: Optional[Verification], why_not: Optional[str]) -> bool:
+    """The budget stopped verification short: before it began, or before it checked every candidate."""
+    if verification is not None:
+        return bool(verification.budget_exhausted)
+    return why_not is not None and why_not.endswith(_SPENT_BEFORE_VERIFICATION)
+
+
 @dataclasses.dataclass(frozen=True)
 class _Decision:
     """Stage 6 before abstention: the hits, the place they vote for, its confidence, whether it is verified."""
@@ -308,7 +327,8 @@ class Index:
         self._cost = CostModel()
         self._clusters = _ClusterCache(bundle, cache_bytes)
         # Geometric verification and fitted fusion (format >= 1.1 bundles; older ones answer without them)
-        self._geometry = BundleGeometry(bundle) if bundle.has_geometry else None
+        # verification's decoded geometric records: their own LRU, at most GEOMETRY_CACHE_BYTES and never over the cap
+        self._geometry = BundleGeometry(bundle, cache_bytes=min(GEOMETRY_CACHE_BYTES, cache_bytes)) if bundle.has_geometry else None
         vm = bundle.verification
         self._verify_config = (VerifyConfig(top_n=int(vm.top_n), model=vm.geometric_model, threshold_px=float(vm.threshold_px))
                                if vm is not None else VerifyConfig())
@@ -348,7 +368,9 @@ class Index:
         bundle's ``model.onnx_sha256`` (else :class:`ModelMismatchError`).  ``threads``
         is the onnxruntime intra-op thread count; ``cache_bytes`` caps the bytes of decoded
         clusters the index keeps between queries (least recently used first out; a cluster
-        larger than the cap is decoded for each query that visits it and not kept).
+        larger than the cap is decoded for each query that visits it and not kept), and
+        separately the decoded geometric records verification keeps (at most
+        ``min(cache_bytes, GEOMETRY_CACHE_BYTES)``, 32 MiB).
         """
         try:
             check_threads(threads)  # before any file is read
@@ -869,7 +891,7 @@ class Index:
         if not search.visited or not len(candidates.image_indices):
             return None, candidates.global_only_reason or "no candidates to verify"
         if budget.expired():
-            return None, f"the {budget.budget_ms:g} ms budget was spent before verification"
+            return None, f"the {budget.budget_ms:g} {_SPENT_BEFORE_VERIFICATION}"
         words = {h.cluster: h.query_words for h in search.visited}
         q = VerifyQuery(np.asarray(features.keypoints[:, :2], np.float32), words, float(features.scale))
         todo = candidates.image_indices[:config.top_n]
@@ -925,8 +947,7 @@ class Index:
             confidence = fused.confidence if calibrated else votes[place]
             answer_inputs = dict(zip(CONFIDENCE_FEATURES, fused.features.tolist()))
         if verification is not None and place is not None:
-            best = [h.inliers or 0 for h in hits if h.place == place and h.inliers is not None]
-            verified = bool(best) and max(best) >= answer.config.min_inliers
+            verified = answer_verified(verification, lambda i: self._bundle.image(i).place, place, answer.config.min_inliers)
         return _Decision(hits, place, float(confidence), votes, calibrated, verified, answer_inputs)
 
     def _answer(self, features: QueryFeatures, search: ClusterSearch, candidates: Candidates,
@@ -955,7 +976,7 @@ class Index:
             clusters_visited=search.clusters_visited,
             visit_reason=search.visit_reason,
             router="centroids" if self.routing is None else self.routing.router,
-            budget_exhausted=search.budget_exhausted,
+            budget_exhausted=search.budget_exhausted or _verification_cut(verification, why_not),
             used_global_only=candidates.global_only_reason is not None,
             global_only_reason=candidates.global_only_reason,
             timings=StageTimings(**timings),

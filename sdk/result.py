@@ -78,17 +78,19 @@ class QueryResult:
     * ``hits`` — ranked best first (at most ``top_k``).
     * ``place`` / ``confidence`` — the place label winning a score-weighted vote over
       the hits, and the winner's share of the vote in [0, 1] (``None`` / 0.0 when there
-      are no hits).
+      are no hits).  With a fitted fusion the vote is a noisy-or over the top-N verified
+      candidates, so with a small ``top_k`` the place may be one no hit shows.
     * ``clusters_visited`` — cluster ids in the order they were searched; ``visit_reason`` says why
       that many (``"auto: ..."``, ``visit=N``, the budget) and ``router`` how they were chosen.
     * ``budget_exhausted`` — the ``budget_ms`` deadline stopped the search before it visited
-      every cluster it would have (or had passed before the search started).
+      every cluster it would have, or verification before it checked every candidate it would have
+      (or had passed before either started).
     * ``used_global_only`` / ``global_only_reason`` — the ranking comes from the CNN
       global descriptor alone (no keypoints, no shared visual word, or no time left).
     * ``verified`` — None when geometric verification did not run (``verification_reason`` says
-      why: a format 1.0 bundle, ``verify=0``, no keypoints, no time); else whether the answer's
-      best hit is backed by a geometric model with enough inliers.  Each verified hit has
-      ``inliers``.
+      why: a format 1.0 bundle, ``verify=0``, no keypoints, no time); else whether a verified
+      candidate of the answer's place (among the top-N checked, which ``top_k`` may cut from ``hits``)
+      is backed by a geometric model with enough inliers.  Each verified hit has ``inliers``.
     * ``calibrated`` — ``confidence`` is the bundle's fitted probability that the answer is right
       (else, for bundles without a fitted model, the vote share).  With ``min_confidence`` an
       answer below it becomes ``place=None`` ("not sure") and ``not_sure_reason`` says why.
@@ -108,7 +110,7 @@ class QueryResult:
     budget_ms: Optional[float] = None
     postings_touched: int = 0
     votes: dict = field(default_factory=dict, compare=False)  # place -> vote share, best first
-    verified: Optional[bool] = None  # the answer's best hit has a geometric model (None: verification did not run)
+    verified: Optional[bool] = None  # a verified candidate of the answer place has enough inliers (None: verification did not run)
     verification_reason: Optional[str] = None  # why verification did not run, when it did not
     calibrated: bool = False  # confidence is the bundle's fitted probability (else the vote share)
     not_sure_reason: Optional[str] = None  # set when place is None because confidence < min_confidence

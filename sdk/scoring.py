@@ -53,7 +53,9 @@ def global_similarity(query: np.ndarray, image_descriptors: np.ndarray, idx: np.
     qn = float(np.linalg.norm(q)) or 1.0
     cn = np.linalg.norm(cand, axis=1) if image_norms is None else np.asarray(image_norms, np.float32)[idx]
     cn = np.where(cn == 0, np.float32(1.0), cn)
-    return ((cand @ q) / (cn * qn)).astype(np.float64)
+    # einsum's own loop sums each row in one fixed order; BLAS's matrix-vector product can differ by an ulp with the
+    # number of rows, and so reorder near-tied candidates when top_k changes how many are fused
+    return (np.einsum("ij,j->i", cand, q) / (cn * qn)).astype(np.float64)
 
 
 def _z(x: np.ndarray) -> np.ndarray:

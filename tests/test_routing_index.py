@@ -245,6 +245,52 @@ def test_auto_without_fitting_evidence_visits_the_default_nearest_clusters(tmp_p
         assert "no fitted auto rule" in res.visit_reason
 
 
+@pytest.mark.parametrize("name", ["index", "deep"])
+def test_top_k_only_cuts_the_hit_list(name, request):
+    """The answer, its confidence, whether it is verified and the clusters visited do not depend on top_k: a
+    verified candidate of the answer's place may rank below the hits returned (the fused vote is over the top-N
+    verified), and "auto" stopped on whether the answer was verified."""
+    index = request.getfixturevalue(name)
+    for path, _ in _queries():
+        full = index.query(path, top_k=10)
+        for k in (1, 2, 5):
+            cut = index.query(path, top_k=k)
+            assert (cut.place, cut.confidence, cut.verified, cut.clusters_visited) == \
+                (full.place, full.confidence, full.verified, full.clusters_visited), (path.name, k)
+            assert [h.image_index for h in cut.hits] == [h.image_index for h in full.hits[:k]]
+
+
+def test_an_answer_is_verified_by_any_checked_candidate_of_its_place():
+    """The rule behind top_k's invariance: the first candidate of place A failed, a later one of A verified."""
+    from vforest.sdk.index import answer_verified
+    from vforest.sdk.verify import HitVerification, Verification
+
+    checked = (HitVerification(7, tentative=30, inliers=0, model_found=False),
+               HitVerification(3, tentative=20, inliers=5, model_found=True),
+               HitVerification(9, tentative=60, inliers=40, model_found=True))
+    v = Verification(hits=checked, requested=3, budget_exhausted=False, ms=1.0, model="homography")
+    place_of = {7: "A", 3: "B", 9: "A"}.get
+    assert answer_verified(v, place_of, "A", 12) and not answer_verified(v, place_of, "B", 12)
+    assert not answer_verified(v, place_of, "C", 12) and answer_verified(v, place_of, "B", 5)
+
+
+def test_a_budget_that_cuts_verification_is_reported(index, monkeypatch):
+    """budget_exhausted covers verification too: a deadline that stops it early changes the answer's evidence."""
+    import vforest.sdk.index as sdk_index
+
+    path, _ = _queries()[0]
+    assert not index.query(path, budget_ms=60_000).budget_exhausted
+    real = sdk_index.verify
+
+    def past_deadline(*args, **kw):  # the real verification, with its deadline already passed
+        return real(*args, **{**kw, "deadline": 0.0})
+
+    monkeypatch.setattr(sdk_index, "verify", past_deadline)
+    res = index.query(path, budget_ms=60_000)
+    assert res.verification is not None and res.verification.budget_exhausted
+    assert res.budget_exhausted and res.to_dict()["budget_exhausted"] is True
+
+
 def test_a_calibrated_answer_carries_the_features_its_confidence_came_from(index):
     from vforest.sdk.fusion import CONFIDENCE_FEATURES, FusionModel
 

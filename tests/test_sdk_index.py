@@ -334,6 +334,8 @@ def test_cluster_cache_keeps_prepared_trees_and_gives_the_same_answers(bundle_pa
         assert cold.cache_stats()["entries"] == 0 and cold.cache_stats()["hits"] == 0
         # the whole bundle fits the big cap in the fast float32 layout; the 1-byte cap gets the compact one
         assert st["compact_trees"] is False and cold.cache_stats()["compact_trees"] is True
+        # verification's decoded geometric records keep within the cap too (they had a fixed 32 MiB of their own)
+        assert cold._geometry is not None and cold._geometry._size == 0 < warm._geometry._size <= 32 << 20
 
 
 @pytest.mark.parametrize("kind", ["sift", "orb"])
