@@ -1055,11 +1055,15 @@ class Index:
         return tuple(hits), place, float(min(max(conf, 0.0), 1.0)), shares
 
     @_closed_is_index_error
-    def query_batch(self, images: Iterable[ImageInput], *, workers: int = 1, **kw) -> list[QueryResult]:
+    def query_batch(self, images: Iterable[ImageInput], *, workers: int = 1, return_errors: bool = False,
+                    **kw) -> list:
         """Query several images (same keyword arguments as :meth:`query`).
 
         ``workers > 1`` runs them on a thread pool (results in input order).  The images are read into a list
-        first; the first image that fails raises its error and no results are returned.
+        first.  By default the first image that fails raises its error and no results are returned; with
+        ``return_errors=True`` an image that fails with one of this project's errors (a ``ValueError``: an
+        undecodable or missing image, a bad argument) gets that error in its place in the list, and the others
+        their :class:`QueryResult`.
         """
         if isinstance(images, (str, bytes, os.PathLike, np.ndarray)):
             raise QueryError("query_batch takes an iterable of images (paths or arrays); for one image use query()")
@@ -1072,12 +1076,25 @@ class Index:
             raise QueryError(f"query_batch got unknown keyword(s) {', '.join(unknown)} (it takes query()'s keywords)")
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise QueryError(f"workers must be a positive integer, got {shown(workers)}")
+        if not isinstance(return_errors, bool):
+            raise QueryError(f"return_errors must be True or False, got {shown(return_errors)}")
+
+        def one(im):
+            if not return_errors:
+                return self.query(im, **kw)
+            try:
+                return self.query(im, **kw)
+            except IndexClosedError:
+                raise
+            except ValueError as exc:  # the project's errors; anything else is a defect and propagates
+                return exc
+
         if workers == 1 or len(images) <= 1:
-            return [self.query(im, **kw) for im in images]
+            return [one(im) for im in images]
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(max_workers=int(workers)) as pool:
-            return list(pool.map(lambda im: self.query(im, **kw), images))
+            return list(pool.map(one, images))
 
     # ------------------------------------------------------------------ helpers
     def _extractor(self):

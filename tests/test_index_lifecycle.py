@@ -87,6 +87,25 @@ def test_query_batch_refuses_what_it_would_misread(bundle):
         assert [r.place for r in idx.query_batch([img, img], workers=2)] == [idx.query(img).place] * 2
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_query_batch_can_return_each_image_s_error_in_its_place(bundle, tmp_path, workers):
+    from vforest.sdk import ImageError
+
+    broken = tmp_path / "broken.jpg"
+    broken.write_bytes(b"\xff\xd8 not a jpeg at all")
+    img = query_image(4)
+    batch = [img, broken, tmp_path / "missing.png", img]
+    with Index.open(bundle) as idx:
+        with pytest.raises(ImageError):
+            idx.query_batch(batch, workers=workers)
+        got = idx.query_batch(batch, workers=workers, return_errors=True, top_k=3)
+        assert [type(g).__name__ for g in got] == ["QueryResult", "ImageError", "ImageError", "QueryResult"]
+        assert got[0].place == got[3].place == idx.query(img, top_k=3).place
+        assert "broken.jpg" in str(got[1]) and "missing.png" in str(got[2]) and "\n" not in str(got[1])
+        with pytest.raises(QueryError, match="return_errors must be True or False"):
+            idx.query_batch([img], return_errors="yes")
+
+
 def test_edited_features_are_refused(bundle):
     with Index.open(bundle) as idx:
         f = idx.describe(query_image(5))
