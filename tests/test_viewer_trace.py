@@ -7,6 +7,8 @@ timings, hit scores, thumbnails, ...), not only that a file exists.
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -65,6 +67,8 @@ def test_query_trace_values_round_trip(tmp_path, gallery):
     kps = [np.c_[rng.uniform(0, 1280, (n, 2)), rng.uniform(2, 10, (n, 1)), rng.uniform(0, 360, (n, 1))].astype(np.float32)
            for n in (40, 7, 0)]
     results = [_result(i, sources, budget=(i == 2)) for i in range(3)]
+    results[1] = dataclasses.replace(results[1], confidence_features={"place_logit": 1.25, "log_inliers": 3.5},
+                                     not_sure_reason="not sure: confidence 0.71 is below min_confidence 0.90")
     image = _textured(720, 1280, 99)  # large: must be downscaled to max side 320
     with QueryTracer(out, image_root=root) as tracer:
         for i in range(3):
@@ -122,6 +126,10 @@ def test_query_trace_values_round_trip(tmp_path, gallery):
     assert "position" not in table  # no hit has one
     pred = one(rec.values(bp.Q_PREDICTION, "TextDocument:text")[2])
     assert "# deck 3" in pred and "0.810" in pred and "budget exhausted" in pred and "WRONG" in pred
+    assert "confidence from" not in pred and "not sure" not in pred
+    pred = one(rec.values(bp.Q_PREDICTION, "TextDocument:text")[1])
+    assert "**confidence from** place_logit 1.25, log_inliers 3.50" in pred
+    assert "not sure: confidence 0.71 is below min_confidence 0.90" in pred
     levels = rec.values(bp.Q_LOG, "TextLog:level")
     assert one(levels[0]) == "INFO" and one(levels[2]) == "ERROR"
     summary = [c for t, c in rec.rows["/summary"] if not t][0]

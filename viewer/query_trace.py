@@ -296,6 +296,12 @@ class QueryTracer(RecordingFile):
         votes = first_attr(result, ("votes",))
         if isinstance(votes, Mapping) and votes:
             details += ["", "**votes** " + ", ".join(f"{_md(p)} {(_as_float(v) or 0):.2f}" for p, v in list(votes.items())[:5])]
+        inputs = first_attr(result, ("confidence_features",))
+        if isinstance(inputs, Mapping) and inputs:  # what the calibrated confidence was computed from
+            details += ["", "**confidence from** " + ", ".join(f"{_md(str(k))} {(_as_float(v) or 0):.2f}" for k, v in inputs.items())]
+        not_sure = first_attr(result, ("not_sure_reason",))
+        if not_sure:
+            details += ["", f"**{_md(str(not_sure))}**"]
         if timings:
             details += ["", "**timings (ms)** " + ", ".join(f"{k} {_as_float(v) or 0:.1f}" for k, v in timings.items())]
         level = rr.TextLogLevel.INFO
