@@ -600,6 +600,7 @@ def build_bundle(
     model_path = Path(model_path)
     check_build_paths(images_dir, out_path, metadata_csv=csv_path, model_path=model_path, report_path=report_path,
                       feature_cache=feature_cache)
+    env_source_date_epoch()  # a malformed SOURCE_DATE_EPOCH is refused before any work
     bars = progress_enabled(progress)
     times = StageTimes()
     notes: list[str] = []

@@ -73,6 +73,18 @@ class Issue:
         return f"{where}: {self.message}"
 
 
+def on_disk_names(files: Sequence[str]):
+    """name -> the listed file it names: itself when listed, else the file equal to it under Unicode NFC (a CSV
+    typed on one system names "café" in NFC, a folder copied from macOS holds it in NFD), else itself."""
+    import unicodedata
+
+    listed = set(files)
+    by_nfc: dict[str, str] = {}
+    for f in sorted(files):
+        by_nfc.setdefault(unicodedata.normalize("NFC", f), f)
+    return lambda name: name if name in listed else by_nfc.get(unicodedata.normalize("NFC", name), name)
+
+
 @dataclass
 class ImageEntry:
     source: str  # relative posix path
@@ -360,9 +372,13 @@ def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None, *, lev
     else:
         rows, issues, held_back = read_metadata(Path(metadata_csv), levels, transit_pattern)
         present = set(files)
+        on_disk = on_disk_names(files)
+        held_back = [on_disk(h) for h in held_back]
         seen: dict[str, int] = {}
         entries = []
         for lineno, e in rows:
+            if on_disk(e.source) != e.source:  # the CSV spells a name in another Unicode normal form than the file
+                e = dataclasses.replace(e, source=on_disk(e.source))
             if e.source in seen:
                 issues.append(
                     Issue("duplicate_id", e.source, f"listed twice in the metadata CSV (lines {seen[e.source]} and {lineno}); the first row is used", line=lineno)
@@ -372,7 +388,8 @@ def collect_inputs(images_dir: Path, metadata_csv: Optional[Path] = None, *, lev
             if e.source not in present:
                 p = images_dir / e.source
                 why = "is not an image file (unknown extension)" if p.is_file() else "does not exist"
-                issues.append(Issue("missing_file", e.source, f"listed in the metadata CSV but {why} under {images_dir}", line=lineno))
+                # the folder itself is not named: the report goes into the bundle, which holds no path outside it
+                issues.append(Issue("missing_file", e.source, f"listed in the metadata CSV but {why} in the image folder", line=lineno))
                 continue
             entries.append(e)
         entries.sort(key=lambda e: e.source)

@@ -82,10 +82,17 @@ def make_bar(total: int, desc: str, enabled: bool, unit: str = "it"):
 
 
 def env_source_date_epoch() -> int | None:
+    """``SOURCE_DATE_EPOCH`` (reproducible-builds.org): None when unset or empty; a value that is not a whole
+    number of seconds >= 0 is refused (ignoring it would silently fall back to the files' times)."""
     v = os.environ.get("SOURCE_DATE_EPOCH")
     if v is None or v.strip() == "":
         return None
+    from .errors import BuildError
+
     try:
-        return int(v)
+        t = int(v.strip())
     except ValueError:
-        return None
+        raise BuildError(f"SOURCE_DATE_EPOCH must be a whole number of seconds since 1970, got {v!r}") from None
+    if not 0 <= t < 1 << 63:
+        raise BuildError(f"SOURCE_DATE_EPOCH must be between 0 and 2^63 - 1 seconds, got {v!r}")
+    return t

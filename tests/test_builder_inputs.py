@@ -80,6 +80,8 @@ def test_collect_inputs_missing_duplicate_unlisted(tmp_path):
     kinds = sorted((i.kind, i.file) for i in s.issues)
     assert kinds == [("duplicate_id", "a.png"), ("duplicate_id", "c.png"), ("missing_file", "missing.png"), ("missing_file", "notes.md")]
     assert s.n_unlisted == 1  # b.png
+    # the report goes into the bundle: no issue names the folder (the same inputs elsewhere give the same bytes)
+    assert all(str(imgs) not in i.message and str(tmp_path) not in i.message for i in s.issues)
     with pytest.raises(MetadataError, match="not found"):
         collect_inputs(tmp_path / "nope")
     with pytest.raises(MetadataError, match="not found"):
@@ -101,3 +103,31 @@ def test_split_column_holds_query_rows_back(tmp_path):
     s = collect_inputs(imgs, p)
     assert [e.source for e in s.entries] == ["g1.png", "g2.png"]
     assert s.n_held_back == 2 and s.n_unlisted == 1  # x.png (bad row); held-back rows are listed, just not built
+
+
+def test_a_csv_name_in_another_unicode_normal_form_finds_its_file(tmp_path):
+    """A folder copied from macOS holds "café" decomposed (NFD); a CSV typed elsewhere spells it composed (NFC)."""
+    import unicodedata
+
+    imgs = tmp_path / "imgs"
+    nfd, nfc = unicodedata.normalize("NFD", "café_1.png"), unicodedata.normalize("NFC", "café_1.png")
+    assert nfd != nfc
+    _img(imgs / nfd)
+    _img(imgs / "b.png")
+    p = tmp_path / "m.csv"
+    p.write_text(f"image,place\n{nfc},cafe\nb.png,hall\n", encoding="utf-8")
+    s = collect_inputs(imgs, p)
+    assert [e.source for e in s.entries] == sorted([nfd, "b.png"]) and s.issues == [] and s.n_unlisted == 0
+    assert (imgs / s.entries[[e.source for e in s.entries].index(nfd)].source).is_file()
+
+
+@pytest.mark.parametrize("value", ["abc", "1.5e9", "-1"])
+def test_a_malformed_source_date_epoch_is_refused(monkeypatch, value):
+    from vforest.builder.errors import BuildError
+    from vforest.builder.report import env_source_date_epoch
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", value)
+    with pytest.raises(BuildError, match="SOURCE_DATE_EPOCH must be"):
+        env_source_date_epoch()
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", " 1700000000 ")
+    assert env_source_date_epoch() == 1700000000
