@@ -230,7 +230,7 @@ def descriptor_agreement(ref: np.ndarray, test: np.ndarray) -> dict:
 def calibration_input(image, descriptor: ModelDescriptor, max_side: int, cnn_input: str) -> np.ndarray:
     """(1, 3, S, S) network input of one calibration image: what ``Index.describe`` feeds the CNN for a query of a
     bundle built with ``max_side`` and ``cnn_input``."""
-    return network_input(prepare_image(image, int(max_side), cnn_input).cnn_image, descriptor)
+    return network_input(prepare_image(image, int(max_side), cnn_input, exif_orientation=True).cnn_image, descriptor)
 
 
 def export_model(

@@ -591,7 +591,8 @@ class Extractor:
     def __call__(self, index: int, source: str) -> Extracted:
         path = self.images_dir / source
         try:
-            img = prepare_image(path, self.max_side, self.cnn_input)  # as the runtime's Index.describe
+            # as the runtime's Index.describe does for the bundle this builder writes (format >= 1.7: EXIF upright)
+            img = prepare_image(path, self.max_side, self.cnn_input, exif_orientation=True)
         except ImageTooLargeError as exc:  # refused from its header, before decoding
             return Extracted(index, issue=Issue("too_large", source, str(exc).replace(str(path), "file")))
         except ImageError as exc:
@@ -635,6 +636,20 @@ def _work(item):
     return _WORKER(*item)
 
 
+def _orientation_key(image: Path) -> str:
+    """"" for an image used as stored (almost all: the key of entries before format 1.7 stays valid), else
+    "|exif<o>": a JPEG that format 1.7 turns upright by its EXIF orientation o, which older entries did not."""
+    from vforest.sdk.image_header import ImageHeaderError, read_image_header
+
+    try:
+        with open(image, "rb") as fh:
+            head = fh.read(256 << 10)  # EXIF sits in APP1, within the first 64 KiB
+        o = read_image_header(head).orientation
+    except (OSError, ImageHeaderError):
+        return ""
+    return "" if o == 1 else f"|exif{o}"
+
+
 class FeatureCache:
     """Extraction results kept on disk between builds (``vforest build --feature-cache DIR``).
 
@@ -664,7 +679,7 @@ class FeatureCache:
             st = image.stat()
         except OSError:
             return None
-        key = f"{self._salt}|{image.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+        key = f"{self._salt}|{image.resolve()}|{st.st_size}|{st.st_mtime_ns}{_orientation_key(image)}"
         return self.folder / (hashlib.sha256(key.encode()).hexdigest()[:32] + ".npz")
 
     def get(self, index: int, image: Path) -> Optional[Extracted]:

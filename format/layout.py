@@ -10,7 +10,14 @@ import struct
 import numpy as np
 
 #: (major, minor).  A reader refuses a newer major; reads any minor of its major.
-FORMAT_VERSION: tuple[int, int] = (1, 6)
+FORMAT_VERSION: tuple[int, int] = (1, 7)
+#: From this version on the builder and the runtime turn a JPEG upright by its EXIF orientation (SPEC.md §3.8).
+EXIF_ORIENTATION_SINCE: tuple[int, int] = (1, 7)
+
+
+def honours_exif_orientation(version: tuple[int, int]) -> bool:
+    """Whether images of a bundle of format ``version`` are turned upright by their EXIF orientation."""
+    return tuple(version) >= EXIF_ORIENTATION_SINCE
 #: Eight-byte magic at offset 0 (PNG-style: catches text-mode and 7-bit transfers).
 MAGIC: bytes = b"\x89VFB\r\n\x1a\n"
 #: FlatBuffers file identifier; also stored at header offset 8.

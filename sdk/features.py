@@ -42,7 +42,7 @@ class LocalFeatures:
     scale: float  # factor applied to the original image before extraction
 
 
-def load_image(image: ImageInput, *, keep_side: Optional[int] = None) -> np.ndarray:
+def load_image(image: ImageInput, *, keep_side: Optional[int] = None, exif_orientation: bool = False) -> np.ndarray:
     """Return an 8-bit BGR image (H, W, 3) from a path or an array.
 
     Files: JPEG, PNG, BMP, TIFF (8/16-bit), WebP or PNM, at most MAX_IMAGE_PIXELS pixels as
@@ -52,7 +52,8 @@ def load_image(image: ImageInput, *, keep_side: Optional[int] = None) -> np.ndar
     (other float ranges are refused, not clipped).
 
     ``keep_side``: a JPEG file may be decoded at 1/2, 1/4 or 1/8 of its size (:func:`jpeg_reduction`), its
-    longer side still at least ``keep_side``; arrays and other formats are unaffected.
+    longer side still at least ``keep_side``; arrays and other formats are unaffected.  ``exif_orientation``: a
+    JPEG file is turned upright by its EXIF orientation (arrays are taken as upright).
     """
     if isinstance(image, (str, os.PathLike)):
         path = os.fspath(image)
@@ -71,7 +72,7 @@ def load_image(image: ImageInput, *, keep_side: Optional[int] = None) -> np.ndar
             data = np.fromfile(path, dtype=np.uint8)
         except OSError as exc:
             raise ImageError(f"cannot read image file {path}: {exc.strerror or exc}") from None
-        return _to_bgr8(decode_image(data, source=path, keep_side=keep_side), source=path)
+        return _to_bgr8(decode_image(data, source=path, keep_side=keep_side, exif_orientation=exif_orientation), source=path)
     if isinstance(image, np.ndarray):
         return _to_bgr8(image, source="array")
     raise ImageError(f"unsupported image input of type {type(image).__name__}; pass a path or a numpy array")
@@ -91,11 +92,13 @@ def jpeg_reduction(width: int, height: int, keep_side: int) -> int:
     return 1
 
 
-def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "bytes", keep_side: Optional[int] = None) -> np.ndarray:
+def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "bytes", keep_side: Optional[int] = None,
+                 exif_orientation: bool = False) -> np.ndarray:
     """Decode encoded image bytes with OpenCV after checking the header's dimensions.
 
     ``keep_side``: a JPEG is decoded reduced by :func:`jpeg_reduction` (3-channel, EXIF orientation ignored as
-    ``IMREAD_UNCHANGED`` ignores it), replacing ``flags``.
+    ``IMREAD_UNCHANGED`` ignores it), replacing ``flags``.  ``exif_orientation``: a JPEG is then turned upright by
+    its EXIF orientation (:func:`upright`); else it is used as stored.
 
     Raises :class:`ImageTooLargeError` when the header declares more than MAX_IMAGE_PIXELS
     pixels and :class:`ImageError` for an unsupported, truncated or undecodable file; never
@@ -125,7 +128,28 @@ def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "byte
         raise ImageError(f"cannot decode image (out of memory for {header.width}x{header.height}) [{source}]") from None
     if arr is None:
         raise ImageError(f"cannot decode image (not an image, or truncated/corrupt) [{source}]")
-    return arr
+    return upright(arr, header.orientation) if exif_orientation else arr
+
+
+def upright(image: np.ndarray, orientation: int) -> np.ndarray:
+    """``image`` as stored, turned the way EXIF ``orientation`` (1..8) says it is shown; 1 or an unknown value: as is.
+    Ours rather than OpenCV's decoder flag because libjpeg's reduced decodes (:func:`jpeg_reduction`) skip it."""
+    o = int(orientation)
+    if o == 2:
+        return cv2.flip(image, 1)
+    if o == 3:
+        return cv2.rotate(image, cv2.ROTATE_180)
+    if o == 4:
+        return cv2.flip(image, 0)
+    if o == 5:
+        return np.ascontiguousarray(np.swapaxes(image, 0, 1))
+    if o == 6:
+        return cv2.rotate(image, cv2.ROTATE_90_CLOCKWISE)
+    if o == 7:
+        return np.ascontiguousarray(np.swapaxes(image, 0, 1)[::-1, ::-1])
+    if o == 8:
+        return cv2.rotate(image, cv2.ROTATE_90_COUNTERCLOCKWISE)
+    return image
 
 
 def _cv_reason(exc: "cv2.error") -> str:
@@ -190,15 +214,16 @@ class PreparedImage:
     cnn_image: np.ndarray  # what the CNN input is resized from: the frame or the feature image
 
 
-def prepare_image(image: ImageInput, max_side: int, cnn_input: str = "frame") -> PreparedImage:
+def prepare_image(image: ImageInput, max_side: int, cnn_input: str = "frame", *,
+                  exif_orientation: bool = False) -> PreparedImage:
     """Decode once and derive both describers' images: the builder and the runtime call this, nothing else
     (SPEC.md §3.8).  ``cnn_input`` "frame" (before format 1.6): full decode, the CNN resizes the frame;
     "feature_image": a JPEG may be decoded reduced (its longer side still >= ``max_side``) and the CNN resizes
-    the feature image."""
+    the feature image.  ``exif_orientation`` (format 1.7): a JPEG file is turned upright by its EXIF orientation."""
     if cnn_input not in CNN_INPUTS:
         raise FeatureConfigError(f"cnn_input {cnn_input!r} is not one of {', '.join(CNN_INPUTS)}")
     from_features = cnn_input == "feature_image"
-    frame = load_image(image, keep_side=int(max_side) if from_features else None)
+    frame = load_image(image, keep_side=int(max_side) if from_features else None, exif_orientation=exif_orientation)
     small, scale = resize_max_side(frame, int(max_side))
     return PreparedImage(frame, small, float(scale), small if from_features else frame)
 

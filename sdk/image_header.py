@@ -34,6 +34,7 @@ class ImageHeader:
     format: str  # one of SUPPORTED_FORMATS
     width: int
     height: int
+    orientation: int = 1  # a JPEG's EXIF orientation (1..8, TIFF tag 274); 1 when absent, unreadable or another format
 
     @property
     def pixels(self) -> int:
@@ -59,8 +60,9 @@ def read_image_header(data) -> ImageHeader:
 
 def _read(b: memoryview) -> ImageHeader:
     head = bytes(b[:16])
+    orientation = 1
     if head[:3] == b"\xff\xd8\xff":
-        w, h = _jpeg(b)
+        w, h, orientation = _jpeg(b)
         fmt = "JPEG"
     elif head[:8] == b"\x89PNG\r\n\x1a\n":
         w, h = _png(b)
@@ -81,7 +83,7 @@ def _read(b: memoryview) -> ImageHeader:
         raise ImageHeaderError(f"not a {', '.join(SUPPORTED_FORMATS[:-1])} or {SUPPORTED_FORMATS[-1]} file")
     if w <= 0 or h <= 0:
         raise ImageHeaderError(f"{fmt} header declares a zero or negative size ({w}x{h})")
-    return ImageHeader(fmt, int(w), int(h))
+    return ImageHeader(fmt, int(w), int(h), int(orientation))
 
 
 def _need(b: memoryview, end: int, fmt: str) -> None:
@@ -108,10 +110,12 @@ _JPEG_MAX_SEGMENTS = 1024  # real files have a few dozen before the frame header
 _JPEG_MAX_GAP = 4096  # stray or fill bytes skipped between two segments
 
 
-def _jpeg(b: memoryview) -> tuple[int, int]:
+def _jpeg(b: memoryview) -> tuple[int, int, int]:
     # Walk the marker segments up to the first SOFn, as libjpeg does: bytes between segments are
     # skipped up to the next 0xFF, fill bytes (0xFF 0xFF) are skipped, and the first SOFn is the frame.
+    # The first APP1 "Exif" segment before it gives the orientation.
     i, n = 2, len(b)
+    orientation = None
     for _ in range(_JPEG_MAX_SEGMENTS):
         gap = i
         while i < n and b[i] != 0xFF and i - gap < _JPEG_MAX_GAP:
@@ -137,9 +141,39 @@ def _jpeg(b: memoryview) -> tuple[int, int]:
             h, w = struct.unpack(">HH", b[i + 3 : i + 7])
             if h == 0:
                 raise ImageHeaderError("JPEG frame declares height 0 (defined later by a DNL marker): unsupported")
-            return w, h
+            return w, h, orientation or 1
+        if marker == 0xE1 and orientation is None and bytes(b[i + 2 : i + 8]) == b"Exif\x00\x00":
+            orientation = exif_orientation(b[i + 8 : min(n, i + length)]) or 0  # 0: seen, unreadable
         i += length
     raise ImageHeaderError(f"JPEG has more than {_JPEG_MAX_SEGMENTS} marker segments before its frame header")
+
+
+_EXIF_MAX_ENTRIES = 1024  # IFD0 of a camera file has a few dozen
+
+
+def exif_orientation(tiff: memoryview) -> int:
+    """The Orientation (tag 274) of IFD0 of an EXIF block's TIFF structure; 0 when it is absent, malformed or
+    outside 1..8 (then the image is used as stored, as OpenCV and browsers do with a broken tag).  Every read is
+    bounds-checked against the block."""
+    t = bytes(tiff[:8])
+    if len(t) < 8 or t[:4] not in (b"II*\x00", b"MM\x00*"):
+        return 0
+    e = "<" if t[:2] == b"II" else ">"
+    (ifd,) = struct.unpack(e + "I", t[4:8])
+    if ifd < 8 or ifd + 2 > len(tiff):
+        return 0
+    (count,) = struct.unpack(e + "H", tiff[ifd : ifd + 2])
+    for k in range(min(count, _EXIF_MAX_ENTRIES)):
+        at = ifd + 2 + 12 * k
+        if at + 12 > len(tiff):
+            return 0
+        tag, kind, n = struct.unpack(e + "HHI", tiff[at : at + 8])
+        if tag == 274:
+            if kind != 3 or n != 1:  # SHORT, one value
+                return 0
+            (value,) = struct.unpack(e + "H", tiff[at + 8 : at + 10])
+            return int(value) if 1 <= value <= 8 else 0
+    return 0
 
 
 def _bmp(b: memoryview) -> tuple[int, int]:

@@ -39,6 +39,7 @@ from typing import Any, Iterable, Mapping, Optional, Protocol, runtime_checkable
 import numpy as np
 
 from vforest.format.errors import BundleClosedError
+from vforest.format.layout import honours_exif_orientation
 from vforest.sdk.budget import Budget, CostModel
 from vforest.sdk.cnn import CnnError, GlobalDescriber, ModelMismatchError, check_threads
 from vforest.sdk.features import ImageError, ImageInput, make_extractor, prepare_image
@@ -319,6 +320,7 @@ class Index:
         self._n_images = int(bundle.n_images)
         self._descriptor_distance = str(bundle.global_config.distance).lower()
         self._cnn_input = bundle.global_config.cnn_input
+        self._exif_orientation = honours_exif_orientation(bundle.header.version)  # format 1.7
         self._image_descriptors = bundle.image_descriptors
         # Per-cluster facts known without decoding anything.
         infos = [bundle.cluster_info(c) for c in range(self._n_clusters)]
@@ -565,7 +567,8 @@ class Index:
         self._check_open()
         watch = Stopwatch()
         with watch.stage("decode_resize"):  # exactly as the builder did (SPEC.md §3.8)
-            img = prepare_image(image, int(self._local_config.max_side), self._cnn_input)
+            img = prepare_image(image, int(self._local_config.max_side), self._cnn_input,
+                                exif_orientation=self._exif_orientation)
         with watch.stage("cnn"):  # the describer resizes to its input size itself
             g = np.asarray(self._describer.describe(img.cnn_image), dtype=np.float32).reshape(-1)
         with watch.stage("local_features"):

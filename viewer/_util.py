@@ -39,19 +39,29 @@ def first_attr(obj: Any, names: Iterable[str], default: Any = None) -> Any:
     return default
 
 
-def to_bgr8(image: Any) -> Optional[np.ndarray]:
-    """Best-effort conversion of an image (path or array) to 8-bit BGR; None when impossible."""
+def to_bgr8(image: Any, exif_orientation: bool = False) -> Optional[np.ndarray]:
+    """Best-effort conversion of an image (path or array) to 8-bit BGR, a JPEG turned upright by its EXIF orientation
+    when ``exif_orientation`` (as the bundle's describer did: :func:`bundle_turns_upright`); None when impossible."""
     if image is None:
         return None
     try:
         from vforest.sdk.features import load_image
 
-        return load_image(image)
+        return load_image(image, exif_orientation=exif_orientation)
     except (ValueError, OSError, ImportError):
         return None
 
 
-def load_reduced(path: Any, min_side: int) -> Optional[np.ndarray]:
+def bundle_turns_upright(index: Any) -> bool:
+    """Whether the bundle behind ``index`` (an Index or a Bundle) turns JPEGs upright by EXIF (format >= 1.7)."""
+    from vforest.format.layout import honours_exif_orientation
+
+    bundle = first_attr(index, ("bundle",), index)
+    version = getattr(getattr(bundle, "header", None), "version", None)
+    return bool(version) and honours_exif_orientation(version)
+
+
+def load_reduced(path: Any, min_side: int, exif_orientation: bool = False) -> Optional[np.ndarray]:
     """Decode an image file for a thumbnail, letting libjpeg decode at 1/2, 1/4 or 1/8 scale
     when that still leaves a longer side >= ``min_side`` (several times faster than a full
     decode of a 1280x720 frame); falls back to :func:`to_bgr8`."""
@@ -69,14 +79,14 @@ def load_reduced(path: Any, min_side: int) -> Optional[np.ndarray]:
         if data.size == 0:
             break
         try:  # the header's size is checked before OpenCV allocates (decode bombs)
-            img = decode_image(data, flag, source=os.fspath(path))
+            img = decode_image(data, flag, source=os.fspath(path), exif_orientation=exif_orientation)
         except ImageError:
             return None
         if max(img.shape[:2]) >= min_side:
             return img
         if max(img.shape[:2]) * factor < min_side:  # small original: decode it whole
             break
-    return to_bgr8(path)
+    return to_bgr8(path, exif_orientation)
 
 
 def downscale(bgr: np.ndarray, max_side: int) -> tuple[np.ndarray, float]:

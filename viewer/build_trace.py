@@ -212,7 +212,8 @@ class BuildTracer(RecordingFile):
                 src = item
                 if isinstance(item, (str, os.PathLike)) and self.image_root is not None and not os.path.isabs(item):
                     src = self.image_root / item
-                bgr = load_reduced(src, side) if isinstance(src, (str, os.PathLike)) else to_bgr8(src)
+                # upright by EXIF, as this builder describes them (format >= 1.7)
+                bgr = load_reduced(src, side, True) if isinstance(src, (str, os.PathLike)) else to_bgr8(src)
                 if bgr is None:
                     missing += 1
                     continue

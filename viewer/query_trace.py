@@ -70,6 +70,7 @@ from ._util import (
     TraceError,
     encoded_image,
     first_attr,
+    bundle_turns_upright,
     load_reduced,
     prepare_output,
     to_bgr8,
@@ -451,7 +452,7 @@ class QueryTracer(RecordingFile):
             if source and self.image_root is not None:
                 rel = os.path.normpath(str(source))
                 if not (os.path.isabs(rel) or rel.startswith("..")):
-                    db = to_bgr8(self.image_root / rel)
+                    db = to_bgr8(self.image_root / rel, bundle_turns_upright(index))  # as its geometry was made
             if db is None:
                 continue
             h = self.thumb_side * 2
@@ -494,7 +495,7 @@ class QueryTracer(RecordingFile):
         path = self.image_root / rel
         if not path.is_file():
             return None, None, f"{source} not found under {self.image_root}"
-        bgr = load_reduced(path, self.thumb_side)
+        bgr = load_reduced(path, self.thumb_side, bundle_turns_upright(index))
         if bgr is None:
             return None, None, f"{source} could not be decoded"
         thumb, scale = encoded_image(bgr, self.thumb_side, self.thumb_quality)
