@@ -14,7 +14,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from typing import Sequence, Union
+import threading
+from typing import Optional, Sequence, Union
 
 import numpy as np
 
@@ -107,12 +108,54 @@ def check_threads(threads) -> int:
     return threads
 
 
+# onnxruntime's working memory for the SDK's sessions (intermediate tensors, constant folding at load), per process:
+# a crafted graph whose allowed operators broadcast to a huge tensor fails instead of exhausting the device
+MODEL_MEMORY_BYTES = 1 << 30
+MODEL_MEMORY_ENV = "VFOREST_MODEL_MEMORY_MB"  # overrides it (a model with inputs over ~1,000 px may need more)
+_arena_lock = threading.Lock()
+_arena_bytes: Optional[int] = None  # the cap registered with onnxruntime (None: not yet)
+
+
+def model_memory_bytes() -> int:
+    """The working-memory cap: ``$VFOREST_MODEL_MEMORY_MB`` MiB when set, else :data:`MODEL_MEMORY_BYTES`."""
+    v = os.environ.get(MODEL_MEMORY_ENV, "").strip()
+    if not v:
+        return MODEL_MEMORY_BYTES
+    try:
+        mb = int(v)
+    except ValueError:
+        mb = 0
+    if not 1 <= mb <= 1 << 20:
+        raise CnnError(f"{MODEL_MEMORY_ENV} must be a whole number of MiB in 1..{1 << 20}, got {v!r}")
+    return mb << 20
+
+
+def _capped_arena(ort) -> int:
+    """Register, once per process, onnxruntime's shared CPU arena capped at :func:`model_memory_bytes`; sessions opt
+    in with ``session.use_env_allocators``.  Returns the cap."""
+    global _arena_bytes
+    with _arena_lock:
+        if _arena_bytes is None:
+            cap = model_memory_bytes()
+            info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+            # max_mem, extend strategy 1 (grow by what is asked, not to the next power of two), defaults otherwise
+            ort.create_and_register_allocator(info, ort.OrtArenaCfg(cap, 1, -1, -1))
+            _arena_bytes = cap
+        return _arena_bytes
+
+
+def _over_cap(exc: BaseException) -> bool:
+    return "BFCArena" in str(exc) or "Available memory" in str(exc)
+
+
 def _session(data: bytes, threads: int):
     threads = check_threads(threads)
     import onnxruntime as ort
 
     check_self_contained(data)
+    cap = _capped_arena(ort)
     so = ort.SessionOptions()
+    so.add_session_config_entry("session.use_env_allocators", "1")
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -125,7 +168,14 @@ def _session(data: bytes, threads: int):
     except MemoryError:
         raise ModelLoadError("cannot load the ONNX model: out of memory") from None
     except Exception as exc:  # onnxruntime raises InvalidProtobuf, Fail, InvalidGraph, ...
+        if _over_cap(exc):
+            raise ModelLoadError(_over_cap_message("to load", cap)) from None
         raise ModelLoadError(f"cannot load the ONNX model (corrupt or not an ONNX file): {_first_line(exc)}") from None
+
+
+def _over_cap_message(doing: str, cap: int) -> str:
+    return (f"the ONNX model needs more than {cap >> 20} MiB of working memory {doing} (a crafted graph, or an input "
+            f"size this device cannot afford; {MODEL_MEMORY_ENV} raises the cap)")
 
 
 def _first_line(exc: BaseException) -> str:
@@ -311,6 +361,8 @@ class GlobalDescriber:
         except MemoryError:
             raise ModelLoadError("out of memory running the ONNX model") from None
         except Exception as exc:  # onnxruntime's Fail / RuntimeException for a graph that cannot run
+            if _over_cap(exc):
+                raise ModelLoadError(_over_cap_message("to run", _arena_bytes or model_memory_bytes())) from None
             raise ModelLoadError(f"the ONNX model failed to run: {_first_line(exc)}") from None
         out = np.asarray(out, dtype=np.float32)
         n = int(self.descriptor.output_dim)

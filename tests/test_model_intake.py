@@ -255,3 +255,58 @@ def test_model_settings_that_overflow_are_the_bundles_fault_not_the_callers(tmp_
     with Index.open(tmp_path / "tiny_std.vfb") as idx, np.errstate(all="ignore"):
         with pytest.raises(ModelMismatchError, match="non-finite global descriptor"):
             idx.query(query_image(2))
+
+
+_BLOWUP_CHILD = r"""
+import resource, sys
+sys.path.insert(0, {tests!r})
+import numpy as np
+from onnx import helper, numpy_helper
+from test_model_intake import _tiny_plus
+from vforest.sdk.cnn import GlobalDescriber, ModelLoadError
+
+n = 20000  # an (n, n) float32 tensor: 1.6 GB from a model of 160 kB
+a, b = numpy_helper.from_array(np.zeros((n, 1), np.float32), "a"), numpy_helper.from_array(np.zeros((1, n), np.float32), "b")
+if {at_run!r}:  # sized through the image, so only running it makes the tensor
+    nodes = [helper.make_node("ReduceMean", ["image"], ["s0"], keepdims=0), helper.make_node("Add", ["b", "s0"], ["row"]),
+             helper.make_node("Add", ["a", "row"], ["big"])]
+else:  # two constants: onnxruntime's constant folding makes it while loading
+    nodes = [helper.make_node("Add", ["a", "b"], ["big"])]
+data = _tiny_plus(nodes + [helper.make_node("ReduceMean", ["big"], ["extra"], keepdims=0)], [a, b])
+try:
+    GlobalDescriber.from_model_file(data).describe(np.full((40, 40, 3), 90, np.uint8))
+    print("RAN")
+except ModelLoadError as exc:
+    print("REFUSED", exc)
+print("MAXRSS_MB", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+"""
+
+
+@pytest.mark.parametrize("at_run", [False, True])
+def test_a_graph_that_broadcasts_to_a_huge_tensor_is_refused_within_the_memory_cap(at_run):
+    """Allowed operators can still broadcast (n, 1) + (1, n) to n^2 values; onnxruntime's working memory is capped,
+    so such a model is a one-line ModelLoadError, at load or at run, and the process never holds the tensor."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in __import__("os").environ.items() if k != "VFOREST_MODEL_MEMORY_MB"}
+    code = _BLOWUP_CHILD.format(tests=str(Path(__file__).resolve().parent), at_run=at_run)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    out = r.stdout
+    assert r.returncode == 0, r.stderr[-2000:]
+    # two constants may be folded while loading, or added at the first run: either way within the cap
+    assert "REFUSED" in out and ("more than 1024 MiB of working memory to run" in out
+                                 or not at_run and "more than 1024 MiB of working memory to load" in out), out
+    assert int(out.rsplit("MAXRSS_MB", 1)[1]) < 700, out
+
+
+def test_the_memory_cap_setting_is_checked(monkeypatch):
+    from vforest.sdk.cnn import CnnError, model_memory_bytes
+
+    monkeypatch.setenv("VFOREST_MODEL_MEMORY_MB", "512")
+    assert model_memory_bytes() == 512 << 20
+    for bad in ("0", "lots", "-3", str(1 << 21)):
+        monkeypatch.setenv("VFOREST_MODEL_MEMORY_MB", bad)
+        with pytest.raises(CnnError, match="VFOREST_MODEL_MEMORY_MB must be"):
+            model_memory_bytes()
