@@ -278,7 +278,9 @@ try:
     print("RAN")
 except ModelLoadError as exc:
     print("REFUSED", exc)
-print("MAXRSS_MB", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
+# this process's own peak (VmHWM): ru_maxrss would also count the pytest process it was forked from
+peak = [line for line in open("/proc/self/status") if line.startswith("VmHWM:")]
+print("MAXRSS_MB", int(peak[0].split()[1]) // 1024 if peak else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)
 """
 
 
