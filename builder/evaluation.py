@@ -561,11 +561,12 @@ def _parser() -> argparse.ArgumentParser:
                         "level with several values)")
     p.add_argument("--limit-walks", type=int, default=None, metavar="N", help="walk protocol: at most N walks (evenly spread)")
     p.add_argument("--visit", type=visit_arg, default=None, metavar="L|auto", help=VISIT_HELP)
-    p.add_argument("--budget-ms", type=float, default=None)
+    p.add_argument("--budget-ms", type=float, default=None, metavar="MS",
+                   help="per-query deadline for search and verification (default: none)")
     p.add_argument("--stop-confidence", type=float, default=None, metavar="P",
                    help="'auto' visiting stops once the answer is verified at this calibrated confidence and visits "
                         "one cluster more when nothing is verified (default 0.9; 1.0: neither)")
-    p.add_argument("--metric", default=None, choices=["l1", "l2"], help="descriptor distance (default l1)")
+    p.add_argument("--metric", default=None, choices=["l1", "l2"], help="BoW score (default l1)")
     p.add_argument("--top-k", type=int, default=None,
                    help="hits per query (default 10; walk protocol: 5, the SDK default its calibration used)")
     p.add_argument("--limit", type=int, default=None, help="evaluate at most N queries (evenly spread)")

@@ -43,9 +43,10 @@ def walk_frames():
 def deck_walk(index, budget_ms: float, visit: int) -> None:
     """The walk model on look-alike floors: a walk along floor 4's hallway, which looks like floor 3's.
 
-    It starts "floor unknown" (the frames tell the area, not the floor) and settles when a hint
-    arrives: here, at the fourth frame, the work order says floor 4 (an app could equally pass a
-    barometer estimate as weights per floor)."""
+    It reports a level only once the evidence is enough.  On a gallery of this size the build finds the
+    per-level votes uninformative (reliability 0 for both levels: `vforest inspect`), so the first frames say
+    "area unknown, floor unknown"; it settles when a hint arrives: here, at the fourth frame, the work order
+    says floor 4 (an app could equally pass a barometer estimate as weights per floor)."""
     from vforest.sdk import PlaceFilter
 
     if index.hierarchy is None:
@@ -72,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("out/quickstart"))
     ap.add_argument("--budget-ms", type=float, default=150.0)
     ap.add_argument("--visit", type=visit_arg, default="auto", metavar="L|auto",
-                    help="clusters per frame: 'auto' (default: the router's fitted margins) or at most L")
+                    help="clusters per frame: 'auto' (default: the bundle's fitted rule, ended early by a verified "
+                         "answer) or at most L")
     ap.add_argument("--min-confidence", type=float, default=0.5,
                     help="below this calibrated confidence a frame says 'not sure' instead of a place (default 0.5)")
     ap.add_argument("--features", choices=("orb", "rootsift"), default="orb",

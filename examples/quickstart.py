@@ -64,7 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--depth", type=int, default=3, help="vocabulary tree depth (branching 10)")
     ap.add_argument("--features", choices=("orb", "rootsift"), default=None, help="local features (default: the build's, orb)")
     ap.add_argument("--visit", type=visit_arg, default="auto", metavar="L|auto",
-                    help="clusters visited per query: 'auto' (default: the router's fitted margins) or l")
+                    help="clusters visited per query: 'auto' (default: the bundle's fitted rule, ended early by a "
+                         "verified answer) or at most L")
     args = ap.parse_args(argv)
 
     from vforest.sdk import Index

@@ -5,9 +5,9 @@
 
 Every held-back frame of the sample is queried with a `vforest.viewer.QueryTracer`
 that knows the true place, so the recording shows, per query: the frame and its
-SIFT keypoints, the similarity to every cluster centroid, which clusters were
-searched, per-stage timings, and the top hits as thumbnails marked right or
-wrong.  The script then prints the wrong answers with what the trace shows
+local-feature keypoints, each cluster's routing score (with the "images" router: its best
+image's fused score), which clusters were searched, per-stage timings, and the top hits as
+thumbnails marked right or wrong.  The script then prints the wrong answers with what the trace shows
 about them (was the right place's cluster visited at all? where did the right
 place rank?).
 """

@@ -115,7 +115,8 @@ def _verification_info(b: Bundle) -> Optional[dict[str, Any]]:
 
 
 #: Keys of Routing.self_check_json that inspect summarises, in print order.
-SELF_CHECK_KEYS = ("reach_at_1", "r_at_1", "queries", "new_walk_reach_at_1", "new_walk_r_at_1", "new_walk_queries")
+SELF_CHECK_KEYS = ("reach_at_1", "r_at_1", "reach_auto", "mean_visit_auto", "queries", "new_walk_reach_at_1",
+                   "new_walk_r_at_1", "new_walk_reach_auto", "new_walk_mean_visit_auto", "new_walk_queries")
 
 
 def _routing_info(b: Bundle) -> Optional[dict[str, Any]]:

@@ -390,7 +390,9 @@ class Index:
             raise QueryError(f"verify_checksums must be True or False, got {shown(verify_checksums)}")
         bundle = open_bundle(path, cache_bytes=0)
         try:
-            if trusted_keys is not None:  # first: a signature says more about a changed byte than a checksum
+            # after open_bundle's header checksum (header, metadata, section table), before the sections' CRCs:
+            # a signature says more about a changed section byte than its checksum
+            if trusted_keys is not None:
                 from vforest.format.signing import verify_bundle
 
                 verify_bundle(bundle, trusted_keys)
@@ -534,8 +536,10 @@ class Index:
         size).  ``visit``: clusters searched, best first: a number, or ``"auto"`` (the default on
         bundles with fitted routing, format >= 1.2: the bundle's fitted auto rule decides, and
         ``result.visit_reason`` says why; older bundles default to 3, or with ``budget_ms`` as many as
-        fit).  ``budget_ms`` caps every choice.  ``budget_ms``: the answer is returned by this
-        deadline, counted from the call, with the best ranking found so far.  ``metric``: BoW
+        fit).  ``budget_ms`` caps every choice.  ``budget_ms``: a deadline counted from the call; the
+        search and verification stop at it with the best ranking found so far (``budget_exhausted``).
+        Decoding, the CNN and the local features cannot be cut short, so a deadline shorter than
+        they take is passed.  ``metric``: BoW
         score, ``"l1"`` (DBoW2-style normalised L1) or ``"l2"``.  ``exclude``: database image
         indices never to return; the place vote is taken over the remaining hits.
         ``global_weight``: weight of the global descriptor in the merge (default 0.75; 0 = BoW
@@ -783,7 +787,10 @@ class Index:
                    + ("as many clusters as the budget allows" if options.budget_ms is not None and options.visit is None
                       else f"the default {limit} nearest clusters"))
         if not nearest:
-            return ClusterSearch((), (), global_only_reason="no database image matches the filter", visit_reason=why)
+            excluding = options.exclude is not None and len(options.exclude) > 0
+            left = "the filter and exclude leave" if filt is not None and excluding else (
+                "the filter leaves" if filt is not None else "exclude leaves")
+            return ClusterSearch((), (), global_only_reason=f"{left} no database image to search", visit_reason=why)
         if features.n_keypoints == 0:
             return ClusterSearch((), nearest if not budget.limited else nearest[:1], global_only_reason=(
                 "no keypoints in the query image; ranked by the global descriptor only"), visit_reason=why)

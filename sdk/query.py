@@ -175,7 +175,8 @@ def check_search_flags(**flags) -> None:
 
 
 VISIT_HELP = ("clusters each query visits, best first: a number, or 'auto' (the bundle's fitted auto rule decides; "
-              "the default for bundles with fitted routing; older bundles default to 3)")
+              "the default for bundles with fitted routing; older bundles default to 3, or with --budget-ms "
+              "to as many as the deadline allows)")
 
 
 @dataclass(frozen=True)

@@ -122,6 +122,7 @@ def test_cli_visit_auto_and_inspect_show_the_router(routed, capsys):
     assert inspect_main([str(path)]) == 0
     out = capsys.readouterr().out
     assert "router=images" in out and "new_walk_reach_at_1=" in out
+    assert " reach_auto=" in out and " mean_visit_auto=" in out  # "auto"'s reach and clusters, as README says
 
 
 def test_threads_sharing_the_routed_index_answer_as_serial(routed):
