@@ -85,7 +85,8 @@ def _remove_stale(parent: Path, target_name: str | None) -> list[Path]:
         if pid is None or pid == os.getpid() or _alive(pid):
             continue
         try:
-            if entry.is_file(follow_symlinks=False):
+            mode = entry.stat(follow_symlinks=False).st_mode
+            if stat.S_ISREG(mode) or stat.S_ISFIFO(mode):  # a FIFO: a killed trace's pipe (viewer's SinkPump)
                 os.unlink(entry.path)
                 removed.append(Path(entry.path))
         except OSError:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -180,13 +181,12 @@ def test_sigterm_during_trace_leaves_the_target_and_no_temporary(w):
 
 
 @pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="the recording pump needs os.mkfifo (POSIX)")
-def test_a_failed_write_is_one_error_not_a_hang(w, tmp_path):
+def test_a_failed_write_is_one_error_not_a_hang(w):
     """rerun 0.41's own file sink blocks forever once a write fails; the recording's pump reports it instead.
     A file-size limit below the recording's size makes every write past it fail, as a full disk does."""
     import resource
 
-    target, tmpdir = w["d"] / "limited.rrd", tmp_path / "tmp"
-    tmpdir.mkdir()
+    target = w["d"] / "limited.rrd"
     target.write_bytes(b"the previous trace")
     limit = w["good"].stat().st_size // 2
 
@@ -194,12 +194,67 @@ def test_a_failed_write_is_one_error_not_a_hang(w, tmp_path):
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
     r = subprocess.run([sys.executable, "-m", "vforest.sdk.cli", "trace", str(w["bundle"]), "q.png", "q2.png",
-                        "-o", str(target)], cwd=w["d"], env={**_env(), "TMPDIR": str(tmpdir)}, capture_output=True,
-                       text=True, timeout=120, preexec_fn=limit_file_size)
+                        "-o", str(target)], cwd=w["d"], env=_env(), capture_output=True, text=True, timeout=120,
+                       preexec_fn=limit_file_size)
     line = _one_line(r)
     assert r.returncode != 0 and "File too large" in line and "limited.rrd" in line, line
     assert target.read_bytes() == b"the previous trace"
-    assert _temporaries(w["d"]) == [] and not list(tmpdir.glob("vforest-rrd-*"))  # no staged file, no pipe left
+    assert _temporaries(w["d"]) == []  # neither the staged file nor the pipe is left
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="the recording pump needs os.mkfifo (POSIX)")
+def test_no_file_descriptors_left_is_one_error_at_once(w, tmp_path):
+    """Whichever descriptor runs out (the staged file, the pipe's ends, rerun's own), the tracer fails at once."""
+    code = ("import resource, sys, time\n"
+            "from vforest.viewer import QueryTracer, TraceError\n"
+            "import rerun\n"
+            "hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]\n"
+            "slowest, refusals = 0.0, set()\n"
+            "for limit in range(12, 28):\n"
+            "    resource.setrlimit(resource.RLIMIT_NOFILE, (limit, hard))\n"
+            "    tracers = []\n"
+            "    try:\n"
+            "        for i in range(30):\n"
+            "            t0 = time.time()\n"
+            "            tracers.append(QueryTracer(f'{sys.argv[1]}/{limit}-{i}.rrd'))\n"
+            "    except TraceError as exc:\n"
+            "        slowest = max(slowest, time.time() - t0)\n"
+            "        refusals.add('Too many open files' in str(exc))\n"
+            "    resource.setrlimit(resource.RLIMIT_NOFILE, (4096, hard))\n"
+            "    for tr in tracers:\n"
+            "        tr.close(success=False)\n"
+            "print('SLOWEST', round(slowest, 1), 'REFUSALS', sorted(refusals))\n")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=_env(), capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0 and "REFUSALS [True]" in r.stdout, r.stdout + r.stderr[-1500:]
+    assert float(r.stdout.split()[1]) < 10, r.stdout  # it waited 60 s for a pipe end that could not open
+    assert _temporaries(tmp_path) == []
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="the recording pump needs os.mkfifo (POSIX)")
+def test_a_killed_tracer_leaves_orphans_the_next_trace_of_its_target_removes(w, tmp_path):
+    target = tmp_path / "walk.rrd"
+    code = ("import sys, time, cv2\n"
+            "from vforest.viewer import QueryTracer\n"
+            "tr = QueryTracer(sys.argv[1])\n"
+            "tr.log_query(cv2.imread(sys.argv[2]), None)\n"
+            "print('ready', flush=True)\n"
+            "time.sleep(120)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(target), str(w["d"] / "q.png")], env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()[-1500:]
+        proc.kill()
+        proc.wait(60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    orphans = _temporaries(tmp_path)
+    assert len(orphans) == 2 and any(stat.S_ISFIFO((tmp_path / o).lstat().st_mode) for o in orphans), orphans
+    with QueryTracer(target) as tr:
+        tr.log_query(cv2.imread(str(w["d"] / "q.png")), None)
+    assert _temporaries(tmp_path) == [] and Recording(target).recordings
 
 
 # ---- the tracer API the CLIs use -----------------------------------------------------------
@@ -228,3 +283,14 @@ def test_a_tracer_commits_on_close_and_discards_on_failure(tmp_path, w):
     assert [e.application_id for e in Recording(target).recordings] == ["vforest-query"]
     with pytest.raises(TraceError, match="not a regular file|directory"):
         QueryTracer(tmp_path)
+
+
+def test_a_rename_that_fails_is_a_trace_error(tmp_path, w):
+    target = tmp_path / "t.rrd"
+    tr = QueryTracer(target)
+    tr.log_query(cv2.imread(str(w["d"] / "q.png")), None)
+    target.mkdir()  # something made a folder where the trace goes, while it was recording
+    (target / "keep").write_text("x")
+    with pytest.raises(TraceError, match="t.rrd was left as it was"):
+        tr.close()
+    assert (target / "keep").read_text() == "x" and _temporaries(tmp_path) == []

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import errno
 import sys
-import tempfile
 import threading
 import warnings
 import weakref
@@ -237,6 +237,8 @@ class StagedRecording:
     ``path``; :meth:`discard` closes it and removes the temporary file, leaving ``path`` as it was.  A killed
     process leaves the temporary file, which the next write of ``path`` removes (``staged_path``)."""
 
+    _pump: Optional["SinkPump"] = None
+
     def __init__(self, application_id: str, path: Path, blueprint: Any):
         from vforest.format.atomic import staged_path
 
@@ -268,7 +270,10 @@ class StagedRecording:
         # rows, and one chunk per row would carry its Arrow schema each time (~2 KB apiece).
         batcher = rr.ChunkBatcherConfig(flush_tick=timedelta(seconds=2), flush_num_bytes=8 << 20)
         rec = rr.RecordingStream(application_id, batcher_config=batcher)
-        self._pump = SinkPump.start(self.tmp)
+        try:
+            self._pump = SinkPump.start(self.tmp, self.path)
+        except OSError as exc:
+            raise TraceError(f"cannot write trace {self.path}: {exc.strerror or exc}") from None
         try:
             rec.save(self._pump.sink_path if self._pump is not None else str(self.tmp), default_blueprint=blueprint)
         except Exception as exc:  # rerun raises its own error types for I/O failures
@@ -303,7 +308,11 @@ class StagedRecording:
                                  f"failed, e.g. the disk is full); {self.path} was left as it was") from None
             raise
         self._done = True
-        self._stage.__exit__(None, None, None)  # the rename
+        try:
+            self._stage.__exit__(None, None, None)  # the rename (on failure it removes the staged file)
+        except OSError as exc:
+            raise TraceError(f"cannot write trace {self.path}: {exc.strerror or exc}; {self.path} was left as it "
+                             f"was") from None
 
     def discard(self) -> None:
         """Close the stream and remove the temporary file; ``path`` is left untouched.  Idempotent."""
@@ -324,66 +333,98 @@ class SinkPump:
 
     rerun 0.41's file sink wedges for good when a write fails (disk full, a file-size limit): ``flush``,
     ``disconnect`` and the interpreter's exit then block forever.  Writing the file ourselves turns such a
-    failure into an error we report, while the sink only ever sees a pipe that is drained.  Needs ``os.mkfifo``
-    (POSIX); elsewhere :meth:`start` returns None and rerun writes the file itself."""
+    failure into an error we report, while the sink only ever sees a pipe that is drained.
+
+    The pipe is a FIFO beside the trace's target, named as the atomic writer names its temporary files (mode
+    0600), so a killed writer's FIFO is an orphan the next write of that target removes.  Both of its ends are
+    opened here without blocking (a second write end held until :meth:`finish` keeps the copy from reading the
+    end of the stream before rerun connects), so running out of file descriptors fails at once.  Where FIFOs
+    cannot be made (no ``os.mkfifo``, or a filesystem without them), :meth:`start` returns None and rerun writes
+    the file itself."""
 
     FINISH_TIMEOUT_S = 60.0  # rerun closes its end of the pipe within ``disconnect``; this only bounds a stall
     CHUNK = 1 << 16
 
-    def __init__(self, target: Path):
-        self._folder = tempfile.mkdtemp(prefix="vforest-rrd-")  # mode 0700: no other user opens the pipe
-        self.sink_path = os.path.join(self._folder, "sink.rrd")
+    def __init__(self, target: Path, fifo: Path):
+        self.sink_path = os.fspath(fifo)
         os.mkfifo(self.sink_path, 0o600)
-        self.error: Optional[OSError] = None
-        self._thread = threading.Thread(target=self._copy, args=(Path(target),), name="vforest-rrd-pump", daemon=True)
-        self._thread.start()
+        self._rfd = self._hold = -1
+        try:
+            self._rfd = os.open(self.sink_path, os.O_RDONLY | os.O_NONBLOCK)
+            self._hold = os.open(self.sink_path, os.O_WRONLY | os.O_NONBLOCK)  # a reader exists: never blocks
+            os.set_blocking(self._rfd, True)
+            self.error: Optional[OSError] = None
+            self._thread = threading.Thread(target=self._copy, args=(Path(target),), name="vforest-rrd-pump", daemon=True)
+            self._thread.start()
+        except BaseException:
+            self._close_fds()
+            with contextlib.suppress(OSError):
+                os.unlink(self.sink_path)
+            raise
 
     @classmethod
-    def start(cls, target: Path) -> Optional["SinkPump"]:
+    def start(cls, target: Path, final: Path) -> Optional["SinkPump"]:
+        """A pump into ``target`` (the staged file) for a recording of ``final``; None where no FIFO can be made.
+        OSError (e.g. no file descriptor left) when one was made but cannot be opened."""
         if not hasattr(os, "mkfifo"):
             return None
-        return cls(target)
+        from vforest.format.atomic import temp_name
+
+        fifo = Path(final).parent / temp_name(Path(final))
+        try:
+            return cls(target, fifo)
+        except OSError as exc:
+            if os.path.exists(fifo) or exc.errno in (errno.EMFILE, errno.ENFILE, errno.ENOMEM):
+                raise
+            return None  # mkfifo refused (a filesystem without FIFOs): rerun writes the file
+
+    def _close_fds(self) -> None:
+        for name in ("_hold", "_rfd"):
+            fd = getattr(self, name, -1)
+            if fd >= 0:
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+                setattr(self, name, -1)
 
     def _copy(self, target: Path) -> None:
+        out = None
         try:
-            src = open(self.sink_path, "rb", buffering=0)  # blocks until rerun (or finish) opens the other end
+            out = open(target, "wb")
         except OSError as exc:
             self.error = exc
-            return
-        with src:
-            out = None
+        while True:
             try:
-                out = open(target, "wb")
+                data = os.read(self._rfd, self.CHUNK)
             except OSError as exc:
-                self.error = exc
-            while True:
-                data = src.read(self.CHUNK)
-                if not data:
-                    break
-                if out is not None and self.error is None:  # after a failure, keep draining: the sink must not block
-                    try:
-                        out.write(data)
-                    except OSError as exc:
-                        self.error = exc
-            if out is not None:
+                self.error = self.error or exc
+                break
+            if not data:  # every write end closed: rerun's and, in finish(), ours
+                break
+            if out is not None and self.error is None:  # after a failure, keep draining: the sink must not block
                 try:
-                    out.close()
+                    out.write(data)
                 except OSError as exc:
-                    self.error = self.error or exc
+                    self.error = exc
+        if out is not None:
+            try:
+                out.close()
+            except OSError as exc:
+                self.error = self.error or exc
 
     def finish(self) -> Optional[OSError]:
-        """After rerun's sink has closed: wait for the copy, remove the pipe; the write error met, if any."""
-        # a copy still waiting for a writer (rerun never opened the pipe) gets one that closes at once, so it ends;
-        # once rerun's end is open this changes nothing, and without a reader it fails (ENXIO)
-        with contextlib.suppress(OSError):
-            os.close(os.open(self.sink_path, os.O_WRONLY | os.O_NONBLOCK))
+        """After rerun's sink has closed: let the copy reach the end, wait for it, remove the pipe; the write error
+        met, if any."""
+        if self._hold >= 0:
+            with contextlib.suppress(OSError):
+                os.close(self._hold)
+            self._hold = -1
         self._thread.join(self.FINISH_TIMEOUT_S)
         if self._thread.is_alive():
             self.error = self.error or OSError(f"the recording did not finish within {self.FINISH_TIMEOUT_S:g} s")
+        else:
+            self._close_fds()
         with contextlib.suppress(OSError):
             os.unlink(self.sink_path)
-        with contextlib.suppress(OSError):
-            os.rmdir(self._folder)
         return self.error
 
 
