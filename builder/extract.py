@@ -641,12 +641,17 @@ def _orientation_key(image: Path) -> str:
     "|exif<o>": a JPEG that format 1.7 turns upright by its EXIF orientation o, which older entries did not."""
     from vforest.sdk.image_header import ImageHeaderError, read_image_header
 
+    from vforest.sdk.features import MAX_IMAGE_FILE_BYTES
+
     try:
         with open(image, "rb") as fh:
-            head = fh.read(256 << 10)  # EXIF sits in APP1, within the first 64 KiB
-        o = read_image_header(head).orientation
+            head = fh.read(256 << 10)  # the header of almost every file; else the whole file, as the decode reads it
+            try:
+                o = read_image_header(head).orientation
+            except ImageHeaderError:
+                o = read_image_header(head + fh.read(MAX_IMAGE_FILE_BYTES)).orientation
     except (OSError, ImageHeaderError):
-        return ""
+        return ""  # an unreadable file is extracted anew (and fails there) whatever its key
     return "" if o == 1 else f"|exif{o}"
 
 

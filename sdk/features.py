@@ -120,6 +120,8 @@ def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "byte
         f = jpeg_reduction(header.width, header.height, keep_side)
         if f > 1:
             flags = _JPEG_REDUCED[f] | cv2.IMREAD_IGNORE_ORIENTATION
+    if flags != cv2.IMREAD_UNCHANGED:  # which never turns; any other flag would let OpenCV turn it as well
+        flags |= cv2.IMREAD_IGNORE_ORIENTATION
     try:
         arr = cv2.imdecode(buf, flags)
     except cv2.error as exc:
@@ -133,7 +135,8 @@ def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "byte
 
 def upright(image: np.ndarray, orientation: int) -> np.ndarray:
     """``image`` as stored, turned the way EXIF ``orientation`` (1..8) says it is shown; 1 or an unknown value: as is.
-    Ours rather than OpenCV's decoder flag because libjpeg's reduced decodes (:func:`jpeg_reduction`) skip it."""
+    Ours rather than OpenCV's (``decode_image`` always tells OpenCV to ignore the tag), so that every decode (full,
+    reduced) turns by the one rule of SPEC.md §3.8 and the header's orientation is the one applied."""
     o = int(orientation)
     if o == 2:
         return cv2.flip(image, 1)

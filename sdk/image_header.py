@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
+from typing import Optional
 
 SUPPORTED_FORMATS = ("JPEG", "PNG", "BMP", "TIFF", "WebP", "PNM")
 
@@ -113,48 +114,71 @@ _JPEG_MAX_GAP = 4096  # stray or fill bytes skipped between two segments
 def _jpeg(b: memoryview) -> tuple[int, int, int]:
     # Walk the marker segments up to the first SOFn, as libjpeg does: bytes between segments are
     # skipped up to the next 0xFF, fill bytes (0xFF 0xFF) are skipped, and the first SOFn is the frame.
-    # The first APP1 "Exif" segment before it gives the orientation.
+    # The orientation is the first readable one of the APP1 "Exif" segments before the scan (SOS), as OpenCV
+    # reads it: after the frame header the walk goes on for it only, and stops quietly where the bytes do.
     i, n = 2, len(b)
-    orientation = None
+    size: Optional[tuple[int, int]] = None
+    orientation = 0
     for _ in range(_JPEG_MAX_SEGMENTS):
-        gap = i
-        while i < n and b[i] != 0xFF and i - gap < _JPEG_MAX_GAP:
-            i += 1
-        while i < n and b[i] == 0xFF and i - gap < _JPEG_MAX_GAP:
-            i += 1
-        if i - gap >= _JPEG_MAX_GAP:
-            raise ImageHeaderError("corrupt JPEG: a long run of bytes between marker segments")
-        if i >= n:
-            raise ImageHeaderError("truncated JPEG: no frame header (SOF) found")
-        marker = b[i]
-        i += 1
-        if marker == 0x00 or marker in _JPEG_NO_LENGTH:
+        try:
+            i, marker, length = _next_segment(b, i, n)
+        except ImageHeaderError:
+            if size is None:
+                raise
+            break
+        if marker is None:
             continue
-        if marker in (0xD9, 0xDA):  # EOI or SOS before any frame header
-            raise ImageHeaderError("JPEG has no frame header (SOF) before its scan data")
-        _need(b, i + 2, "JPEG")
-        (length,) = struct.unpack(">H", b[i : i + 2])
-        if length < 2:
-            raise ImageHeaderError("JPEG marker segment with an invalid length")
-        if marker in _JPEG_SOF:
+        if marker in (0xD9, 0xDA):  # EOI or SOS
+            if size is None:
+                raise ImageHeaderError("JPEG has no frame header (SOF) before its scan data")
+            break
+        if marker in _JPEG_SOF and size is None:
             _need(b, i + 7, "JPEG")
             h, w = struct.unpack(">HH", b[i + 3 : i + 7])
             if h == 0:
                 raise ImageHeaderError("JPEG frame declares height 0 (defined later by a DNL marker): unsupported")
-            return w, h, orientation or 1
-        if marker == 0xE1 and orientation is None and bytes(b[i + 2 : i + 8]) == b"Exif\x00\x00":
-            orientation = exif_orientation(b[i + 8 : min(n, i + length)]) or 0  # 0: seen, unreadable
+            size = (w, h)
+        elif marker == 0xE1 and not orientation and bytes(b[i + 2 : i + 8]) == b"Exif\x00\x00":
+            orientation = exif_orientation(b[i + 8 : min(n, i + length)])
+        if size is not None and orientation:
+            break
         i += length
-    raise ImageHeaderError(f"JPEG has more than {_JPEG_MAX_SEGMENTS} marker segments before its frame header")
+    if size is None:
+        raise ImageHeaderError(f"JPEG has more than {_JPEG_MAX_SEGMENTS} marker segments before its frame header")
+    return size[0], size[1], orientation or 1
+
+
+def _next_segment(b: memoryview, i: int, n: int) -> tuple[int, Optional[int], int]:
+    """(position after the marker, the marker or None for one without a length, the segment's length)."""
+    gap = i
+    while i < n and b[i] != 0xFF and i - gap < _JPEG_MAX_GAP:
+        i += 1
+    while i < n and b[i] == 0xFF and i - gap < _JPEG_MAX_GAP:
+        i += 1
+    if i - gap >= _JPEG_MAX_GAP:
+        raise ImageHeaderError("corrupt JPEG: a long run of bytes between marker segments")
+    if i >= n:
+        raise ImageHeaderError("truncated JPEG: no frame header (SOF) found")
+    marker = b[i]
+    i += 1
+    if marker == 0x00 or marker in _JPEG_NO_LENGTH:
+        return i, None, 0
+    if marker in (0xD9, 0xDA):
+        return i, marker, 0
+    _need(b, i + 2, "JPEG")
+    (length,) = struct.unpack(">H", b[i : i + 2])
+    if length < 2:
+        raise ImageHeaderError("JPEG marker segment with an invalid length")
+    return i, marker, length
 
 
 _EXIF_MAX_ENTRIES = 1024  # IFD0 of a camera file has a few dozen
 
 
 def exif_orientation(tiff: memoryview) -> int:
-    """The Orientation (tag 274) of IFD0 of an EXIF block's TIFF structure; 0 when it is absent, malformed or
-    outside 1..8 (then the image is used as stored, as OpenCV and browsers do with a broken tag).  Every read is
-    bounds-checked against the block."""
+    """The Orientation (tag 274) of IFD0 of an EXIF block's TIFF structure, a SHORT or LONG value; 0 when it is
+    absent, malformed or outside 1..8 (then another Exif segment may give it, else the image is used as stored).
+    Every read is bounds-checked against the block."""
     t = bytes(tiff[:8])
     if len(t) < 8 or t[:4] not in (b"II*\x00", b"MM\x00*"):
         return 0
@@ -169,9 +193,12 @@ def exif_orientation(tiff: memoryview) -> int:
             return 0
         tag, kind, n = struct.unpack(e + "HHI", tiff[at : at + 8])
         if tag == 274:
-            if kind != 3 or n != 1:  # SHORT, one value
+            if kind == 3 and n in (1, 2):  # SHORT: the first value, inline
+                (value,) = struct.unpack(e + "H", tiff[at + 8 : at + 10])
+            elif kind == 4 and n == 1:  # LONG, inline
+                (value,) = struct.unpack(e + "I", tiff[at + 8 : at + 12])
+            else:
                 return 0
-            (value,) = struct.unpack(e + "H", tiff[at + 8 : at + 10])
             return int(value) if 1 <= value <= 8 else 0
     return 0
 

@@ -65,7 +65,7 @@ def test_a_reduced_decode_is_turned_too(tmp_path):
     b"XX*\0\x08\0\0\0",                                                # unknown byte order
     b"II*\0\xff\xff\0\0",                                              # IFD0 beyond the block
     b"II*\0\x08\0\0\0\xff\xff" + b"\0" * 12,                           # 65535 entries declared, one present
-    b"II*\0\x08\0\0\0\x01\0" + struct.pack("<HHIHH", 274, 4, 1, 6, 0),  # LONG, not SHORT
+    b"II*\0\x08\0\0\0\x01\0" + struct.pack("<HHIHH", 274, 5, 1, 6, 0),  # RATIONAL, not SHORT or LONG
     b"II*\0\x08\0\0\0\x01\0" + struct.pack("<HHIHH", 274, 3, 1, 9, 0),  # no such orientation
     b"II*\0\x08\0\0\0\x01\0" + struct.pack("<HHI", 274, 3, 1),          # entry cut short
 ])
@@ -112,3 +112,45 @@ def test_feature_cache_entries_of_turned_images_are_made_anew(stored, tmp_path):
     turned.write_bytes(with_exif(_jpeg(stored), 6))
     cv2.imwrite(str(png), stored)
     assert [_orientation_key(p) for p in (plain, turned, png, tmp_path / "gone.jpg")] == ["", "|exif6", "", ""]
+    profile = b"\xff\xe2" + struct.pack(">H", 65000) + b"ICC_PROFILE\0" + b"\0" * (65000 - 14)
+    icc = tmp_path / "icc.jpg"  # five 64 kB ICC segments: its frame header lies beyond the first 256 KiB
+    data = with_exif(_jpeg(stored), 6)
+    icc.write_bytes(data[:2] + profile * 5 + data[2:])
+    assert _orientation_key(icc) == "|exif6"
+
+
+def _app1(tiff: bytes) -> bytes:
+    payload = b"Exif\0\0" + tiff
+    return b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
+
+
+def _ifd0(orientation: int, kind: int = 3) -> bytes:
+    value = struct.pack("<HH", orientation, 0) if kind == 3 else struct.pack("<I", orientation)
+    return b"II*\0" + struct.pack("<IH", 8, 1) + struct.pack("<HHI", 274, kind, 1) + value + struct.pack("<I", 0)
+
+
+@pytest.mark.parametrize("where", ["second segment", "after the frame header", "typed LONG"])
+def test_orientations_opencv_reads_are_read(stored, where):
+    """OpenCV takes the first readable Orientation of the Exif segments before the scan, SHORT or LONG."""
+    jpeg = _jpeg(stored)
+    if where == "second segment":  # a first Exif block without the tag
+        data = jpeg[:2] + _app1(b"II*\0" + struct.pack("<IH", 8, 0) + b"\0" * 4) + _app1(_ifd0(6)) + jpeg[2:]
+    elif where == "typed LONG":
+        data = jpeg[:2] + _app1(_ifd0(6, kind=4)) + jpeg[2:]
+    else:
+        sos = jpeg.index(b"\xff\xda")
+        data = jpeg[:sos] + _app1(_ifd0(6)) + jpeg[sos:]
+    buf = np.frombuffer(data, np.uint8)
+    assert read_image_header(buf).orientation == 6
+    shown = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    assert shown.shape[:2] == stored.shape[1::-1]
+    np.testing.assert_array_equal(decode_image(buf, exif_orientation=True), shown)
+
+
+def test_a_reduced_opencv_flag_is_not_turned_twice(stored, tmp_path):
+    """OpenCV applies EXIF to reduced decodes unless told not to: decode_image always tells it, and turns once."""
+    big = cv2.resize(stored, (1280, 960), interpolation=cv2.INTER_NEAREST)
+    data = np.frombuffer(with_exif(_jpeg(big), 6), np.uint8)
+    ours = decode_image(data, cv2.IMREAD_REDUCED_COLOR_4, exif_orientation=True)
+    np.testing.assert_array_equal(ours, cv2.imdecode(data, cv2.IMREAD_REDUCED_COLOR_4))
+    assert decode_image(data, cv2.IMREAD_REDUCED_COLOR_4).shape == (240, 320, 3)  # as stored
