@@ -108,8 +108,9 @@ def check_threads(threads) -> int:
     return threads
 
 
-# onnxruntime's working memory for the SDK's sessions (intermediate tensors, constant folding at load), per process:
-# a crafted graph whose allowed operators broadcast to a huge tensor fails instead of exhausting the device
+# onnxruntime's working memory for the SDK's sessions (intermediate tensors, constant folding at load), per process
+# and shared by every open model (each keeps a few MiB of it): a crafted graph whose allowed operators broadcast to a
+# huge tensor fails instead of exhausting the device.  Fixed when the first model opens.
 MODEL_MEMORY_BYTES = 1 << 30
 MODEL_MEMORY_ENV = "VFOREST_MODEL_MEMORY_MB"  # overrides it (a model with inputs over ~1,000 px may need more)
 _arena_lock = threading.Lock()
@@ -159,7 +160,7 @@ def _session(data: bytes, threads: int):
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    so.log_severity_level = 3  # errors only; we raise our own
+    so.log_severity_level = 4  # fatal only: we raise our own one-line errors (an arena refusal logs an error too)
     so.add_session_config_entry("session.load_model_format", "ONNX")  # never the ORT flatbuffer format
     # idle intra-op threads would spin on the cores the next stages need (benchmarks/results/query_features.md)
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
@@ -174,8 +175,9 @@ def _session(data: bytes, threads: int):
 
 
 def _over_cap_message(doing: str, cap: int) -> str:
-    return (f"the ONNX model needs more than {cap >> 20} MiB of working memory {doing} (a crafted graph, or an input "
-            f"size this device cannot afford; {MODEL_MEMORY_ENV} raises the cap)")
+    return (f"the ONNX model needs more than the {cap >> 20} MiB of working memory left {doing} (the cap is shared by "
+            f"every model open in this process; a crafted graph, or an input size this device cannot afford; "
+            f"{MODEL_MEMORY_ENV}, read before the first model opens, sets the cap)")
 
 
 def _first_line(exc: BaseException) -> str:

@@ -108,15 +108,18 @@ class PlaceHierarchy:
             k = self._value_pos[level].get(str(value))
             if k is None:
                 some = ", ".join(values[:8]) + (", ..." if len(values) > 8 else "")
-                raise PriorError(f"no database image has {name}={str(value)!r} (values: {some})")
+                raise PriorError(f"no database image has {name}={shown(str(value))} (values: {some})")
             f = real_number(w)
             if f is None or f < 0:
-                raise PriorError(f"{label}[{value!r}]: a prior weight must be a finite number >= 0, got {shown(w)}")
+                raise PriorError(f"{label}[{shown(value)}]: a prior weight must be a finite number >= 0, got {shown(w)}")
             vec[k] = f
         if vec.max(initial=0.0) <= 0:
             raise PriorError(f"{label} gives every value weight 0")
+        given = vec > 0
         vec /= vec.max()  # each <= 1 first, so the sum cannot overflow
-        return vec / vec.sum()
+        vec /= vec.sum()
+        vec[given & (vec == 0)] = np.finfo(np.float64).tiny  # a weight > 0 keeps its value in the filter, however small
+        return vec
 
     def shares_given(self, priors: Optional[Sequence[Optional[np.ndarray]]]) -> list[np.ndarray]:
         """Each level's value shares among the gallery images whose values the priors allow (weight > 0): what

@@ -955,7 +955,8 @@ class Index:
             place, votes = fused.place, {pl: v / total for pl, v in fused.votes.items()}
             calibrated = fused.confidence is not None
             confidence = fused.confidence if calibrated else votes[place]
-            answer_inputs = dict(zip(CONFIDENCE_FEATURES, fused.features.tolist()))
+            if calibrated:  # the confidence was computed from them; a vote share was not
+                answer_inputs = dict(zip(CONFIDENCE_FEATURES, fused.features.tolist()))
         if verification is not None and place is not None:
             verified = answer_verified(verification, lambda i: self._bundle.image(i).place, place, answer.config.min_inliers)
         return _Decision(hits, place, float(confidence), votes, calibrated, verified, answer_inputs)
@@ -1097,6 +1098,8 @@ class Index:
             except IndexClosedError:
                 raise
             except ValueError as exc:  # the project's errors; anything else is a defect and propagates
+                if not type(exc).__module__.startswith("vforest."):
+                    raise
                 return exc
 
         if workers == 1 or len(images) <= 1:

@@ -257,7 +257,7 @@ class PlaceFilter:
 def prior_vectors(ph: PlaceHierarchy, priors: Optional[Mapping[str, Mapping[str, float]]]) -> list[Optional[np.ndarray]]:
     """App priors by level name -> one weight vector per level (None = no prior); unknown names raise."""
     out: list[Optional[np.ndarray]] = [None] * ph.n_levels
-    if not priors:
+    if priors is None:
         return out
     if not isinstance(priors, Mapping):
         raise PlaceFilterError(f"priors must be a mapping of level name to {{value: weight}}, got {type(priors).__name__}")

@@ -298,8 +298,9 @@ def test_a_graph_that_broadcasts_to_a_huge_tensor_is_refused_within_the_memory_c
     out = r.stdout
     assert r.returncode == 0, r.stderr[-2000:]
     # two constants may be folded while loading, or added at the first run: either way within the cap
-    assert "REFUSED" in out and ("more than 1024 MiB of working memory to run" in out
-                                 or not at_run and "more than 1024 MiB of working memory to load" in out), out
+    assert "REFUSED" in out and ("the 1024 MiB of working memory left to run" in out
+                                 or not at_run and "the 1024 MiB of working memory left to load" in out), out
+    assert "\x1b" not in r.stderr and "BFCArena" not in r.stderr  # onnxruntime's own log stays quiet
     assert int(out.rsplit("MAXRSS_MB", 1)[1]) < 700, out
 
 

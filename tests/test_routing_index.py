@@ -306,6 +306,23 @@ def test_a_calibrated_answer_carries_the_features_its_confidence_came_from(index
     assert not blank.calibrated and blank.confidence_features == {}
 
 
+def test_a_fused_answer_without_a_confidence_model_shows_no_confidence_inputs(routed, tmp_path):
+    """Its confidence is the vote share, not computed from the answer features: none are shown as its inputs."""
+    import dataclasses
+
+    from vforest.format import open_bundle, write_bundle
+
+    with open_bundle(routed[0]) as b:
+        content = b.to_content()
+    content.verification = dataclasses.replace(content.verification, confidence_features=(), confidence_coefficients=())
+    out = tmp_path / "unconfident.vfb"
+    write_bundle(out, content, zstd_level=1)
+    with Index.open(out) as idx:
+        res = idx.query(_queries()[0][0])
+    assert res.verified is not None and any(h.probability is not None for h in res.hits)  # fused
+    assert not res.calibrated and res.confidence == res.votes[res.place] and res.confidence_features == {}
+
+
 @pytest.mark.parametrize("blank", [np.full((300, 400, 3), 100, np.uint8), np.full((1, 640, 3), 30, np.uint8)])
 def test_min_confidence_withholds_an_answer_the_global_descriptor_alone_gave(index, blank):
     """A photo without keypoints (lens cap, pocket, a 1-pixel strip): the vote share of its global-only ranking

@@ -215,3 +215,12 @@ def test_where_filters_and_the_place_filter_read_priors_alike():
         np.testing.assert_allclose(flt.level_priors[0], expected)
         np.testing.assert_allclose(prior_vectors(ph, {"deck": weights})[0], expected)
     assert compiler.compile({"deck": {"4": 0, "5": 2.0}}).n_matching == 2 * len(AREAS)  # weight 0 excludes deck 4
+    tiny = compiler.compile({"deck": {"4": 5e-324, "5": 1e308}})  # > 0, however small: deck 4 stays in the filter
+    assert tiny.n_matching == 4 * len(AREAS) and tiny.level_priors[0][0] > 0
+    f = PlaceFilter.from_hierarchy(ph)
+    for bad in (0, "", [], np.array([1.0, 2.0])):
+        with pytest.raises(PlaceFilterError, match="priors must be a mapping"):
+            f.update_levels({}, priors=bad)
+    with pytest.raises(PlaceFilterError) as e:
+        f.update_levels({}, priors={"deck": {"x" * 100_000: 1.0}})
+    assert len(str(e.value)) < 300  # the unknown value is shown cut short
