@@ -48,7 +48,8 @@ Generic CSV (your own installation)
     place     yes        place label; images with the same label are correct answers
     split     yes        ``gallery`` (in the bundle) or ``query``
     x, y, z   no         position (metres, any fixed frame); enables the φ measure
-    clip      no         capture session / video id; enables ``cross-clip``
+    clip      no         capture session / video id (else the file stem before ``_frame_N``, as the build
+                         reads a walk); enables ``cross-clip`` and the walk protocol
     heading   no         degrees
     ========  =========  ===========================================================
 
@@ -73,12 +74,13 @@ from typing import Callable, Optional, Sequence
 
 import numpy as np
 
+from .hierarchy import walk_of
+
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 BUILTIN = ("ie_tower", "ukbench_subset", "vprbench_corridor")
 PROTOCOLS = ("given", "cross-clip")
 
 IE_TOWER_LEVELS = ("floor", "area")  # a place is (floor = the CSV's label, area)
-_CLIP_RE = re.compile(r"^(.*)_frame_\d+$")
 _UKB_RE = re.compile(r"^ukbench(\d+)$")
 
 
@@ -276,10 +278,9 @@ def _norm(p: str) -> str:
 
 
 def clip_of(path: str) -> str:
-    """Clip (video) id of an ie_tower frame: the file stem before ``_frame_NNNNNN``."""
-    stem = Path(path).stem
-    m = _CLIP_RE.match(stem)
-    return m.group(1) if m else stem
+    """Clip (video) id of an ie_tower frame: the build's walk of the file (the stem before ``_frame_NNNNNN``), else the
+    file's own stem."""
+    return walk_of(path, None) or Path(path).stem
 
 
 def default_data_root() -> Path:
@@ -509,7 +510,7 @@ def load_csv_dataset(path: str | os.PathLike, *, protocol: str = "given",
             heading = parse_metadata_number(r.get("heading") or "", "heading", f"{csv_path}:{line}")
         except MetadataError as exc:
             raise DatasetError(str(exc)) from None
-        clip = (r.get("clip") or "").strip() or None
+        clip = walk_of(src, (r.get("clip") or "").strip() or None)  # as the build reads the walk: the cell, else the name
         lst = gallery if split == "gallery" else queries
         full = src if os.path.isabs(src) else str(root / src)
         place = (r.get("place") or "").strip()

@@ -108,6 +108,28 @@ def test_generic_csv_with_positions_and_clips(tmp_path: Path):
     assert cc.relevant(cc.queries[0]) == [1] and cc.excluded(cc.queries[0]) == [0, 2]
 
 
+def test_generic_csv_reads_walks_from_frame_names_as_the_build_does(tmp_path: Path):
+    """No clip column: the walk is the stem before _frame_N, as `vforest build` reads it (a cell still wins)."""
+    from vforest.builder.hierarchy import walk_of
+
+    p = _write_csv(
+        tmp_path,
+        "image,place,split,clip\n"
+        "f1_hall_frame_000001.jpg,hall,gallery,\n"
+        "f1_hall_frame_000009.jpg,hall,query,\n"
+        "f2_hall_frame_000003.jpg,hall,gallery,\n"
+        "odd.jpg,hall,gallery,\n"
+        "named_frame_000002.jpg,hall,gallery,walkX\n",
+    )
+    ds = D.load_dataset(p)
+    clips = [g.clip for g in ds.gallery] + [q.clip for q in ds.queries]
+    assert clips == ["f1_hall", "f2_hall", None, "walkX", "f1_hall"]
+    assert clips == [walk_of(it.source, c) for it, c in zip(list(ds.gallery) + list(ds.queries),
+                                                           [None, None, None, "walkX", None])]
+    cc = D.load_dataset(str(p), protocol="cross-clip")
+    assert cc.excluded(cc.queries[0]) == [0]  # its own walk's gallery frame
+
+
 @pytest.mark.parametrize(
     "text, match",
     [
