@@ -47,10 +47,11 @@ def main(argv: list[str] | None = None) -> int:
     rows = list(csv.DictReader(open(DATA / "queries.csv", newline="")))
     wrong = []
     with Index.open(bundle, threads=2) as index, QueryTracer(args.output, image_root=DATA / "gallery") as tracer:
-        place_cluster = {}
-        for i in range(index.n_images):
-            rec = index.image(i)
-            place_cluster.setdefault(rec.place, set()).add(rec.cluster)
+        from vforest.builder.evaluation import clusters_holding
+
+        place_cluster = {}  # every cluster that indexes an image of the place: its own, and those hosting it as a guest
+        for i, held_by in enumerate(clusters_holding(index)):
+            place_cluster.setdefault(index.image(i).place, set()).update(held_by)
         for row in rows:
             res = index.query(DATA / "queries" / row["image"], top_k=5, visit=args.visit,
                               tracer=tracer.with_truth(row["place"], label=row["image"]))
@@ -63,8 +64,12 @@ def main(argv: list[str] | None = None) -> int:
           f"`vforest view {args.output}`")
     print(f"{len(wrong)} wrong answers:")
     for name, truth, said, reachable, rank, visited in wrong:
-        why = ("the right place's cluster was never searched (routing)" if not reachable
-               else f"right place searched but ranked {rank if rank else '>top-5'} (scoring)")
+        if not reachable:
+            why = "the right place's cluster was never searched (routing)"
+        elif rank == 1:
+            why = "the top hit was right, but the place vote chose another place (verification and fusion)"
+        else:
+            why = f"right place searched but ranked {rank if rank else '>top-5'} (scoring)"
         print(f"  {name}: said {said}, truth {truth}; clusters visited {list(visited)}: {why}")
     return 0
 

@@ -91,6 +91,9 @@ def test_trace_debugging_writes_a_recording_that_explains_misses(quickstart):
     assert rrd.is_file() and "16 queries" in out
     n_wrong = int(re.search(r"(\d+) wrong answers", out).group(1))
     assert len(re.findall(r"said .*?, truth ", out)) == n_wrong
+    # each miss gets one cause, and a right top hit is not blamed on scoring
+    assert len(re.findall(r"\((routing|scoring|verification and fusion)\)", out)) == n_wrong
+    assert "ranked 1 (scoring)" not in out
 
     import rerun as rr
 
