@@ -221,7 +221,10 @@ def test_budget_mode_returns_by_its_deadline(index, data):
     for budget in (1.0, 50.0, 400.0):
         r = index.query(imgs[3], budget_ms=budget)
         assert r.hits and 1 <= len(r.clusters_visited) <= index.n_clusters
-        assert r.budget_exhausted == (len(r.clusters_visited) < index.n_clusters)
+        # the flag: the deadline cut the visit short, or verification (before it began, or midway)
+        verification_cut = (r.verification.budget_exhausted if r.verification is not None
+                            else "budget was spent before verification" in (r.verification_reason or ""))
+        assert r.budget_exhausted == (len(r.clusters_visited) < index.n_clusters or verification_cut)
         assert len(set(r.clusters_visited)) == len(r.clusters_visited)  # each cluster searched at most once
         assert r.budget_ms == budget
     cm = index.cost_model()
