@@ -122,10 +122,7 @@ def model_memory_bytes() -> int:
     v = os.environ.get(MODEL_MEMORY_ENV, "").strip()
     if not v:
         return MODEL_MEMORY_BYTES
-    try:
-        mb = int(v)
-    except ValueError:
-        mb = 0
+    mb = int(v) if v.isascii() and v.isdigit() else 0  # plain digits: int() would also take "64_0" or "١٢٨"
     if not 1 <= mb <= 1 << 20:
         raise CnnError(f"{MODEL_MEMORY_ENV} must be a whole number of MiB in 1..{1 << 20}, got {v!r}")
     return mb << 20

@@ -309,7 +309,7 @@ def test_the_memory_cap_setting_is_checked(monkeypatch):
 
     monkeypatch.setenv("VFOREST_MODEL_MEMORY_MB", "512")
     assert model_memory_bytes() == 512 << 20
-    for bad in ("0", "lots", "-3", str(1 << 21)):
+    for bad in ("0", "lots", "-3", str(1 << 21), "64_0", "\u0661\u0662\u0668", "+5"):
         monkeypatch.setenv("VFOREST_MODEL_MEMORY_MB", bad)
         with pytest.raises(CnnError, match="VFOREST_MODEL_MEMORY_MB must be"):
             model_memory_bytes()
