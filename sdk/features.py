@@ -119,7 +119,7 @@ def decode_image(data, flags: int = cv2.IMREAD_UNCHANGED, *, source: str = "byte
     if keep_side is not None and header.format == "JPEG":
         f = jpeg_reduction(header.width, header.height, keep_side)
         if f > 1:
-            flags = _JPEG_REDUCED[f] | cv2.IMREAD_IGNORE_ORIENTATION
+            flags = _JPEG_REDUCED[f]
     if flags != cv2.IMREAD_UNCHANGED:  # which never turns; any other flag would let OpenCV turn it as well
         flags |= cv2.IMREAD_IGNORE_ORIENTATION
     try:

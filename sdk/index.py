@@ -58,7 +58,15 @@ from vforest.sdk.query import (
 )
 from vforest.sdk.fusion import CONFIDENCE_FEATURES, FusionModel, evidence_of, fuse
 from vforest.sdk.result import Hit, QueryResult, StageTimings
-from vforest.sdk.verify import BundleGeometry, Verification, VerifyConfig, VerifyMemo, VerifyQuery, verify
+from vforest.sdk.verify import (
+    GEOMETRY_CACHE_BYTES,
+    BundleGeometry,
+    Verification,
+    VerifyConfig,
+    VerifyMemo,
+    VerifyQuery,
+    verify,
+)
 from vforest.sdk.routing import ImageRouter, auto_visit_count, distances_to, kth_best, nearest_first
 from vforest.sdk.scoring import DEFAULT_GLOBAL_WEIGHT, global_similarity, hybrid_merge
 from vforest.sdk.vocabulary import bow_vector, prepare_tree, quantize, score_cluster
@@ -201,7 +209,6 @@ class _AnswerOptions:
     stop_confidence: float = DEFAULT_STOP_CONFIDENCE  # "auto" visiting stops once a verified answer reaches it
 
 
-GEOMETRY_CACHE_BYTES = 32 << 20  # decoded geometric records an Index keeps for verification, at most
 _SPENT_BEFORE_VERIFICATION = "ms budget was spent before verification"
 
 

@@ -152,10 +152,13 @@ class GeometrySource(Protocol):
     def parents(self, cluster: int) -> np.ndarray: ...  # (n_words,) coarse id of each leaf word
 
 
+GEOMETRY_CACHE_BYTES = 32 << 20  # decoded geometric records a BundleGeometry keeps, at most (LRU)
+
+
 class BundleGeometry:
     """:class:`GeometrySource` over an open :class:`vforest.format.Bundle` with geometric records."""
 
-    def __init__(self, bundle, tree_of=None, cache_bytes: int = 32 << 20) -> None:
+    def __init__(self, bundle, tree_of=None, cache_bytes: int = GEOMETRY_CACHE_BYTES) -> None:
         self._b = bundle
         self._cap = int(cache_bytes)
         self._blocks: "OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray]]" = OrderedDict()

@@ -21,12 +21,20 @@ from vforest.sdk.image_header import read_image_header
 
 def with_exif(jpeg: bytes, orientation: int, order: str = "II", *, tiff: bytes | None = None) -> bytes:
     """``jpeg`` with an APP1 Exif segment after SOI whose IFD0 holds one Orientation entry (or ``tiff`` as is)."""
-    e = "<" if order == "II" else ">"
-    if tiff is None:
-        tiff = ((b"II*\0" if order == "II" else b"MM\0*") + struct.pack(e + "IH", 8, 1)
-                + struct.pack(e + "HHIHH", 274, 3, 1, orientation, 0) + struct.pack(e + "I", 0))
+    return jpeg[:2] + _app1(_ifd0(orientation, order=order) if tiff is None else tiff) + jpeg[2:]
+
+
+def _app1(tiff: bytes) -> bytes:
     payload = b"Exif\0\0" + tiff
-    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + jpeg[2:]
+    return b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
+
+
+def _ifd0(orientation: int, kind: int = 3, order: str = "II") -> bytes:
+    """A TIFF structure whose IFD0 holds one Orientation entry, SHORT (kind 3) or LONG (4)."""
+    e = "<" if order == "II" else ">"
+    value = struct.pack(e + "HH", orientation, 0) if kind == 3 else struct.pack(e + "I", orientation)
+    return ((b"II*\0" if order == "II" else b"MM\0*") + struct.pack(e + "IH", 8, 1) + struct.pack(e + "HHI", 274, kind, 1)
+            + value + struct.pack(e + "I", 0))
 
 
 def _jpeg(img: np.ndarray) -> bytes:
@@ -117,16 +125,6 @@ def test_feature_cache_entries_of_turned_images_are_made_anew(stored, tmp_path):
     data = with_exif(_jpeg(stored), 6)
     icc.write_bytes(data[:2] + profile * 5 + data[2:])
     assert _orientation_key(icc) == "|exif6"
-
-
-def _app1(tiff: bytes) -> bytes:
-    payload = b"Exif\0\0" + tiff
-    return b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload
-
-
-def _ifd0(orientation: int, kind: int = 3) -> bytes:
-    value = struct.pack("<HH", orientation, 0) if kind == 3 else struct.pack("<I", orientation)
-    return b"II*\0" + struct.pack("<IH", 8, 1) + struct.pack("<HHI", 274, kind, 1) + value + struct.pack("<I", 0)
 
 
 @pytest.mark.parametrize("where", ["second segment", "after the frame header", "typed LONG"])
